@@ -1,0 +1,3 @@
+from arthromap.cli import main
+
+raise SystemExit(main())
