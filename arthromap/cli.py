@@ -11,11 +11,24 @@ import argparse
 import importlib
 import sys
 from collections.abc import Sequence
+from typing import Any
 
 from arthromap import __version__
 
 # Packages that add subcommands, in the order `--help` lists them.
 COMMAND_MODULES: tuple[str, ...] = ("hw.ndi.cli",)
+
+
+def command_group(subparsers: argparse._SubParsersAction, name: str, help: str) -> Any:
+    """The subparsers of command group `name` (``arthromap sim ...``), created on first use, so
+    that several packages can add commands to one group."""
+    existing = subparsers.choices.get(name)
+    if existing is not None:
+        return existing.get_default("group_subparsers")
+    group = subparsers.add_parser(name, help=help, description=help)
+    group_subparsers = group.add_subparsers(dest=f"{name}_command", metavar="COMMAND")
+    group.set_defaults(group_subparsers=group_subparsers, group_parser=group, handler=None)
+    return group_subparsers
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -36,7 +49,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     handler = getattr(args, "handler", None)
     if handler is None:
-        parser.print_help(sys.stderr)
+        getattr(args, "group_parser", parser).print_help(sys.stderr)
         return 2
     try:
         return int(handler(args) or 0)

@@ -124,6 +124,7 @@ class Garbage:
 
     data: bytes
     reason: str
+    crc_mismatch: bool = False
 
 
 class _NeedData:
@@ -219,7 +220,7 @@ class ReplyReader:
             return NEED_DATA
         length, header_crc = struct.unpack_from("<HH", buffer, 2)
         if crc16(buffer[:4]) != header_crc:
-            return self._drop(1, "binary header CRC mismatch")
+            return self._drop(1, "binary header CRC mismatch", crc_mismatch=True)
         if length > BX_MAX_BODY:
             return self._drop(1, f"binary body length {length} exceeds {BX_MAX_BODY}")
         total = BX_HEADER_SIZE + length + 2
@@ -229,7 +230,7 @@ class ReplyReader:
         (body_crc,) = struct.unpack_from("<H", buffer, BX_HEADER_SIZE + length)
         if crc16(body) != body_crc:
             # Drop only the first byte: a valid reply may start inside what looked like a body.
-            return self._drop(1, "binary body CRC mismatch")
+            return self._drop(1, "binary body CRC mismatch", crc_mismatch=True)
         del buffer[:total]
         return BinaryReply(body)
 
@@ -252,12 +253,12 @@ class ReplyReader:
                 text = buffer[: end - 4].decode("ascii")
                 del buffer[: end + 1]
                 return classify_text(text)
-        return self._drop(end + 1, "text reply CRC mismatch")
+        return self._drop(end + 1, "text reply CRC mismatch", crc_mismatch=True)
 
-    def _drop(self, count: int, reason: str) -> Garbage:
+    def _drop(self, count: int, reason: str, crc_mismatch: bool = False) -> Garbage:
         data = bytes(self._buffer[:count])
         del self._buffer[:count]
-        return Garbage(data, reason)
+        return Garbage(data, reason, crc_mismatch)
 
 
 # ---------------------------------------------------------------------------------- commands
