@@ -161,7 +161,7 @@ def stream_tracker(args: argparse.Namespace, out: TextIO = sys.stdout) -> int:
         print(f"  lost frames: {stats.lost} (+ ~{stats.lost_in_resets} in device resets); "
               f"CRC errors {stats.crc_errors}, time-outs {stats.timeouts}, garbage "
               f"{stats.garbage}, device errors {dict(stats.device_errors) or 0}, resumed "
-              f"{stats.resumes}, reset {stats.resets}, dropped by a slow reader "
+              f"{stats.resumes}, re-initialised {stats.reinitialised}, dropped by a slow reader "
               f"{stats.queue_dropped}; {stats.polls} polls", file=out)  # fmt: skip
         if score:
             print(f"  {score.summary()}", file=out)

@@ -160,6 +160,25 @@ def _is_hex_digit(byte: int) -> bool:
     return 0x30 <= byte <= 0x39 or 0x41 <= byte <= 0x46
 
 
+_BX_RECORD_SIZES: Final = {0x01: 42, 0x02: 10, 0x04: 2}
+
+
+def bx_layout_ok(body: bytes) -> bool:
+    """Whether `body` is laid out as a BX body: a handle count, then per handle a handle byte,
+    a status byte (01 valid, 02 missing, 04 disabled) and that status's fields, then a u16."""
+    if len(body) < 3:
+        return False
+    offset = 1
+    for _ in range(body[0]):
+        if offset + 2 > len(body) - 2:
+            return False
+        size = _BX_RECORD_SIZES.get(body[offset + 1])
+        if size is None:
+            return False
+        offset += size
+    return offset == len(body) - 2
+
+
 class ReplyReader:
     """Turns a byte stream from the device into replies, hunting through garbage.
 
@@ -221,8 +240,9 @@ class ReplyReader:
         length, header_crc = struct.unpack_from("<HH", buffer, 2)
         if crc16(buffer[:4]) != header_crc:
             return self._drop(1, "binary header CRC mismatch", crc_mismatch=True)
-        if length > BX_MAX_BODY:
-            return self._drop(1, f"binary body length {length} exceeds {BX_MAX_BODY}")
+        if length > BX_MAX_BODY or length % 2 == 0:
+            # A BX body is a count, 2/10/42 bytes per handle and a u16 status: odd, always.
+            return self._drop(1, f"binary body length {length} is not a BX body's")
         total = BX_HEADER_SIZE + length + 2
         if len(buffer) < total:
             return NEED_DATA
@@ -231,6 +251,10 @@ class ReplyReader:
         if crc16(body) != body_crc:
             # Drop only the first byte: a valid reply may start inside what looked like a body.
             return self._drop(1, "binary body CRC mismatch", crc_mismatch=True)
+        if not bx_layout_ok(body):
+            # CRCs can pass by construction on a cut header followed by another reply (a CRC'd
+            # block followed by zeros has a zero CRC): the layout tells such frames apart.
+            return self._drop(1, "binary body is not laid out as a BX reply")
         del buffer[:total]
         return BinaryReply(body)
 

@@ -228,7 +228,7 @@ class AuroraModel:
         t_ns = origin + index * self.period_ns
         tool = self.config.tools[handle - FIRST_HANDLE]
         T_true = tool.motion.pose_at((t_ns - self.epoch_ns) / 1e9)
-        rng = np.random.default_rng((self.config.seed, boot_index, handle, index))
+        rng = np.random.default_rng((self.config.seed, boot_index, handle, t_ns))
         port_status = PortStatus.OCCUPIED | PortStatus.INITIALISED | PortStatus.ENABLED
         if not self.config.volume.contains(T_true[:3, 3]):
             port_status |= PortStatus.OUT_OF_VOLUME

@@ -9,8 +9,8 @@ probe at 9600 with a serial break if nothing answers, COMM to the session rate, 
 freed / initialised / enabled) → tracking (`start`: TSTART and the reader thread) → connected
 (`stop`: TSTOP) → closed (`close`: COMM back to 9600, port closed; also after Ctrl-C).
 
-The reader thread polls BX (or TX) once per tracker frame, phase-locked to the device's frame
-counter (or as fast as the line allows with ``rate_limited=False``), delivers each new frame
+The reader thread polls BX (or TX) twice per tracker frame period (or as fast as the line
+allows with ``rate_limited=False``), delivers each new frame
 once per tool into a bounded queue (the oldest samples are dropped, and counted, if the
 consumer falls behind) and counts frames lost from gaps in the frame numbers. Trouble is
 handled in steps: a CRC error, garbage or a time-out → drain the line and poll again; several
@@ -137,8 +137,9 @@ class TrackerStats:
     device_errors: collections.Counter[str] = field(default_factory=collections.Counter)
     stray_replies: int = 0
     resyncs: int = 0
-    resumes: int = 0
-    resets: int = 0
+    resumes: int = 0  # came back at the session rate, the device still tracking
+    reinitialised: int = 0  # the whole flow again, after the device lost its state
+    resets: int = 0  # serial breaks that brought a RESET
     queue_dropped: int = 0
 
     def as_dict(self) -> dict[str, object]:
@@ -185,6 +186,7 @@ class Tracker:
         self._failure: BaseException | None = None
         self._last_frame: dict[int, int] = {}
         self._last_sample_ns = 0
+        self._roms: list[bytes] = []
 
     # ------------------------------------------------------------------------- lifecycle
 
@@ -198,10 +200,13 @@ class Tracker:
         """Open the port, bring the device to a known state at the session rate, and
         initialise and enable every tool."""
         self._transition("connect")
+        self._roms = [self._read_rom(path) for path in self.config.rom_files]
         try:
             self._connect_device()
             self._configure_tools()
         except BaseException:
+            if self._serial is not None and self._serial.is_open:
+                self._restore_9600()  # so that the next attempt needs no break
             self._close_port()
             self.state = "closed"
             raise
@@ -290,6 +295,12 @@ class Tracker:
             raise NdiConnectionError(f"{self.port} is not open")
         return self._serial
 
+    def _pending_bytes(self) -> int:
+        try:
+            return self._port().in_waiting
+        except (serial.SerialException, OSError) as error:
+            raise NdiConnectionError(f"{self.port} went away: {error}") from error
+
     def _send(self, name: str, params: str = "") -> None:
         try:
             self._port().write(encode_command(name, params))
@@ -316,7 +327,7 @@ class Tracker:
             if time.monotonic() > deadline:
                 raise NdiTimeoutError(f"no reply to {command} from {self.port} within {timeout} s")
             try:
-                data = port.read(max(1, port.in_waiting))
+                data = port.read(max(1, self._pending_bytes()))
             except (serial.SerialException, OSError) as error:
                 raise NdiConnectionError(f"reading {self.port} failed: {error}") from error
             if data:
@@ -360,7 +371,8 @@ class Tracker:
         give_up = quiet_since + 1.0
         while time.monotonic() - quiet_since < self.config.quiet_s:
             try:
-                data = port.read(max(1, port.in_waiting)) if port.in_waiting else b""
+                pending = self._pending_bytes()
+                data = port.read(pending) if pending else b""
             except (serial.SerialException, OSError) as error:
                 raise NdiConnectionError(f"reading {self.port} failed: {error}") from error
             if data:
@@ -457,7 +469,7 @@ class Tracker:
     def _configure_tools(self) -> None:
         for entry in decode_phsr(self._text("PHSR", "01")):
             self._expect_okay("PHF", f"{entry.handle:02X}")
-        roms = collections.deque(self.config.rom_files)
+        roms = collections.deque(self._roms)
         for _ in range(64):  # split ports reveal their second channel after the first
             pending = decode_phsr(self._text("PHSR", "02"))
             if not pending:
@@ -472,7 +484,7 @@ class Tracker:
                 self._text("PHINF", f"{entry.handle:02X}0001"))))  # fmt: skip
         self.tools = tuple(tools)
 
-    def _initialise(self, handle: int, roms: collections.deque[Path]) -> None:
+    def _initialise(self, handle: int, roms: collections.deque[bytes]) -> None:
         try:
             self._expect_okay("PINIT", f"{handle:02X}", timeout=self.config.pinit_timeout_s)
             return
@@ -485,14 +497,19 @@ class Tracker:
         self._write_rom(handle, roms.popleft())
         self._expect_okay("PINIT", f"{handle:02X}", timeout=self.config.pinit_timeout_s)
 
-    def _write_rom(self, handle: int, path: Path) -> None:
+    def _read_rom(self, path: Path) -> bytes:
+        """A tool definition file, padded to whole 64-byte PVWR chunks."""
         try:
             data = Path(path).read_bytes()
         except OSError as error:
+            self.state = "closed"
             raise NdiUsageError(f"cannot read tool definition {path}: {error}") from error
         if not data or len(data) > 1024:
+            self.state = "closed"
             raise NdiUsageError(f"tool definition {path} has {len(data)} bytes, expected 1–1024")
-        data += b"\x00" * (-len(data) % 64)
+        return data + b"\x00" * (-len(data) % 64)
+
+    def _write_rom(self, handle: int, data: bytes) -> None:
         for address in range(0, len(data), 64):
             chunk = data[address : address + 64].hex().upper()
             self._expect_okay("PVWR", f"{handle:02X}{address:04X}{chunk}")
@@ -528,8 +545,9 @@ class Tracker:
                     delay = (next_poll_ns - time.monotonic_ns()) / 1e9
                     if delay > 0 and self._stop.wait(delay):
                         break
+                sent_ns = time.monotonic_ns()
                 try:
-                    new_frame = self._poll()
+                    self._poll()
                     failures = 0
                 except NdiConnectionError:
                     self._recover("the port went away")
@@ -551,10 +569,9 @@ class Tracker:
                         failures = 0
                     next_poll_ns = time.monotonic_ns()
                     continue
-                now = time.monotonic_ns()
-                # Phase-lock to the frame clock: poll again just before the next frame is due,
-                # then in short steps until it is there.
-                next_poll_ns = self._rx_ns + period * 7 // 8 if new_frame else now + period // 10
+                # Two polls per frame period: a frame is missed only if one poll is late by
+                # more than half a period (a single poll per period tolerates no lateness).
+                next_poll_ns = sent_ns + period // 2
         except BaseException as error:  # surfaced to the consumer by get()
             self._failure = error
 
@@ -562,7 +579,7 @@ class Tracker:
         """After a failed poll: a whole reply that failed its CRC leaves the line clean, so
         poll again at once (the frame is probably still current); anything else may have
         left bytes in flight, so wait for the line to go quiet."""
-        if isinstance(error, NdiCrcError | NdiDeviceError) and not self._port().in_waiting:
+        if isinstance(error, NdiCrcError | NdiDeviceError) and not self._pending_bytes():
             self._reader.clear()
         else:
             self._drain()
@@ -575,7 +592,7 @@ class Tracker:
 
     def _poll(self) -> bool:
         """One BX/TX poll; True when it brought a frame not seen before."""
-        if self._reader.buffered or self._port().in_waiting:
+        if self._reader.buffered or self._pending_bytes():
             self._take_strays()
         option = "0801" if self.config.out_of_volume else "0001"
         name = "BX" if self.config.mode == "bx" else "TX"
@@ -596,9 +613,12 @@ class Tracker:
         return max(0.1, 4 * reply_bytes * 10 / self._port().baudrate)
 
     def _take_strays(self) -> None:
-        port = self._port()
-        if port.in_waiting:
-            self._reader.feed(port.read(port.in_waiting))
+        pending = self._pending_bytes()
+        if pending:
+            try:
+                self._reader.feed(self._port().read(pending))
+            except (serial.SerialException, OSError) as error:
+                raise NdiConnectionError(f"reading {self.port} failed: {error}") from error
             self._rx_ns = time.monotonic_ns()
         while (event := self._reader.next_event()) is not NEED_DATA:
             self.stats.stray_replies += 1
@@ -667,6 +687,7 @@ class Tracker:
                 self._connect_device()
                 self._configure_tools()
                 self._expect_okay("TSTART")
+                self.stats.reinitialised += 1
                 self._count_reset_outage()
                 return
             except (NdiError, serial.SerialException, OSError) as error:
