@@ -62,8 +62,10 @@ def run_at_40hz(path: str, seconds: float) -> tuple[int, int]:
             frames[sample.handle] = frames.get(sample.handle, 0) + 1
             if time.monotonic() > next_report:
                 next_report += 10
-                print(f"  {min(frames.values())} frames per tool, lost {tracker.stats.lost}",
-                      file=sys.stderr)
+                print(
+                    f"  {min(frames.values())} frames per tool, lost {tracker.stats.lost}",
+                    file=sys.stderr,
+                )
         return min(frames.values()), tracker.stats.lost
 
 
@@ -125,27 +127,35 @@ def main() -> None:
     args = parser.parse_args()
     parse_us, wire_us = parse_cost_us(SimulatedAurora(ModelConfig(tools=default_tools(4))))
     with simulator_process(4) as sim:
-        print(f"parse {parse_us:.1f} us per 4-tool BX (wire time {wire_us:.0f} us)", file=sys.stderr)
+        print(
+            f"parse {parse_us:.1f} us per 4-tool BX (wire time {wire_us:.0f} us)", file=sys.stderr
+        )
         polls = polls_per_second(sim, args.poll_seconds)
         polls_tx = polls_per_second(sim, args.poll_seconds, mode="tx")
         print(f"{polls:.0f} BX / {polls_tx:.0f} TX polls/s without a rate limit", file=sys.stderr)
         peer = ndicapi_polls_per_second(sim, args.poll_seconds)
         if peer is not None:
-            print(f"ndicapi: {peer[0]:.0f} TX polls/s against the same simulator; its BX "
-                  f"{peer[1]}", file=sys.stderr)
+            print(
+                f"ndicapi: {peer[0]:.0f} TX polls/s against the same simulator; its BX {peer[1]}",
+                file=sys.stderr,
+            )
         print(f"{args.seconds:.0f} s at 40 Hz ...", file=sys.stderr)
         frames, lost = run_at_40hz(sim, args.seconds)
-    print(json.dumps({
-        "polls_per_s": round(polls, 1),
-        "parse_us": round(parse_us, 2),
-        "wire_us_115200": round(wire_us),
-        "frames_at_40hz": frames,
-        "lost_at_40hz": lost,
-        "seconds_at_40hz": args.seconds,
-        "polls_per_s_tx": round(polls_tx, 1),
-        "ndicapi_tx_polls_per_s": None if peer is None else round(peer[0], 1),
-        "ndicapi_bx": None if peer is None else peer[1],
-    }))
+    print(
+        json.dumps(
+            {
+                "polls_per_s": round(polls, 1),
+                "parse_us": round(parse_us, 2),
+                "wire_us_115200": round(wire_us),
+                "frames_at_40hz": frames,
+                "lost_at_40hz": lost,
+                "seconds_at_40hz": args.seconds,
+                "polls_per_s_tx": round(polls_tx, 1),
+                "ndicapi_tx_polls_per_s": None if peer is None else round(peer[0], 1),
+                "ndicapi_bx": None if peer is None else peer[1],
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

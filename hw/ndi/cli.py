@@ -25,11 +25,21 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     tracker.add_argument("--mode", choices=("bx", "tx"), default="bx", help="poll BX or TX")
     tracker.add_argument("--seconds", type=float, help="stop after this long (default: Ctrl-C)")
     tracker.add_argument("--csv", type=Path, help="write every sample to this CSV file")
-    tracker.add_argument("--rom", type=Path, action="append", default=[],
-                         help="tool definition for a tool without SROM (repeat, in port order)")
+    tracker.add_argument(
+        "--rom",
+        type=Path,
+        action="append",
+        default=[],
+        help="tool definition for a tool without SROM (repeat, in port order)",
+    )
     tracker.add_argument("--quiet", action="store_true", help="print no samples, only the summary")
-    tracker.add_argument("--print-every", type=float, default=0.0, metavar="SECONDS",
-                         help="print at most one sample line per tool this often")
+    tracker.add_argument(
+        "--print-every",
+        type=float,
+        default=0.0,
+        metavar="SECONDS",
+        help="print at most one sample line per tool this often",
+    )
     tracker.add_argument("--tools", type=int, default=4, help="with --sim: number of tools")
     tracker.add_argument("--faults", default="", help="with --sim: e.g. crc=0.01,split=0.1")
     tracker.set_defaults(handler=_run_tracker)
@@ -43,9 +53,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "interrupted.",
     )
     sim_tracker.add_argument("--tools", type=int, default=4, help="number of tools (4)")
-    sim_tracker.add_argument("--faults", default="",
-                             help="fault probabilities per data reply, e.g. crc=0.01,stall=0.001 "
-                             "(kinds: crc drop split concat stall error; stall_s, error_code)")
+    sim_tracker.add_argument(
+        "--faults",
+        default="",
+        help="fault probabilities per data reply, e.g. crc=0.01,stall=0.001 "
+        "(kinds: crc drop split concat stall error; stall_s, error_code)",
+    )
     sim_tracker.add_argument("--seed", type=int, default=0)
     sim_tracker.add_argument("--noise-mm", type=float, default=0.5, help="position noise, RMS")
     sim_tracker.add_argument("--noise-deg", type=float, default=0.3, help="rotation noise, RMS")

@@ -86,8 +86,10 @@ def _describe(sample: ToolSample, t0_ns: int) -> str:
     x, y, z = sample.translation_mm
     qx, qy, qz, qw = sample.rotation_xyzw
     flag = "  OUT OF VOLUME" if sample.out_of_volume else ""
-    return (f"{head}  t = ({x:8.2f}, {y:8.2f}, {z:8.2f}) mm  "
-            f"q = ({qx:+.4f}, {qy:+.4f}, {qz:+.4f}, {qw:+.4f})  err {sample.error_mm:.3f}{flag}")
+    return (
+        f"{head}  t = ({x:8.2f}, {y:8.2f}, {z:8.2f}) mm  "
+        f"q = ({qx:+.4f}, {qy:+.4f}, {qz:+.4f}, {qw:+.4f})  err {sample.error_mm:.3f}{flag}"
+    )
 
 
 def _csv_row(sample: ToolSample) -> list[object]:
@@ -98,8 +100,9 @@ def _csv_row(sample: ToolSample) -> list[object]:
             "" if sample.error_mm is None else sample.error_mm]  # fmt: skip
 
 
-def stream_tracker(args: argparse.Namespace, out: TextIO = sys.stdout) -> int:
+def stream_tracker(args: argparse.Namespace, out: TextIO | None = None) -> int:
     """Connect, list tools, stream; always close and print the summary."""
+    out = out or sys.stdout
     try:
         config = TrackerConfig(baud=args.baud, mode=args.mode, rom_files=tuple(args.rom))
         faults = FaultRates.parse(args.faults)
@@ -155,8 +158,10 @@ def stream_tracker(args: argparse.Namespace, out: TextIO = sys.stdout) -> int:
         elapsed = (ended_ns - started_ns) / 1e9
         print(f"\n{elapsed:.2f} s of tracking", file=out)
         for handle, count in sorted(per_tool.items()):
-            print(f"  handle {handle:02X}: {count} frames, {count / max(elapsed, 1e-9):.2f} Hz",
-                  file=out)
+            print(
+                f"  handle {handle:02X}: {count} frames, {count / max(elapsed, 1e-9):.2f} Hz",
+                file=out,
+            )
         stats = tracker.stats
         print(f"  lost frames: {stats.lost} (+ ~{stats.lost_in_resets} in device resets); "
               f"CRC errors {stats.crc_errors}, time-outs {stats.timeouts}, garbage "

@@ -149,9 +149,7 @@ def decode_bx(body: bytes) -> TrackingReply:
             )
         elif layout is _MISSING:
             records.append(
-                HandleRecord(
-                    handle, HandleStatus.MISSING, port_status=fields[2], frame=fields[3]
-                )
+                HandleRecord(handle, HandleStatus.MISSING, port_status=fields[2], frame=fields[3])
             )
         else:
             records.append(HandleRecord(handle, HandleStatus.DISABLED))
@@ -251,7 +249,9 @@ def decode_tx(text: str) -> TrackingReply:
                 )
             )
         else:
-            raise NdiProtocolError(f"TX handle line {line!r} is neither valid, MISSING nor DISABLED")
+            raise NdiProtocolError(
+                f"TX handle line {line!r} is neither valid, MISSING nor DISABLED"
+            )
     if len(lines[-1]) != 4:
         raise NdiProtocolError(f"TX system status {lines[-1]!r} is not 4 hex digits")
     return TrackingReply(tuple(records), _parse_hex(lines[-1], "system status"))
@@ -313,10 +313,7 @@ UNOCCUPIED = "UNOCCUPIED"
 
 
 def encode_phinf(info: ToolInfo) -> str:
-    return (
-        f"{info.tool_type}{info.manufacturer}{info.revision}{info.serial}"
-        f"{info.port_status:02X}"
-    )
+    return f"{info.tool_type}{info.manufacturer}{info.revision}{info.serial}{info.port_status:02X}"
 
 
 def decode_phinf(text: str) -> ToolInfo | None:

@@ -344,7 +344,7 @@ class AuroraModel:
         found = self._handle_param(params)
         if isinstance(found, Response):
             return found
-        number, state = found
+        _, state = found
         try:
             option = int(params[2:] or "0001", 16)
         except ValueError:
@@ -374,7 +374,7 @@ class AuroraModel:
         found = self._handle_param(params)
         if isinstance(found, Response):
             return found
-        number, state = found
+        state = found[1]
         state.initialised = state.enabled = False
         return _ok()
 
@@ -398,7 +398,7 @@ class AuroraModel:
         found = self._handle_param(params)
         if isinstance(found, Response):
             return found
-        number, state = found
+        state = found[1]
         if not self.config.tools[state.tool_index].has_srom and not state.rom_loaded:
             return _error(0x13)
         state.initialised = True

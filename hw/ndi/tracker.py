@@ -22,6 +22,7 @@ to the consumer by `get`.
 from __future__ import annotations
 
 import collections
+import contextlib
 import queue
 import threading
 import time
@@ -257,7 +258,7 @@ class Tracker:
             return self._queue.get(timeout=timeout) if timeout != 0 else self._queue.get_nowait()
         except queue.Empty:
             if self._failure is not None:
-                raise self._failure
+                raise self._failure from None
             return None
 
     def samples(self, seconds: float | None = None) -> Iterator[ToolSample]:
@@ -284,10 +285,8 @@ class Tracker:
 
     def _close_port(self) -> None:
         if self._serial is not None:
-            try:
+            with contextlib.suppress(serial.SerialException, OSError):
                 self._serial.close()
-            except (serial.SerialException, OSError):
-                pass
             self._serial = None
 
     def _port(self) -> serial.Serial:
@@ -392,8 +391,7 @@ class Tracker:
             reply = self._reset_with_break()
         if isinstance(reply, TextReply) and reply.text.startswith("INIT"):
             raise NdiConnectionError(
-                f"{self.port} echoed the INIT command back: a loopback or modem, not an NDI "
-                "tracker"
+                f"{self.port} echoed the INIT command back: a loopback or modem, not an NDI tracker"
             )
         if not isinstance(reply, Okay):
             raise NdiConnectionError(
@@ -491,8 +489,9 @@ class Tracker:
         except NdiDeviceError as error:
             if error.code != 0x13 or not roms:
                 raise NdiDeviceError(
-                    error.code, f"PINIT:{handle:02X} (handle {handle:02X}; a tool without an "
-                    "SROM needs its .rom file: TrackerConfig.rom_files / --rom)"
+                    error.code,
+                    f"PINIT:{handle:02X} (handle {handle:02X}; a tool without an "
+                    "SROM needs its .rom file: TrackerConfig.rom_files / --rom)",
                 ) from error
         self._write_rom(handle, roms.popleft())
         self._expect_okay("PINIT", f"{handle:02X}", timeout=self.config.pinit_timeout_s)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import collections
+import itertools
 import time
 
 from hw.ndi.sample import ToolSample
@@ -35,7 +36,7 @@ def frame_gaps(samples: list[ToolSample]) -> int:
         by_handle[sample.handle].append(sample.frame)
     missing = 0
     for frames in by_handle.values():
-        steps = [(b - a) & 0xFFFFFFFF for a, b in zip(frames, frames[1:], strict=False)]
+        steps = [(b - a) & 0xFFFFFFFF for a, b in itertools.pairwise(frames)]
         assert all(0 < step < 1 << 31 for step in steps), "frames out of order or repeated"
         missing += sum(step - 1 for step in steps)
     return missing

@@ -63,7 +63,9 @@ def test_encode_command_rejects_what_cannot_go_on_the_wire(name: str, params: st
 
 def test_parse_command_formats_and_crc() -> None:
     assert parse_command(b"INIT:E3A5") == Command("INIT", "")
-    assert parse_command(b"pinit:0aD5EB") == Command("PINIT", "0a", crc_ok=False)  # CRC of "pinit:0a"
+    assert parse_command(b"pinit:0aD5EB") == Command(
+        "PINIT", "0a", crc_ok=False
+    )  # CRC of "pinit:0a"
     assert parse_command(b"PINIT:0AD5EB") == Command("PINIT", "0A")
     assert parse_command(b"BX:0801FFFF").crc_ok is False
     assert parse_command(b"BEEP 2") == Command("BEEP", "2")  # format 2: no CRC

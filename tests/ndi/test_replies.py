@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import struct
 
 import numpy as np
@@ -33,11 +34,16 @@ from hw.ndi.replies import (
 
 
 def test_bx_golden_bytes_one_valid_tool() -> None:
-    record = HandleRecord(0x0A, HandleStatus.VALID, (1.0, 0.0, 0.0, 0.0), (10.0, -20.0, -250.0),
-                          0.125, 0x31, 0x1234)  # fmt: skip
+    record = HandleRecord(
+        0x0A, HandleStatus.VALID, (1.0, 0.0, 0.0, 0.0), (10.0, -20.0, -250.0), 0.125, 0x31, 0x1234
+    )
     body = encode_bx(TrackingReply((record,), 0x0000))
-    expected = (b"\x01\x0a\x01" + struct.pack("<8f", 1, 0, 0, 0, 10, -20, -250, 0.125)
-                + struct.pack("<II", 0x31, 0x1234) + b"\x00\x00")  # fmt: skip
+    expected = (
+        b"\x01\x0a\x01"
+        + struct.pack("<8f", 1, 0, 0, 0, 10, -20, -250, 0.125)
+        + struct.pack("<II", 0x31, 0x1234)
+        + b"\x00\x00"
+    )
     assert body == expected
     assert len(body) == 1 + 42 + 2
     wire = encode_binary_reply(body)
@@ -46,8 +52,15 @@ def test_bx_golden_bytes_one_valid_tool() -> None:
 
 def test_bx_four_tools_over_128_bytes_and_unsigned_status() -> None:
     records = tuple(
-        HandleRecord(0x0A + i, HandleStatus.VALID, (0.5, 0.5, 0.5, 0.5), (1.0, 2.0, 3.0), 0.1,
-                     0xFFFFFFB1, 0xFFFFFFFF - i)  # fmt: skip
+        HandleRecord(
+            0x0A + i,
+            HandleStatus.VALID,
+            (0.5, 0.5, 0.5, 0.5),
+            (1.0, 2.0, 3.0),
+            0.1,
+            0xFFFFFFB1,
+            0xFFFFFFFF - i,
+        )
         for i in range(4)
     )
     body = encode_bx(TrackingReply(records, 0xFFFF))
@@ -60,10 +73,19 @@ def test_bx_four_tools_over_128_bytes_and_unsigned_status() -> None:
 
 def test_tx_golden_text() -> None:
     reply = TrackingReply(
-        (HandleRecord(0x0A, HandleStatus.VALID, (1.0, 0.0, -0.5, 0.25), (12.34, -5.0, -250.5),
-                      0.0123, 0x31, 0x10),  # fmt: skip
-         HandleRecord(0x0B, HandleStatus.MISSING, port_status=0x71, frame=0x10),
-         HandleRecord(0x0C, HandleStatus.DISABLED)),
+        (
+            HandleRecord(
+                0x0A,
+                HandleStatus.VALID,
+                (1.0, 0.0, -0.5, 0.25),
+                (12.34, -5.0, -250.5),
+                0.0123,
+                0x31,
+                0x10,
+            ),
+            HandleRecord(0x0B, HandleStatus.MISSING, port_status=0x71, frame=0x10),
+            HandleRecord(0x0C, HandleStatus.DISABLED),
+        ),
         0x0000,
     )
     assert encode_tx(reply) == (
@@ -87,10 +109,17 @@ def test_phsr_golden_and_phinf() -> None:
 
 @pytest.mark.parametrize(
     ("decoder", "text"),
-    [(decode_phsr, "02"), (decode_phsr, "zz"), (decode_phsr, "010AXYZ"), (decode_phinf, "short"),
-     (decode_apirev, "Aurora"), (decode_tx, "01\n0000"), (decode_tx, "010A+1\n0000"),
-     (decode_tx, "")],
-)  # fmt: skip
+    [
+        (decode_phsr, "02"),
+        (decode_phsr, "zz"),
+        (decode_phsr, "010AXYZ"),
+        (decode_phinf, "short"),
+        (decode_apirev, "Aurora"),
+        (decode_tx, "01\n0000"),
+        (decode_tx, "010A+1\n0000"),
+        (decode_tx, ""),
+    ],
+)
 def test_malformed_text_raises_protocol_error(decoder, text: str) -> None:
     with pytest.raises(NdiProtocolError):
         decoder(text)
@@ -98,9 +127,14 @@ def test_malformed_text_raises_protocol_error(decoder, text: str) -> None:
 
 @pytest.mark.parametrize(
     "body",
-    [b"", b"\x01\x0a", b"\x01\x0a\x09\x00\x00", b"\x01\x0a\x01" + b"\x00" * 10 + b"\x00\x00",
-     b"\x00\x00\x00\x00"],
-)  # fmt: skip
+    [
+        b"",
+        b"\x01\x0a",
+        b"\x01\x0a\x09\x00\x00",
+        b"\x01\x0a\x01" + b"\x00" * 10 + b"\x00\x00",
+        b"\x00\x00\x00\x00",
+    ],
+)
 def test_malformed_bx_raises_protocol_error(body: bytes) -> None:
     with pytest.raises(NdiProtocolError):
         decode_bx(body)
@@ -108,18 +142,14 @@ def test_malformed_bx_raises_protocol_error(body: bytes) -> None:
 
 @given(st.binary(max_size=300))
 def test_bx_decoder_on_any_bytes_raises_only_protocol_errors(body: bytes) -> None:
-    try:
+    with contextlib.suppress(NdiProtocolError):
         decode_bx(body)
-    except NdiProtocolError:
-        pass
 
 
 @given(st.text(max_size=200))
 def test_tx_decoder_on_any_text_raises_only_protocol_errors(text: str) -> None:
-    try:
+    with contextlib.suppress(NdiProtocolError):
         decode_tx(text)
-    except NdiProtocolError:
-        pass
 
 
 # --------------------------------------------------------------------------- round trips
@@ -131,17 +161,28 @@ handles = st.integers(0, 255)
 
 def _records(rotation, translation, error):
     return st.one_of(
-        st.builds(HandleRecord, handles, st.just(HandleStatus.VALID),
-                  st.tuples(rotation, rotation, rotation, rotation),
-                  st.tuples(translation, translation, translation), error, u32, u32),
-        st.builds(HandleRecord, handles, st.just(HandleStatus.MISSING), port_status=u32,
-                  frame=u32),
+        st.builds(
+            HandleRecord,
+            handles,
+            st.just(HandleStatus.VALID),
+            st.tuples(rotation, rotation, rotation, rotation),
+            st.tuples(translation, translation, translation),
+            error,
+            u32,
+            u32,
+        ),
+        st.builds(HandleRecord, handles, st.just(HandleStatus.MISSING), port_status=u32, frame=u32),
         st.builds(HandleRecord, handles, st.just(HandleStatus.DISABLED)),
-    )  # fmt: skip
+    )
 
 
-@given(st.builds(TrackingReply, st.lists(_records(f32, f32, f32), max_size=8).map(tuple),
-                 st.integers(0, 0xFFFF)))  # fmt: skip
+@given(
+    st.builds(
+        TrackingReply,
+        st.lists(_records(f32, f32, f32), max_size=8).map(tuple),
+        st.integers(0, 0xFFFF),
+    )
+)
 def test_bx_round_trip(reply: TrackingReply) -> None:
     assert decode_bx(encode_bx(reply)) == reply
 
@@ -151,8 +192,13 @@ tx_unit = st.integers(-99999, 99999).map(lambda n: n / 10_000)
 tx_mm = st.integers(-999999, 999999).map(lambda n: n / 100)
 
 
-@given(st.builds(TrackingReply, st.lists(_records(tx_unit, tx_mm, tx_unit), max_size=8)
-                 .map(tuple), st.integers(0, 0xFFFF)))  # fmt: skip
+@given(
+    st.builds(
+        TrackingReply,
+        st.lists(_records(tx_unit, tx_mm, tx_unit), max_size=8).map(tuple),
+        st.integers(0, 0xFFFF),
+    )
+)
 def test_tx_round_trip(reply: TrackingReply) -> None:
     assert decode_tx(encode_tx(reply)) == reply
 
@@ -160,8 +206,9 @@ def test_tx_round_trip(reply: TrackingReply) -> None:
 @settings(max_examples=50)
 @given(st.lists(f32.filter(lambda v: abs(v) < 9000), min_size=3, max_size=3))
 def test_tx_quantises_to_its_resolution(translation: list[float]) -> None:
-    record = HandleRecord(0x0A, HandleStatus.VALID, (1.0, 0.0, 0.0, 0.0), tuple(translation),
-                          0.0, 0x31, 1)  # fmt: skip
+    record = HandleRecord(
+        0x0A, HandleStatus.VALID, (1.0, 0.0, 0.0, 0.0), tuple(translation), 0.0, 0x31, 1
+    )
     decoded = decode_tx(encode_tx(TrackingReply((record,), 0))).handles[0]
     assert np.allclose(decoded.translation_mm, translation, atol=0.005 + 1e-9)
 
@@ -175,10 +222,17 @@ hex8 = st.text("0123456789ABCDEF", min_size=8, max_size=8)
 printable = st.characters(min_codepoint=0x20, max_codepoint=0x7E)
 
 
-@given(st.builds(ToolInfo, st.text(printable, min_size=8, max_size=8),
-                 st.text(printable, min_size=12, max_size=12),
-                 st.text(printable, min_size=3, max_size=3), hex8, st.integers(0, 0xFF)))
-def test_phinf_round_trip(info: ToolInfo) -> None:  # fmt: skip
+@given(
+    st.builds(
+        ToolInfo,
+        st.text(printable, min_size=8, max_size=8),
+        st.text(printable, min_size=12, max_size=12),
+        st.text(printable, min_size=3, max_size=3),
+        hex8,
+        st.integers(0, 0xFF),
+    )
+)
+def test_phinf_round_trip(info: ToolInfo) -> None:
     assert decode_phinf(encode_phinf(info)) == info
 
 

@@ -30,7 +30,9 @@ def _check_against_sim(sim, samples, boot: int = -1) -> None:
             w, x, y, z = truth.record.rotation_wxyz
             assert sample.rotation_xyzw == (x, y, z, w)
             assert sample.translation_mm == truth.record.translation_mm
-            errors.append(np.linalg.norm(sample.T_world_sensor[:3, 3] - truth.T_world_sensor[:3, 3]))
+            errors.append(
+                np.linalg.norm(sample.T_world_sensor[:3, 3] - truth.T_world_sensor[:3, 3])
+            )
     rms = float(np.sqrt(np.mean(np.square(errors))))
     assert 0.3 < rms < 0.7, f"position error {rms:.3f} mm RMS, simulated noise 0.5 mm"
 
@@ -176,9 +178,10 @@ def test_unclean_previous_session_needs_a_serial_break(make_sim) -> None:
     assert tracker.stats.resets == 1 and sim.stats["breaks"] == 1
     assert time.monotonic() - started < 5
     # Without a way to deliver the break, the driver says so within its time-outs.
-    crashed.connect = None  # type: ignore[method-assign]
     stuck = make_sim()
-    Tracker(stuck.path, FAST).connect()  # leaves it at 115200 too (no close)
+    stale = Tracker(stuck.path, FAST)
+    stale.connect()
+    stale._close_port()  # leaves it at 115200 too
     with pytest.raises(NdiConnectionError, match="no RESET came within"):
         Tracker(stuck.path, FAST).connect()
 
@@ -233,14 +236,14 @@ def test_a_loopback_is_not_a_tracker() -> None:
 
 def test_a_polaris_is_not_an_aurora(make_sim) -> None:
     sim = make_sim(apirev="G.001.004")
-    with pytest.raises(NdiConnectionError, match="G.001.004"):
+    with pytest.raises(NdiConnectionError, match=r"G\.001\.004"):
         Tracker(sim.path, FAST).connect()
 
 
 def test_tool_without_srom_needs_a_rom_file(make_sim, tmp_path) -> None:
     tools = (SimTool(SweepMotion(), serial="3AC00001"), SimTool(SweepMotion(), has_srom=False))
     sim = make_sim(tools=tools)
-    with pytest.raises(NdiDeviceError, match="0B.*rom") as error:
+    with pytest.raises(NdiDeviceError, match=r"0B.*rom") as error:
         Tracker(sim.path, FAST).connect()
     assert error.value.code == 0x13
     rom = tmp_path / "tool.rom"
@@ -249,8 +252,10 @@ def test_tool_without_srom_needs_a_rom_file(make_sim, tmp_path) -> None:
     with Tracker(sim.path, config) as tracker:
         assert [t.handle for t in tracker.tools] == [0x0A, 0x0B]
         collect(tracker, 5)
-    with pytest.raises(NdiUsageError, match="missing.rom"):
-        Tracker(sim.path, dataclasses.replace(FAST, rom_files=(tmp_path / "missing.rom",))).connect()
+    with pytest.raises(NdiUsageError, match=r"missing\.rom"):
+        Tracker(
+            sim.path, dataclasses.replace(FAST, rom_files=(tmp_path / "missing.rom",))
+        ).connect()
 
 
 def test_split_port_second_channel_found(make_sim) -> None:

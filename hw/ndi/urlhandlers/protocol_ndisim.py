@@ -38,7 +38,9 @@ class Serial(serial.Serial):
             try:
                 fd = os.open(self._control, os.O_WRONLY | os.O_NONBLOCK)
             except OSError as error:
-                raise serial.SerialException(f"cannot signal a break on {self._control}: {error}")
+                raise serial.SerialException(
+                    f"cannot signal a break on {self._control}: {error}"
+                ) from error
             try:
                 os.write(fd, b"break\n")
             finally:
