@@ -1,0 +1,651 @@
+"""V4L2 stereo capture: two devices paired by driver timestamp, or one side-by-side/top-bottom
+device; MJPG or YUYV; the driver's buffer timestamp and sequence number kept on every frame.
+
+Why our own thin ioctl layer rather than linuxpy or OpenCV:
+
+- **OpenCV `CAP_V4L2`** gives the buffer timestamp (`CAP_PROP_POS_MSEC`) but never reads
+  `v4l2_buffer.sequence`, so drops are invisible, and it hides the negotiation (a size the device
+  does not offer is silently replaced). It cannot be the primary path.
+- **linuxpy** reads both (`Frame.timestamp`, `Frame.frame_nb`) and is well done, but its system
+  calls go through module-level functions (`linuxpy.ioctl.ioctl`, `mmap.mmap`, `select`) spread
+  over several modules: testing against a fake kernel would mean patching a third-party package's
+  internals, its API is still 0.x, and we use a dozen ioctls of it.
+- **Here**, every system call goes through one `hw.endoscope.syscalls.Syscalls` object (open,
+  ioctl, mmap, select, a wake-up pipe), the structs are ~200 lines of ctypes in `v4l2_abi`, and
+  `hw.endoscope.fake_v4l2.FakeV4L2` answers at exactly that layer from the kernel's struct bytes.
+  No dependency is added; the driver runs the same code against the fake and a real device.
+  The OpenCV path stays as a plan B in `hw.endoscope.opencv` (drops inferred from timestamps).
+
+Streaming is mmap with N buffers (default 4): DQBUF on a non-blocking fd after `select`, copy
+out, QBUF back at once, so the driver never runs out of buffers because of a slow consumer (the
+`StereoSource` queue absorbs that, dropping the oldest). Timestamps: `t_device_ns` is the buffer
+timestamp (CLOCK_MONOTONIC on UVC, start of exposure where the flags say SOE; the same clock as
+`time.monotonic_ns()`), `t_ns` the host time at dequeue. Drops are the gaps in the 32-bit
+sequence counter (wrap-around handled), plus buffers the driver flags as erroneous.
+
+Two devices are read by one thread selecting on both; frames are paired when their timestamps
+differ by at most `max_skew_ns` (default: half a frame period); a frame whose partner cannot
+come any more (the other eye has a later frame) is discarded and counted as unpaired. The pair
+carries the left eye's sequence and timestamp and `eye_skew_ns = t_right - t_left`.
+"""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import ctypes
+import errno
+import threading
+import time
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from hw.endoscope import v4l2_abi as abi
+from hw.endoscope.errors import (
+    EndoscopeDeviceError,
+    EndoscopeDisconnectedError,
+    EndoscopeFormatError,
+    EndoscopeFrameError,
+    EndoscopeTimeoutError,
+    EndoscopeUsageError,
+)
+from hw.endoscope.source import StereoFrame, StereoSource
+from hw.endoscope.syscalls import LinuxSyscalls, Syscalls, errno_name
+
+SUPPORTED_FORMATS = ("MJPG", "YUYV")
+LAYOUTS = ("side-by-side", "top-bottom")
+_SEQ_MOD = 1 << 32
+_GONE = (errno.ENODEV, errno.ENXIO, errno.EIO)
+
+
+@dataclass(frozen=True)
+class CaptureFormat:
+    """What to ask one device for: pixel format, frame size (the whole device frame: 2W×H for a
+    side-by-side device) and rate."""
+
+    pixel_format: str = "MJPG"
+    width: int = 384
+    height: int = 384
+    fps: float = 25.0
+
+    def __post_init__(self) -> None:
+        if self.pixel_format not in SUPPORTED_FORMATS:
+            raise EndoscopeUsageError(
+                f"pixel_format must be one of {SUPPORTED_FORMATS}, got {self.pixel_format!r}"
+            )
+        if self.width <= 0 or self.height <= 0 or self.fps <= 0:
+            raise EndoscopeUsageError(
+                f"width, height and fps must be positive, got {self.width}x{self.height}"
+                f" @ {self.fps}"
+            )
+
+
+@dataclass(frozen=True)
+class NegotiatedFormat:
+    """What the driver agreed to (VIDIOC_S_FMT / S_PARM answers)."""
+
+    pixel_format: str
+    width: int
+    height: int
+    bytesperline: int
+    sizeimage: int
+    fps: float
+
+
+@dataclass(frozen=True)
+class RawFrame:
+    """One dequeued buffer, copied out of the driver's memory."""
+
+    data: bytes = field(repr=False)
+    t_ns: int  # host time at dequeue
+    t_device_ns: int  # v4l2_buffer.timestamp
+    sequence: int  # v4l2_buffer.sequence
+    dropped_before: int  # sequence gap since the previous good frame of this device
+    flags: int
+
+
+@dataclass(frozen=True)
+class DeviceInfo:
+    """A device as `arthromap camera list` shows it."""
+
+    path: str
+    driver: str
+    card: str
+    bus_info: str
+    capture: bool
+    formats: dict[str, list[tuple[int, int, tuple[float, ...]]]] = field(default_factory=dict)
+
+
+def _ioctl(sys: Syscalls, path: str, fd: int, request: int, arg: object) -> None:
+    """One ioctl, with failures turned into our errors naming the device and the request."""
+    try:
+        sys.ioctl(fd, request, arg)  # type: ignore[arg-type]
+    except OSError as exc:
+        name = abi.REQUEST_NAMES.get(request, hex(request))
+        message = f"{name} failed: {errno_name(exc.errno)} ({exc.strerror or exc})"
+        if exc.errno in _GONE:
+            raise EndoscopeDisconnectedError(path, message, exc.errno) from exc
+        raise EndoscopeDeviceError(path, message, exc.errno) from exc
+
+
+def _text(raw: bytes) -> str:
+    return raw.split(b"\0", 1)[0].decode("utf-8", "replace")
+
+
+class V4L2Device:
+    """One V4L2 capture device, streaming by mmap. Constructing does no I/O; `open()` opens,
+    negotiates and maps; `start()` streams; `dequeue()` returns the next `RawFrame` or None when
+    none is ready; `close()` is idempotent."""
+
+    def __init__(
+        self,
+        path: str,
+        fmt: CaptureFormat | None = None,
+        *,
+        syscalls: Syscalls | None = None,
+        buffers: int = 4,
+        strict_format: bool = True,
+    ) -> None:
+        if buffers < 2:
+            raise EndoscopeUsageError(f"{path}: at least 2 buffers are needed, got {buffers}")
+        self.path = path
+        self.requested = fmt or CaptureFormat()
+        self.sys: Syscalls = syscalls or LinuxSyscalls()
+        self.n_buffers = buffers
+        self.strict_format = strict_format
+        self.format: NegotiatedFormat | None = None
+        self.timestamp_flags = 0
+        self.frames = 0
+        self.dropped = 0  # sequence gaps
+        self.error_buffers = 0
+        self._fd: int | None = None
+        self._maps: list[object] = []
+        self._streaming = False
+        self._last_sequence: int | None = None
+
+    # -- lifecycle ----------------------------------------------------------------------------
+    def fileno(self) -> int:
+        if self._fd is None:
+            raise EndoscopeUsageError(f"{self.path}: not open")
+        return self._fd
+
+    def open(self) -> V4L2Device:
+        self.open_for_query()
+        try:
+            self._check_capabilities()
+            self.format = self._negotiate()
+            self._map_buffers()
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    def start(self) -> None:
+        for index in range(len(self._maps)):
+            self._queue(index)
+        _ioctl(self.sys, self.path, self.fileno(), abi.VIDIOC_STREAMON,
+               ctypes.c_int(abi.BUF_TYPE_VIDEO_CAPTURE))  # fmt: skip
+        self._streaming = True
+
+    def close(self) -> None:
+        fd, self._fd = self._fd, None
+        if fd is None:
+            return
+        if self._streaming:
+            self._streaming = False
+            with contextlib.suppress(OSError):  # gone already: nothing to stop
+                self.sys.ioctl(fd, abi.VIDIOC_STREAMOFF, ctypes.c_int(abi.BUF_TYPE_VIDEO_CAPTURE))
+        for mapping in self._maps:
+            self.sys.munmap(mapping)
+        self._maps = []
+        try:
+            request = abi.v4l2_requestbuffers(
+                count=0, type=abi.BUF_TYPE_VIDEO_CAPTURE, memory=abi.MEMORY_MMAP
+            )
+            self.sys.ioctl(fd, abi.VIDIOC_REQBUFS, request)
+        except OSError:
+            pass
+        self.sys.close(fd)
+
+    def __enter__(self) -> V4L2Device:
+        return self.open()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- negotiation --------------------------------------------------------------------------
+    def _check_capabilities(self) -> None:
+        cap = abi.v4l2_capability()
+        _ioctl(self.sys, self.path, self.fileno(), abi.VIDIOC_QUERYCAP, cap)
+        caps = cap.device_caps if cap.capabilities & abi.CAP_DEVICE_CAPS else cap.capabilities
+        if not caps & abi.CAP_VIDEO_CAPTURE:
+            raise EndoscopeDeviceError(
+                self.path, f"not a video capture device (device_caps={caps:#010x})"
+            )
+        if not caps & abi.CAP_STREAMING:
+            raise EndoscopeDeviceError(
+                self.path, f"does not support streaming I/O (device_caps={caps:#010x})"
+            )
+
+    def offered_formats(self) -> list[str]:
+        """The fourccs of VIDIOC_ENUM_FMT, in the driver's order."""
+        out = []
+        for index in range(64):
+            desc = abi.v4l2_fmtdesc(index=index, type=abi.BUF_TYPE_VIDEO_CAPTURE)
+            try:
+                self.sys.ioctl(self.fileno(), abi.VIDIOC_ENUM_FMT, desc)
+            except OSError as exc:
+                if exc.errno == errno.EINVAL:
+                    break
+                _ioctl(self.sys, self.path, self.fileno(), abi.VIDIOC_ENUM_FMT, desc)
+            out.append(abi.fourcc_str(desc.pixelformat))
+        return out
+
+    def _negotiate(self) -> NegotiatedFormat:
+        want = self.requested
+        offered = self.offered_formats()
+        if want.pixel_format not in offered:
+            raise EndoscopeFormatError(
+                f"{self.path}: pixel format {want.pixel_format} is not offered; "
+                f"the device offers {offered or 'none'}"
+            )
+        fmt = abi.v4l2_format(type=abi.BUF_TYPE_VIDEO_CAPTURE)
+        fmt.fmt.pix.width = want.width
+        fmt.fmt.pix.height = want.height
+        fmt.fmt.pix.pixelformat = abi.fourcc(want.pixel_format)
+        fmt.fmt.pix.field = abi.FIELD_NONE
+        _ioctl(self.sys, self.path, self.fileno(), abi.VIDIOC_S_FMT, fmt)
+        pix = fmt.fmt.pix
+        got_format = abi.fourcc_str(pix.pixelformat)
+        if got_format != want.pixel_format:
+            raise EndoscopeFormatError(
+                f"{self.path}: asked for pixel format {want.pixel_format}, "
+                f"the driver set {got_format}"
+            )
+        if (pix.width, pix.height) != (want.width, want.height) and self.strict_format:
+            raise EndoscopeFormatError(
+                f"{self.path}: asked for size {want.width}x{want.height} {want.pixel_format}, "
+                f"the driver offers {pix.width}x{pix.height} (pass strict_format=False to "
+                f"accept it)"
+            )
+        bytesperline = pix.bytesperline or (pix.width * 2 if got_format == "YUYV" else 0)
+        if got_format == "YUYV" and bytesperline < pix.width * 2:
+            raise EndoscopeFormatError(
+                f"{self.path}: YUYV bytesperline {bytesperline} < 2 x width {pix.width}"
+            )
+        fps = self._set_rate(want.fps)
+        if abs(fps - want.fps) > 1e-3 * want.fps and self.strict_format:
+            raise EndoscopeFormatError(
+                f"{self.path}: asked for {want.fps:g} fps at {pix.width}x{pix.height}, "
+                f"the driver set {fps:g} fps (pass strict_format=False to accept it)"
+            )
+        return NegotiatedFormat(got_format, pix.width, pix.height, bytesperline, pix.sizeimage, fps)
+
+    def _set_rate(self, fps: float) -> float:
+        parm = abi.v4l2_streamparm(type=abi.BUF_TYPE_VIDEO_CAPTURE)
+        _ioctl(self.sys, self.path, self.fileno(), abi.VIDIOC_G_PARM, parm)
+        capture = parm.parm.capture
+        if capture.capability & abi.CAP_TIMEPERFRAME:
+            capture.timeperframe.numerator = 1000
+            capture.timeperframe.denominator = round(fps * 1000)
+            _ioctl(self.sys, self.path, self.fileno(), abi.VIDIOC_S_PARM, parm)
+        frac = parm.parm.capture.timeperframe
+        if not frac.numerator or not frac.denominator:
+            return fps  # the driver does not say: trust the request
+        return frac.denominator / frac.numerator
+
+    def _map_buffers(self) -> None:
+        request = abi.v4l2_requestbuffers(
+            count=self.n_buffers, type=abi.BUF_TYPE_VIDEO_CAPTURE, memory=abi.MEMORY_MMAP
+        )
+        _ioctl(self.sys, self.path, self.fileno(), abi.VIDIOC_REQBUFS, request)
+        if request.count < 2:
+            raise EndoscopeDeviceError(self.path, f"only {request.count} buffers granted")
+        for index in range(request.count):
+            buf = self._new_buffer(index)
+            _ioctl(self.sys, self.path, self.fileno(), abi.VIDIOC_QUERYBUF, buf)
+            try:
+                self._maps.append(self.sys.mmap(self.fileno(), buf.length, buf.m.offset))
+            except OSError as exc:
+                raise EndoscopeDeviceError(
+                    self.path, f"mmap of buffer {index} failed: {exc}", exc.errno
+                ) from exc
+
+    # -- streaming ----------------------------------------------------------------------------
+    @staticmethod
+    def _new_buffer(index: int = 0) -> abi.v4l2_buffer:
+        return abi.v4l2_buffer(index=index, type=abi.BUF_TYPE_VIDEO_CAPTURE, memory=abi.MEMORY_MMAP)
+
+    def _queue(self, index: int) -> None:
+        _ioctl(self.sys, self.path, self.fileno(), abi.VIDIOC_QBUF, self._new_buffer(index))
+
+    def dequeue(self) -> RawFrame | None:
+        """The next good frame, or None when no buffer is ready (EAGAIN) or the one ready was
+        flagged as erroneous by the driver (counted, and its sequence left as a gap)."""
+        buf = self._new_buffer()
+        try:
+            self.sys.ioctl(self.fileno(), abi.VIDIOC_DQBUF, buf)
+        except BlockingIOError:
+            return None
+        except OSError:
+            _ioctl(self.sys, self.path, self.fileno(), abi.VIDIOC_DQBUF, buf)  # raises ours
+        t_ns = time.monotonic_ns()
+        if buf.index >= len(self._maps) or buf.bytesused > buf.length:
+            raise EndoscopeDeviceError(
+                self.path, f"DQBUF returned buffer {buf.index} with {buf.bytesused} bytes used"
+            )
+        data = bytes(memoryview(self._maps[buf.index])[: buf.bytesused])
+        self._queue(buf.index)
+        self.timestamp_flags = buf.flags & (
+            abi.BUF_FLAG_TIMESTAMP_MASK | abi.BUF_FLAG_TSTAMP_SRC_MASK
+        )
+        if buf.flags & abi.BUF_FLAG_ERROR:
+            self.error_buffers += 1
+            return None
+        gap = self._gap(buf.sequence)
+        self.frames += 1
+        self.dropped += gap
+        t_device_ns = buf.timestamp.tv_sec * 1_000_000_000 + buf.timestamp.tv_usec * 1000
+        return RawFrame(data, t_ns, t_device_ns, buf.sequence, gap, buf.flags)
+
+    def _gap(self, sequence: int) -> int:
+        last, self._last_sequence = self._last_sequence, sequence
+        if last is None:
+            return sequence  # the counter starts at 0 at STREAMON
+        return (sequence - last - 1) % _SEQ_MOD
+
+    @property
+    def clock(self) -> str:
+        """Which clock the driver stamps buffers with."""
+        kind = self.timestamp_flags & abi.BUF_FLAG_TIMESTAMP_MASK
+        return {
+            abi.BUF_FLAG_TIMESTAMP_MONOTONIC: "CLOCK_MONOTONIC",
+            abi.BUF_FLAG_TIMESTAMP_COPY: "copied",
+        }.get(kind, "unknown")
+
+    # -- decoding -----------------------------------------------------------------------------
+    def decode(self, frame: RawFrame) -> np.ndarray:
+        """The frame as uint8 BGR (H, W, 3)."""
+        fmt = self.format
+        assert fmt is not None
+        where = f"{self.path}: frame sequence {frame.sequence}"
+        if fmt.pixel_format == "MJPG":
+            image = cv2.imdecode(np.frombuffer(frame.data, np.uint8), cv2.IMREAD_COLOR)
+            if image is None:
+                raise EndoscopeFrameError(f"{where}: {len(frame.data)} bytes do not decode as MJPG")
+            if image.shape[:2] != (fmt.height, fmt.width):
+                raise EndoscopeFrameError(
+                    f"{where}: MJPG decodes to {image.shape[1]}x{image.shape[0]}, "
+                    f"negotiated {fmt.width}x{fmt.height}"
+                )
+            return image
+        need = fmt.bytesperline * (fmt.height - 1) + fmt.width * 2
+        if len(frame.data) < need:
+            raise EndoscopeFrameError(
+                f"{where}: {len(frame.data)} bytes, YUYV {fmt.width}x{fmt.height} "
+                f"(bytesperline {fmt.bytesperline}) needs {need}"
+            )
+        rows = np.frombuffer(frame.data, np.uint8, count=need)
+        rows = np.lib.stride_tricks.as_strided(
+            rows, (fmt.height, fmt.width * 2), (fmt.bytesperline, 1)
+        )
+        packed = np.ascontiguousarray(rows).reshape(fmt.height, fmt.width, 2)
+        return cv2.cvtColor(packed, cv2.COLOR_YUV2BGR_YUYV)
+
+    # -- description --------------------------------------------------------------------------
+    def open_for_query(self) -> V4L2Device:
+        """Open the device node only (no negotiation, no buffers): enough for `describe`."""
+        try:
+            self._fd = self.sys.open(self.path)
+        except OSError as exc:
+            raise EndoscopeDeviceError(
+                self.path, f"cannot open: {exc.strerror or exc}", exc.errno
+            ) from exc
+        return self
+
+    def describe(self) -> DeviceInfo:
+        """Capabilities and every format, size and rate the device offers (works after `open`
+        or `open_for_query`)."""
+        cap = abi.v4l2_capability()
+        _ioctl(self.sys, self.path, self.fileno(), abi.VIDIOC_QUERYCAP, cap)
+        caps = cap.device_caps if cap.capabilities & abi.CAP_DEVICE_CAPS else cap.capabilities
+        info = DeviceInfo(self.path, _text(cap.driver), _text(cap.card), _text(cap.bus_info),
+                          bool(caps & abi.CAP_VIDEO_CAPTURE))  # fmt: skip
+        if not info.capture:
+            return info
+        for code in self.offered_formats():
+            sizes = []
+            for index in range(256):
+                size = abi.v4l2_frmsizeenum(index=index, pixel_format=abi.fourcc(code))
+                try:
+                    self.sys.ioctl(self.fileno(), abi.VIDIOC_ENUM_FRAMESIZES, size)
+                except OSError:
+                    break
+                if size.type != abi.FRMSIZE_TYPE_DISCRETE:
+                    sw = size.stepwise
+                    sizes.append((sw.max_width, sw.max_height, ()))
+                    break
+                w, h = size.discrete.width, size.discrete.height
+                sizes.append((w, h, self._rates(code, w, h)))
+            info.formats[code] = sizes
+        return info
+
+    def _rates(self, code: str, width: int, height: int) -> tuple[float, ...]:
+        rates = []
+        for index in range(64):
+            ival = abi.v4l2_frmivalenum(
+                index=index, pixel_format=abi.fourcc(code), width=width, height=height
+            )
+            try:
+                self.sys.ioctl(self.fileno(), abi.VIDIOC_ENUM_FRAMEINTERVALS, ival)
+            except OSError:
+                break
+            frac = ival.discrete if ival.type == abi.FRMIVAL_TYPE_DISCRETE else ival.stepwise.min
+            if frac.numerator:
+                rates.append(frac.denominator / frac.numerator)
+            if ival.type != abi.FRMIVAL_TYPE_DISCRETE:
+                break
+        return tuple(rates)
+
+
+def list_devices(
+    syscalls: Syscalls | None = None, pattern: str = "/dev/video*"
+) -> list[DeviceInfo]:
+    """Every V4L2 device matching `pattern`, described (metadata-only nodes included, with
+    `capture=False`). Devices that cannot be opened are skipped."""
+    sys = syscalls or LinuxSyscalls()
+    out = []
+    for path in sys.glob(pattern):
+        device = V4L2Device(path, syscalls=sys)
+        try:
+            device.open_for_query()
+        except EndoscopeDeviceError:
+            continue
+        try:
+            out.append(device.describe())
+        except EndoscopeDeviceError:
+            continue
+        finally:
+            device.close()
+    return out
+
+
+@dataclass
+class EyeStats:
+    """Per-device counters of a stereo source."""
+
+    frames: int = 0
+    sequence_gaps: int = 0
+    error_buffers: int = 0
+    unpaired: int = 0
+
+
+class V4L2StereoSource(StereoSource):
+    """Stereo frames from two V4L2 devices (`left`, `right`) or one device whose frames hold
+    both eyes (`right=None`, `layout` side-by-side: left eye in the left half; top-bottom: left
+    eye on top).
+
+    `fmt` is asked of each device (the whole frame of a single stereo device). `max_skew_ns`
+    bounds the timestamp difference of a pair (default half a frame period). `stall_timeout_s`:
+    a device that gives no frame for that long while streaming is an error.
+    """
+
+    _PENDING_MAX = 8
+
+    def __init__(
+        self,
+        left: str,
+        right: str | None = None,
+        *,
+        fmt: CaptureFormat | None = None,
+        layout: str = "side-by-side",
+        max_skew_ns: int | None = None,
+        syscalls: Syscalls | None = None,
+        buffers: int = 4,
+        strict_format: bool = True,
+        stall_timeout_s: float = 5.0,
+        queue_size: int = 4,
+    ) -> None:
+        super().__init__(
+            queue_size=queue_size, name=f"v4l2:{left}" + (f"+{right}" if right else "")
+        )
+        if layout not in LAYOUTS:
+            raise EndoscopeUsageError(f"layout must be one of {LAYOUTS}, got {layout!r}")
+        if right is not None and right == left:
+            raise EndoscopeUsageError(f"left and right are the same device {left!r}")
+        self.layout = layout
+        self.sys: Syscalls = syscalls or LinuxSyscalls()
+        fmt = fmt or CaptureFormat()
+        paths = [left] if right is None else [left, right]
+        self.devices = [
+            V4L2Device(p, fmt, syscalls=self.sys, buffers=buffers, strict_format=strict_format)
+            for p in paths
+        ]
+        self.max_skew_ns = max_skew_ns
+        self.stall_timeout_s = stall_timeout_s
+        self.eye_stats = [EyeStats() for _ in paths]
+        self._pending: list[collections.deque[RawFrame]] = [collections.deque() for _ in paths]
+        self._last_paired_sequence: int | None = None
+        self._wake: tuple[int, int] | None = None
+        self._last_frame_s = [0.0] * len(paths)
+
+    @property
+    def stereo_devices(self) -> int:
+        return len(self.devices)
+
+    def _open(self) -> None:
+        self._wake = self.sys.pipe()
+        for device in self.devices:
+            device.open()
+            fmt = device.format
+            assert fmt is not None
+            if len(self.devices) == 1:
+                halves = fmt.width if self.layout == "side-by-side" else fmt.height
+                if halves % 2:
+                    raise EndoscopeFormatError(
+                        f"{device.path}: a {self.layout} frame needs an even "
+                        f"{'width' if self.layout == 'side-by-side' else 'height'}, got "
+                        f"{fmt.width}x{fmt.height}"
+                    )
+        if self.max_skew_ns is None:
+            fps = min(d.format.fps for d in self.devices if d.format is not None)
+            self.max_skew_ns = round(0.5e9 / fps)
+        now = time.monotonic()
+        for device in self.devices:
+            device.start()
+        self._last_frame_s = [now] * len(self.devices)
+
+    def _wake_capture(self) -> None:
+        if self._wake is not None:
+            self.sys.write(self._wake[1], b"x")
+
+    def _close(self) -> None:
+        for device in self.devices:
+            device.close()
+        wake, self._wake = self._wake, None
+        if wake is not None:
+            for fd in wake:
+                self.sys.close(fd)
+
+    def _capture(self, stop: threading.Event) -> StereoFrame | None:
+        assert self._wake is not None
+        fds = {device.fileno(): i for i, device in enumerate(self.devices)}
+        while not stop.is_set():
+            ready = self.sys.select([*fds, self._wake[0]], min(self.stall_timeout_s, 1.0))
+            if self._wake[0] in ready:
+                self.sys.read(self._wake[0], 64)
+                return None
+            now = time.monotonic()
+            for fd in ready:
+                eye = fds[fd]
+                device = self.devices[eye]
+                while (raw := device.dequeue()) is not None:
+                    self._last_frame_s[eye] = now
+                    self._note(eye, raw)
+                stats = self.eye_stats[eye]
+                stats.frames, stats.sequence_gaps = device.frames, device.dropped
+                stats.error_buffers = device.error_buffers
+            for eye, last in enumerate(self._last_frame_s):
+                if now - last > self.stall_timeout_s:
+                    raise EndoscopeTimeoutError(
+                        f"{self.devices[eye].path}: no frame for {now - last:.1f} s "
+                        f"(stall_timeout_s={self.stall_timeout_s})"
+                    )
+            frame = self._pair()
+            if frame is not None:
+                return frame
+        return None
+
+    def _note(self, eye: int, raw: RawFrame) -> None:
+        pending = self._pending[eye]
+        pending.append(raw)
+        while len(pending) > self._PENDING_MAX:
+            pending.popleft()
+            self.eye_stats[eye].unpaired += 1
+
+    def _pair(self) -> StereoFrame | None:
+        if len(self.devices) == 1:
+            if not self._pending[0]:
+                return None
+            raw = self._pending[0].popleft()
+            image = self.devices[0].decode(raw)
+            if self.layout == "side-by-side":
+                half = image.shape[1] // 2
+                left, right = image[:, :half], image[:, half:]
+            else:
+                half = image.shape[0] // 2
+                left, right = image[:half], image[half:]
+            return StereoFrame(
+                left=np.ascontiguousarray(left),
+                right=np.ascontiguousarray(right),
+                t_ns=raw.t_ns,
+                t_device_ns=raw.t_device_ns,
+                sequence=raw.sequence,
+                dropped_before=raw.dropped_before,
+            )
+        lefts, rights = self._pending
+        assert self.max_skew_ns is not None
+        while lefts and rights:
+            left, right = lefts[0], rights[0]
+            skew = right.t_device_ns - left.t_device_ns
+            if abs(skew) <= self.max_skew_ns:
+                lefts.popleft()
+                rights.popleft()
+                last = self._last_paired_sequence
+                self._last_paired_sequence = left.sequence
+                gap = left.sequence if last is None else (left.sequence - last - 1) % _SEQ_MOD
+                return StereoFrame(
+                    left=self.devices[0].decode(left),
+                    right=self.devices[1].decode(right),
+                    t_ns=max(left.t_ns, right.t_ns),
+                    t_device_ns=left.t_device_ns,
+                    sequence=left.sequence,
+                    dropped_before=gap,
+                    eye_skew_ns=skew,
+                )
+            eye = 0 if skew > 0 else 1  # the older head can no longer find a partner
+            self._pending[eye].popleft()
+            self.eye_stats[eye].unpaired += 1
+        return None
