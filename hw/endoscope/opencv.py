@@ -17,7 +17,7 @@ import time
 import numpy as np
 
 from hw.endoscope.errors import EndoscopeDeviceError, EndoscopeFormatError, EndoscopeUsageError
-from hw.endoscope.source import StereoFrame, StereoSource
+from hw.endoscope.source import StereoFrame, StereoSource, split_packed
 from hw.endoscope.v4l2 import LAYOUTS
 
 
@@ -90,12 +90,7 @@ class OpenCVStereoSource(StereoSource):
         gap = inferred_drops(self._last_ns, t_device_ns, self.period_ns)
         self._last_ns = t_device_ns
         self._sequence += gap + 1
-        if self.layout == "side-by-side":
-            half = image.shape[1] // 2
-            left, right = image[:, :half], image[:, half:]
-        else:
-            half = image.shape[0] // 2
-            left, right = image[:half], image[half:]
+        left, right = split_packed(image, self.layout)
         return StereoFrame(
             left=np.ascontiguousarray(left),
             right=np.ascontiguousarray(right),

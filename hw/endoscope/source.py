@@ -248,3 +248,13 @@ class StereoSource:
 
     def _close(self) -> None:  # pragma: no cover - trivial default
         pass
+
+
+def split_packed(image: np.ndarray, layout: str) -> tuple[np.ndarray, np.ndarray]:
+    """The two eyes of one packed stereo image: ``side-by-side`` (left half, right half) or
+    ``top-bottom`` (top half, bottom half)."""
+    if layout == "side-by-side":
+        half = image.shape[1] // 2
+        return image[:, :half], image[:, half:]
+    half = image.shape[0] // 2
+    return image[:half], image[half:]

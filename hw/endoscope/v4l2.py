@@ -51,7 +51,7 @@ from hw.endoscope.errors import (
     EndoscopeTimeoutError,
     EndoscopeUsageError,
 )
-from hw.endoscope.source import StereoFrame, StereoSource
+from hw.endoscope.source import StereoFrame, StereoSource, split_packed
 from hw.endoscope.syscalls import LinuxSyscalls, Syscalls, errno_name
 
 SUPPORTED_FORMATS = ("MJPG", "YUYV")
@@ -611,12 +611,7 @@ class V4L2StereoSource(StereoSource):
                 return None
             raw = self._pending[0].popleft()
             image = self.devices[0].decode(raw)
-            if self.layout == "side-by-side":
-                half = image.shape[1] // 2
-                left, right = image[:, :half], image[:, half:]
-            else:
-                half = image.shape[0] // 2
-                left, right = image[:half], image[half:]
+            left, right = split_packed(image, self.layout)
             return StereoFrame(
                 left=np.ascontiguousarray(left),
                 right=np.ascontiguousarray(right),
