@@ -89,3 +89,82 @@ class SweepMotion:
 
     def pose_at(self, t_s: float) -> np.ndarray:
         return self.poses_at(np.array([t_s]))[0]
+
+
+def look_at(
+    eye_mm: np.ndarray, target_mm: np.ndarray, up: np.ndarray = (0.0, 0.0, 1.0)
+) -> np.ndarray:
+    """`T_world_cam` (4×4) of an OpenCV camera at ``eye_mm`` looking at ``target_mm``.
+
+    The camera's z axis points at the target and its y axis (image down) points as far away
+    from ``up`` as it can, so ``up`` appears at the top of the image.
+    """
+    eye, target, up = (np.asarray(a, dtype=float) for a in (eye_mm, target_mm, up))
+    z = target - eye
+    if np.linalg.norm(z) < 1e-9:
+        raise ValueError(f"look_at: eye and target coincide at {eye}")
+    z /= np.linalg.norm(z)
+    y = -(up - np.dot(up, z) * z)
+    if np.linalg.norm(y) < 1e-9:
+        raise ValueError(f"look_at: viewing direction {z} is parallel to up {up}")
+    y /= np.linalg.norm(y)
+    pose = np.eye(4)
+    pose[:3, :3] = np.stack([np.cross(y, z), y, z], axis=1)
+    pose[:3, 3] = eye
+    return pose
+
+
+@dataclass(frozen=True)
+class TiltMotion:
+    """A calibration sweep: the camera tilts and rolls in front of a planar target.
+
+    The camera keeps aiming near ``aim_mm`` (a point on the board, board frame) from about
+    ``distance_mm`` away, while its viewing direction tilts about the board's x and y axes by up
+    to ``tilt_amplitude_rad`` either way (0.4 rad ⇒ a 46° spread), it rolls about its own axis,
+    the aim point wanders by ``wander_mm`` (so the board visits the image corners) and the
+    distance breathes by ``distance_amplitude_mm``. With identity tilt and roll the camera axes
+    are the board's axes (board x right, y down, z away from the camera). Gives `T_world_cam`
+    for a board at ``T_world_board``.
+    """
+
+    T_world_board: np.ndarray
+    aim_mm: tuple[float, float] = (0.0, 0.0)
+    distance_mm: float = 20.0
+    distance_amplitude_mm: float = 5.0
+    tilt_amplitude_rad: tuple[float, float] = (0.4, 0.4)
+    roll_amplitude_rad: float = 0.3
+    wander_mm: tuple[float, float] = (3.0, 3.0)
+    period_s: tuple[float, float, float, float] = (7.0, 5.0, 11.0, 13.0)
+
+    def __post_init__(self) -> None:
+        if any(p <= 0 for p in self.period_s):
+            raise ValueError(f"TiltMotion.period_s must be positive, got {self.period_s}")
+        if self.distance_mm <= self.distance_amplitude_mm:
+            raise ValueError(
+                f"TiltMotion.distance_mm ({self.distance_mm}) must exceed the amplitude "
+                f"({self.distance_amplitude_mm}) or the camera crosses the board"
+            )
+
+    def poses_at(self, t_s: np.ndarray) -> np.ndarray:
+        t = np.atleast_1d(np.asarray(t_s, dtype=float))
+        w = 2 * np.pi / np.asarray(self.period_s)
+        tilt_x = self.tilt_amplitude_rad[0] * np.sin(w[0] * t)
+        tilt_y = self.tilt_amplitude_rad[1] * np.sin(w[1] * t + 1.1)
+        roll = self.roll_amplitude_rad * np.sin(w[2] * t + 0.4)
+        distance = self.distance_mm + self.distance_amplitude_mm * np.sin(w[3] * t + 2.0)
+        aim = np.stack(
+            [
+                self.aim_mm[0] + self.wander_mm[0] * np.sin(w[2] * t + 2.3),
+                self.aim_mm[1] + self.wander_mm[1] * np.sin(w[3] * t + 0.2),
+                np.zeros_like(t),
+            ],
+            axis=1,
+        )
+        tilt = Rotation.from_rotvec(np.stack([tilt_x, tilt_y, np.zeros_like(t)], axis=1))
+        orientation = tilt * Rotation.from_rotvec(np.outer(roll, [0.0, 0.0, 1.0]))
+        position = aim - distance[:, None] * tilt.apply([0.0, 0.0, 1.0])
+        T_board_cam = make_pose(orientation, position).reshape(-1, 4, 4)
+        return np.asarray(self.T_world_board) @ T_board_cam
+
+    def pose_at(self, t_s: float) -> np.ndarray:
+        return self.poses_at(np.array([t_s]))[0]
