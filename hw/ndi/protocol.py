@@ -16,6 +16,7 @@ Wire facts (Aurora API guide; `shared/reference/ndi-combined-api.md`):
 from __future__ import annotations
 
 import struct
+import sys
 from dataclasses import dataclass
 from typing import Final
 
@@ -44,15 +45,33 @@ def _crc_table() -> tuple[int, ...]:
 _CRC_TABLE: Final = _crc_table()
 
 
+def _crc_word_table() -> tuple[int, ...]:
+    # The register after shifting in 16 bits at once: crc(w) = T[w] for a 16-bit register w.
+    table = _CRC_TABLE
+    return tuple(table[(table[w & 0xFF] ^ (w >> 8)) & 0xFF] ^ (table[w & 0xFF] >> 8)
+                 for w in range(1 << 16))  # fmt: skip
+
+
+_CRC_WORD_TABLE: Final = _crc_word_table()
+
+
 def crc16(data: bytes | bytearray | memoryview, crc: int = 0) -> int:
     """CRC-16/ARC as NDI uses it: reflected polynomial 0xA001, initial value 0, no final XOR.
+
+    Two bytes per step through a 65536-entry table (twice as fast as the byte table).
 
     >>> f"{crc16(b'INIT:'):04X}"
     'E3A5'
     """
-    table = _CRC_TABLE
-    for byte in data:
-        crc = (crc >> 8) ^ table[(crc ^ byte) & 0xFF]
+    view = memoryview(data).cast("B")
+    even = len(view) & ~1
+    table = _CRC_WORD_TABLE
+    for word in view[:even].cast("H") if sys.byteorder == "little" else ():
+        crc = table[crc ^ word]
+    start = even if sys.byteorder == "little" else 0
+    byte_table = _CRC_TABLE
+    for byte in view[start:]:
+        crc = (crc >> 8) ^ byte_table[(crc ^ byte) & 0xFF]
     return crc
 
 

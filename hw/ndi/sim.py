@@ -91,7 +91,13 @@ def _garble(data: bytes) -> bytes:
 
 class SimulatedAurora:
     """The simulated device. Constructing it does no I/O; `start()` (or ``with``) opens the pty
-    and starts the service thread, `stop()` ends both and removes the device path."""
+    and starts the service thread, `stop()` ends both and removes the device path.
+
+    `clock` is the device's time base (ns, ticking in real time). `start_ns` is its power-up
+    time on that clock (default: now), which is both the tools' motion time zero
+    (`model.epoch_ns`) and the frame counter's origin: frame k is measured at
+    ``start_ns + k·period`` until a reset or ``TSTART:80`` moves the origin.
+    """
 
     def __init__(
         self,
@@ -101,12 +107,13 @@ class SimulatedAurora:
         seed: int = 0,
         record_sent: bool = False,
         clock: Callable[[], int] = time.monotonic_ns,
+        start_ns: int | None = None,
     ) -> None:
         self.config = config or ModelConfig()
         self.faults = faults or FaultRates()
         self._clock = clock
         self._rng = np.random.default_rng(seed)
-        self.model = AuroraModel(self.config, clock())
+        self.model = AuroraModel(self.config, clock() if start_ns is None else int(start_ns))
         self.stats: collections.Counter[str] = collections.Counter()
         # (boot, handle, frame) of every measurement sent in an intact data reply.
         self.sent: set[tuple[int, int, int]] | None = set() if record_sent else None

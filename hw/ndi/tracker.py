@@ -23,7 +23,9 @@ from __future__ import annotations
 
 import collections
 import contextlib
+import os
 import queue
+import select
 import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -70,7 +72,7 @@ serial.protocol_handler_packages.append("hw.ndi.urlhandlers")
 
 BAUD_CODES = {9600: "0", 14400: "1", 19200: "2", 38400: "3", 57600: "4", 115200: "5",
               921600: "6", 230400: "A"}  # fmt: skip
-_READ_SLICE_S = 0.05  # pyserial read timeout: how often a blocked read checks for stop
+_READ_SLICE_S = 0.05  # pyserial's read time-out, for transports without a file descriptor
 
 
 @dataclass(frozen=True)
@@ -188,6 +190,10 @@ class Tracker:
         self._last_frame: dict[int, int] = {}
         self._last_sample_ns = 0
         self._roms: list[bytes] = []
+        self._wake: tuple[int, int] | None = None  # pipe that wakes the reader thread's select
+        self._last_reply: Reply | None = None
+        option = "0801" if self.config.out_of_volume else "0001"
+        self._poll_command = encode_command("BX" if self.config.mode == "bx" else "TX", option)
 
     # ------------------------------------------------------------------------- lifecycle
 
@@ -217,6 +223,8 @@ class Tracker:
         self._transition("start")
         self._expect_okay("TSTART")
         self._stop.clear()
+        if self._wake is None:
+            self._wake = os.pipe()
         self._thread = threading.Thread(target=self._run, name=f"ndi-reader {self.port}")
         self._thread.start()
 
@@ -235,6 +243,10 @@ class Tracker:
                 self._try_command("TSTOP")
             self._restore_9600()
         self._close_port()
+        if self._wake is not None:
+            for fd in self._wake:
+                os.close(fd)
+            self._wake = None
         self.state = "closed"
 
     def __enter__(self) -> Tracker:
@@ -300,9 +312,38 @@ class Tracker:
         except (serial.SerialException, OSError) as error:
             raise NdiConnectionError(f"{self.port} went away: {error}") from error
 
-    def _send(self, name: str, params: str = "") -> None:
+    def _read_some(self, timeout: float) -> bytes:
+        """What the port has within `timeout` seconds (b"" if nothing). The one place the
+        driver reads: one select and one read on a POSIX port, woken at once when the reader
+        thread is being stopped; pyserial's own read for transports without a descriptor."""
+        port = self._port()
+        fd = getattr(port, "fd", None)
         try:
-            self._port().write(encode_command(name, params))
+            if fd is None:
+                return port.read(max(1, port.in_waiting))
+            watched = [fd] if self._wake is None else [fd, self._wake[0]]
+            if fd not in select.select(watched, [], [], max(0.0, timeout))[0]:
+                return b""
+            data = os.read(fd, 65536)
+        except (serial.SerialException, OSError) as error:
+            raise NdiConnectionError(f"reading {self.port} failed: {error}") from error
+        if not data:
+            raise NdiConnectionError(f"{self.port} hung up")
+        return data
+
+    def _send(self, name: str, params: str = "") -> None:
+        self._write(name, encode_command(name, params))
+
+    def _write(self, name: str, data: bytes) -> None:
+        port = self._port()
+        fd = getattr(port, "fd", None)
+        try:
+            if fd is not None and select.select([], [fd], [], 0)[1]:
+                written = os.write(fd, data)  # a command fits the tty buffer whole
+                if written == len(data):
+                    return
+                data = data[written:]
+            port.write(data)
         except serial.SerialTimeoutException as error:
             raise NdiTimeoutError(f"writing {name} to {self.port} timed out") from error
         except (serial.SerialException, OSError) as error:
@@ -311,7 +352,6 @@ class Tracker:
     def _receive(self, command: str, timeout: float) -> Reply:
         """The next reply; raises NdiProtocolError on garbage, NdiTimeoutError after
         `timeout` seconds."""
-        port = self._port()
         deadline = time.monotonic() + timeout
         while True:
             event = self._reader.next_event()
@@ -325,10 +365,7 @@ class Tracker:
                 return event  # type: ignore[return-value]
             if time.monotonic() > deadline:
                 raise NdiTimeoutError(f"no reply to {command} from {self.port} within {timeout} s")
-            try:
-                data = port.read(max(1, self._pending_bytes()))
-            except (serial.SerialException, OSError) as error:
-                raise NdiConnectionError(f"reading {self.port} failed: {error}") from error
+            data = self._read_some(deadline - time.monotonic())
             if data:
                 self._rx_ns = time.monotonic_ns()
                 self._reader.feed(data)
@@ -365,20 +402,12 @@ class Tracker:
     def _drain(self) -> None:
         """Discard everything until the line has been quiet for `quiet_s`."""
         self.stats.resyncs += 1
-        port = self._port()
         quiet_since = time.monotonic()
         give_up = quiet_since + 1.0
-        while time.monotonic() - quiet_since < self.config.quiet_s:
-            try:
-                pending = self._pending_bytes()
-                data = port.read(pending) if pending else b""
-            except (serial.SerialException, OSError) as error:
-                raise NdiConnectionError(f"reading {self.port} failed: {error}") from error
-            if data:
+        while (quiet := time.monotonic() - quiet_since) < self.config.quiet_s:
+            if self._read_some(self.config.quiet_s - quiet):
                 quiet_since = time.monotonic()
-            else:
-                time.sleep(self.config.quiet_s / 4)
-            if time.monotonic() > give_up:
+            if time.monotonic() > give_up or self._stop.is_set():
                 break
         self._reader.clear()
 
@@ -528,10 +557,14 @@ class Tracker:
         if self._thread is None:
             return
         self._stop.set()
-        if self._serial is not None:
-            self._serial.cancel_read()
+        if self._wake is not None:
+            os.write(self._wake[1], b"x")
         self._thread.join()
         self._thread = None
+        if self._wake is not None:
+            os.set_blocking(self._wake[0], False)
+            with contextlib.suppress(BlockingIOError):
+                os.read(self._wake[0], 64)
         self._reader.clear()
 
     def _run(self) -> None:
@@ -593,10 +626,13 @@ class Tracker:
         """One BX/TX poll; True when it brought a frame not seen before."""
         if self._reader.buffered or self._pending_bytes():
             self._take_strays()
-        option = "0801" if self.config.out_of_volume else "0001"
         name = "BX" if self.config.mode == "bx" else "TX"
         self.stats.polls += 1
-        reply = self._command(name, option, self._poll_timeout_s())
+        self._write(name, self._poll_command)
+        reply = self._receive(name, self._poll_timeout_s())
+        if isinstance(reply, ErrorReply):
+            self.stats.device_errors[f"ERROR{reply.code:02X}"] += 1
+            raise NdiDeviceError(reply.code, self._poll_command.decode().strip())
         fresh = self._deliver(reply, self._rx_ns)
         # Replies concatenated after this one (a stale copy, a late answer) are data too.
         while (event := self._reader.next_event()) is not NEED_DATA:
@@ -612,12 +648,8 @@ class Tracker:
         return max(0.1, 4 * reply_bytes * 10 / self._port().baudrate)
 
     def _take_strays(self) -> None:
-        pending = self._pending_bytes()
-        if pending:
-            try:
-                self._reader.feed(self._port().read(pending))
-            except (serial.SerialException, OSError) as error:
-                raise NdiConnectionError(f"reading {self.port} failed: {error}") from error
+        if self._pending_bytes():
+            self._reader.feed(self._read_some(0.0))
             self._rx_ns = time.monotonic_ns()
         while (event := self._reader.next_event()) is not NEED_DATA:
             self.stats.stray_replies += 1
@@ -627,6 +659,11 @@ class Tracker:
                 self._deliver(event, self._rx_ns)
 
     def _deliver(self, reply: Reply, t_ns: int) -> bool:
+        if isinstance(reply, BinaryReply | TextReply) and reply == self._last_reply:
+            # The same measurement again (polls outpace frames): no need to decode it.
+            self.stats.duplicates += len(self._last_frame)
+            return False
+        self._last_reply = reply
         if isinstance(reply, BinaryReply):
             tracking = decode_bx(reply.body)
         elif isinstance(reply, TextReply):
@@ -722,6 +759,7 @@ class Tracker:
     def _count_reset_outage(self) -> None:
         """The device restarted: its frame counter begins anew, so estimate the frames that
         fell in the outage from host time, and start each tool's count again."""
+        self._last_reply = None
         if self._last_sample_ns:
             gap = time.monotonic_ns() - self._last_sample_ns
             self.stats.lost_in_resets += max(0, round(gap / self.config.frame_period_ns) - 1) * (
