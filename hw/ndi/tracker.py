@@ -206,8 +206,9 @@ class Tracker:
     def connect(self) -> None:
         """Open the port, bring the device to a known state at the session rate, and
         initialise and enable every tool."""
+        roms = [self._read_rom(path) for path in self.config.rom_files]
         self._transition("connect")
-        self._roms = [self._read_rom(path) for path in self.config.rom_files]
+        self._roms = roms
         try:
             self._connect_device()
             self._configure_tools()
@@ -530,10 +531,8 @@ class Tracker:
         try:
             data = Path(path).read_bytes()
         except OSError as error:
-            self.state = "closed"
             raise NdiUsageError(f"cannot read tool definition {path}: {error}") from error
         if not data or len(data) > 1024:
-            self.state = "closed"
             raise NdiUsageError(f"tool definition {path} has {len(data)} bytes, expected 1–1024")
         return data + b"\x00" * (-len(data) % 64)
 
@@ -622,8 +621,8 @@ class Tracker:
         elif isinstance(error, NdiCrcError):
             self.stats.crc_errors += 1
 
-    def _poll(self) -> bool:
-        """One BX/TX poll; True when it brought a frame not seen before."""
+    def _poll(self) -> None:
+        """One BX/TX poll; new frames go to the consumer."""
         if self._reader.buffered or self._pending_bytes():
             self._take_strays()
         name = "BX" if self.config.mode == "bx" else "TX"
@@ -633,13 +632,12 @@ class Tracker:
         if isinstance(reply, ErrorReply):
             self.stats.device_errors[f"ERROR{reply.code:02X}"] += 1
             raise NdiDeviceError(reply.code, self._poll_command.decode().strip())
-        fresh = self._deliver(reply, self._rx_ns)
+        self._deliver(reply, self._rx_ns)
         # Replies concatenated after this one (a stale copy, a late answer) are data too.
         while (event := self._reader.next_event()) is not NEED_DATA:
             self.stats.stray_replies += 1
             if isinstance(event, BinaryReply | TextReply):
-                fresh |= self._deliver(event, self._rx_ns)
-        return fresh
+                self._deliver(event, self._rx_ns)
 
     def _poll_timeout_s(self) -> float:
         if self.config.poll_timeout_s is not None:
@@ -658,11 +656,11 @@ class Tracker:
             elif isinstance(event, BinaryReply | TextReply):
                 self._deliver(event, self._rx_ns)
 
-    def _deliver(self, reply: Reply, t_ns: int) -> bool:
+    def _deliver(self, reply: Reply, t_ns: int) -> None:
         if isinstance(reply, BinaryReply | TextReply) and reply == self._last_reply:
             # The same measurement again (polls outpace frames): no need to decode it.
             self.stats.duplicates += len(self._last_frame)
-            return False
+            return
         self._last_reply = reply
         if isinstance(reply, BinaryReply):
             tracking = decode_bx(reply.body)
@@ -670,10 +668,9 @@ class Tracker:
             tracking = decode_tx(reply.text)
         else:
             raise NdiProtocolError(f"{self.port}: a poll answered {reply!r}")
-        return self._deliver_tracking(tracking, t_ns)
+        self._deliver_tracking(tracking, t_ns)
 
-    def _deliver_tracking(self, reply: TrackingReply, t_ns: int) -> bool:
-        fresh = False
+    def _deliver_tracking(self, reply: TrackingReply, t_ns: int) -> None:
         for record in reply.handles:
             if record.status is HandleStatus.DISABLED or record.frame is None:
                 continue
@@ -685,11 +682,8 @@ class Tracker:
                     continue
                 self.stats.lost += step - 1
             self._last_frame[record.handle] = record.frame
-            fresh = True
-            self._emit(ToolSample.from_record(record, t_ns, reply.system_status))
-        if fresh:
             self._last_sample_ns = t_ns
-        return fresh
+            self._emit(ToolSample.from_record(record, t_ns, reply.system_status))
 
     def _emit(self, sample: ToolSample) -> None:
         self.stats.samples += 1
