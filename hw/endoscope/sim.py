@@ -1,14 +1,14 @@
 """A simulated stereo endoscope: a `StereoSource` rendering each frame from a ground-truth motion.
 
-Frame `k` is exposed at host time ``t_exposure_ns = t0_ns + k·period_ns`` (exactly, on the host's
-monotonic clock), rendered at the camera pose ``motion.pose_at((t_exposure_ns − t0_ns) / 1e9)``,
-and stamped by the device's own clock::
+Frame `k` is exposed at host time ``t_exposure_ns = t0_ns + k·period_ns`` (exactly, on the host
+clock: `time.monotonic_ns` unless `host_clock` says otherwise), rendered at the camera pose
+``motion.pose_at((t_exposure_ns − t0_ns) / 1e9)``, and stamped by the device's own clock::
 
     t_device_ns = offset_ns + t_exposure_ns + drift_ppm·1e-6·(t_exposure_ns − t0_ns) + jitter
 
 with ``jitter ~ N(0, jitter_ns²)`` (seeded). The host receives it ``latency_ns`` after exposure
 (`t_ns`): exactly so when `realtime=False` (a virtual clock, as fast as possible), and at the
-actual `time.monotonic_ns()` of delivery when `realtime=True`, where the source sleeps until each
+actual host-clock time of delivery when `realtime=True`, where the source sleeps until each
 frame is due. Sequence numbers count every sensor frame; frames listed in `drop_sequences` or
 drawn with `drop_probability` (seeded) are lost before delivery and leave a gap, as on a USB
 camera; in real time a renderer too slow for the frame rate loses frames the same way
@@ -27,7 +27,7 @@ from __future__ import annotations
 import collections
 import threading
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -100,7 +100,8 @@ class ClockLog:
 class SimulatedEndoscope(StereoSource):
     """See the module docstring. `n_frames` ends the stream after that many sensor frames
     (delivered or dropped; None: endless). `t0_ns` is the first exposure on the host clock
-    (default: when opened)."""
+    (default: when opened). `host_clock` is the host clock (ns, ticking in real time; default
+    `time.monotonic_ns`): real-time pacing and receipt times read it."""
 
     def __init__(
         self,
@@ -118,6 +119,7 @@ class SimulatedEndoscope(StereoSource):
         t0_ns: int | None = None,
         truth_history: int = 64,
         queue_size: int = 4,
+        host_clock: Callable[[], int] = time.monotonic_ns,
     ) -> None:
         super().__init__(queue_size=queue_size, name="sim-endoscope")
         if fps <= 0:
@@ -142,6 +144,7 @@ class SimulatedEndoscope(StereoSource):
         self.realtime = realtime
         self.n_frames = n_frames
         self.t0_ns = t0_ns
+        self.host_clock = host_clock
         self.overruns = 0
         jitter_seed, drop_seed = np.random.SeedSequence(seed).spawn(2)
         self._jitter_rng = np.random.default_rng(jitter_seed)
@@ -194,7 +197,7 @@ class SimulatedEndoscope(StereoSource):
     # -- StereoSource hooks ---------------------------------------------------------------------
     def _open(self) -> None:
         if self.t0_ns is None:
-            self.t0_ns = time.monotonic_ns()
+            self.t0_ns = self.host_clock()
 
     def _sensor_frame(self, k: int, delivered: bool) -> tuple[int, int]:
         """Exposure and device time of sensor frame k; logged. Draws exactly one jitter and one
@@ -218,7 +221,7 @@ class SimulatedEndoscope(StereoSource):
             dropped = k in self.drop_sequences or drop_draw < self.drop_probability
             if self.realtime and not dropped:
                 due_ns = self.t0_ns + k * self.period_ns + self.latency_ns
-                late_ns = time.monotonic_ns() - due_ns
+                late_ns = self.host_clock() - due_ns
                 if late_ns > self.period_ns:  # the renderer fell behind: the sensor moved on
                     self.overruns += 1
                     dropped = True
@@ -250,7 +253,7 @@ class SimulatedEndoscope(StereoSource):
                 self._truths.popitem(last=False)
         last, self._last_delivered = self._last_delivered, k
         gap = k if last is None else k - last - 1
-        t_ns = time.monotonic_ns() if self.realtime else t_exposure + self.latency_ns
+        t_ns = self.host_clock() if self.realtime else t_exposure + self.latency_ns
         return StereoFrame(
             left=view.left.bgr,
             right=view.right.bgr,
