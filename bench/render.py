@@ -5,10 +5,12 @@ labels) along the portal sweep and prints one JSON line at the end, e.g.::
 
     {"bench": "render", "width": 384, "height": 384, "frames": 60, "threads": 2,
      "stereo_fps": {"printed": 17.3, "cadaver": 17.5}, "ms_per_frame": {...},
-     "cast_ms": {...}, "build_s": {...}}
+     "cast_ms": {...}, "shade_ms": {...}, "build_s": {...}, "load_avg": [...]}
 
 ``stereo_fps`` comes from the median frame time (other processes on a shared machine make the
-mean noisy); ``cast_ms`` is the median time of the ray cast alone, the floor under it.
+mean noisy); ``cast_ms`` is the median time of the ray cast alone, the floor under it, and
+``shade_ms`` the rest of a frame (median frame time − median cast time). ``load_avg`` is the
+1-minute load average before and after the run: on a shared machine, read the figures with it.
 
 Run: ``.venv/bin/python bench/render.py [--frames N] [--threads T]``.
 """
@@ -48,6 +50,7 @@ def bench_look(look: Look, frames: int, threads: int) -> dict[str, float]:
         "fps": round(1.0 / median, 2),
         "ms": round(1e3 * median, 2),
         "cast_ms": round(1e3 * float(np.median(cast_s)), 2),
+        "shade_ms": round(1e3 * (median - float(np.median(cast_s))), 2),
         "build_s": round(build_s, 2),
     }
 
@@ -79,6 +82,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=os.cpu_count() or 1)
     args = parser.parse_args()
     o3d.utility.set_max_threads(args.threads)
+    load_before = os.getloadavg()[0]
     results = {look: bench_look(look, args.frames, args.threads) for look in LOOKS}
     print(
         json.dumps(
@@ -91,7 +95,9 @@ def main() -> None:
                 "stereo_fps": {look: r["fps"] for look, r in results.items()},
                 "ms_per_frame": {look: r["ms"] for look, r in results.items()},
                 "cast_ms": {look: r["cast_ms"] for look, r in results.items()},
+                "shade_ms": {look: r["shade_ms"] for look, r in results.items()},
                 "build_s": {look: r["build_s"] for look, r in results.items()},
+                "load_avg": [round(load_before, 2), round(os.getloadavg()[0], 2)],
             }
         )
     )

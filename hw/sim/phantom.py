@@ -26,6 +26,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
 
+import cv2
 import numpy as np
 import open3d as o3d
 from scipy.spatial.transform import Rotation
@@ -179,13 +180,45 @@ class Phantom:
             meshes[label] = mesh
         return meshes
 
-    def albedo(self, points_mm: np.ndarray, normals: np.ndarray, labels: np.ndarray) -> np.ndarray:
+    def albedo(
+        self,
+        points_mm: np.ndarray,
+        normals: np.ndarray,
+        labels: np.ndarray,
+        origin_mm: np.ndarray | None = None,
+    ) -> np.ndarray:
         """Linear BGR albedo (H, W, 3) float32 of surface points with unit normals, both given as
-        component planes (3, H, W) in world mm, and classes (H, W); background gets 0."""
-        texture = self._sampler.sample(points_mm, normals)  # (H, W, 3)
-        albedo = np.take(self.albedo_bgr, labels, axis=0)
-        albedo += np.take(self._texture_bgr, labels, axis=0) * texture
-        return np.maximum(albedo, np.float32(0.0), out=albedo)
+        component planes (3, H, W) in world mm, and classes (H, W); background gets 0.
+        ``origin_mm`` (a point near them, e.g. the camera) only keeps the texture lookup exact
+        far from the world origin (see `TriplanarSampler`)."""
+        return np.moveaxis(self.albedo_planes(points_mm, normals, labels, origin_mm), 0, -1)
+
+    def albedo_planes(
+        self,
+        points_mm: np.ndarray,
+        normals: np.ndarray,
+        labels: np.ndarray,
+        origin_mm: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """`albedo` as B, G, R planes (3, H, W) float32, contiguous (what the renderer uses)."""
+        codes = cv2.split(self._sampler.sample_codes(points_mm, normals, origin_mm))
+        row = np.take(self._albedo_lut_rows, labels, axis=1)  # (3, H, W): LUT row starts
+        for channel in range(3):
+            row[channel] += codes[channel]
+        return np.take(self._albedo_lut, row)
+
+    @functools.cached_property
+    def _albedo_lut(self) -> np.ndarray:
+        """max(albedo + texture strength · value, 0) for every (label, channel, 8-bit texture
+        code), flattened; `_albedo_lut_base` holds each (label, channel)'s row start."""
+        values = (np.arange(256, dtype=np.float64) - 128.0) * self._sampler.step
+        lut = self.albedo_bgr[:, :, None] + self._texture_bgr[:, :, None] * values
+        return np.maximum(lut, 0.0).astype(np.float32).reshape(-1)
+
+    @functools.cached_property
+    def _albedo_lut_rows(self) -> np.ndarray:
+        rows = np.arange(3)[:, None] + 3 * np.arange(len(self.materials))  # (channel, label)
+        return (256 * rows).astype(np.intp)  # take() would convert any other index type
 
     def suggested_views(self) -> list[np.ndarray]:
         """Camera poses `T_world_cam` (4×4, mm) that look into the joint from the portals."""

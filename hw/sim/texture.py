@@ -81,44 +81,68 @@ class TriplanarSampler:
     """Samples a multi-channel periodic tile (S, S, C) at 3D points, triplanarly.
 
     The tile is stored quantised to uint8 (256 levels over its range; sampling 8-bit texels is
-    about twice as fast as float ones). Each plane uses the tile offset differently, so the
-    three projections do not line up into visible repeats.
+    about twice as fast as float ones); `sample_codes` returns those 8-bit codes and
+    ``(codes − 128) · step`` are the values (`sample`). Each plane uses the tile offset
+    differently, so the three projections do not line up into visible repeats.
+
+    Texture coordinates are converted once to OpenCV's fixed-point maps (1/32 texel) and wrapped
+    onto the tile with a bit mask (S is a power of two), so every lookup falls inside the tile;
+    ``origin_mm``, a point near the samples (the camera), keeps those int16 coordinates within
+    ±32767 texels (±1.3 m at 0.04 mm texels) of it. It does not change the result: the
+    reference is rounded to whole tile periods.
     """
 
     def __init__(self, tile: np.ndarray, texel_mm: float) -> None:
         if tile.ndim != 3 or tile.shape[0] != tile.shape[1] or tile.shape[2] > 4:
             raise ValueError(f"tile must be (S, S, C≤4), got {tile.shape}")
-        self._step = max(float(np.abs(tile).max()), 1e-12) / 127.0
-        self.tile = np.clip(np.round(tile / self._step) + 128, 0, 255).astype(np.uint8)
+        size = tile.shape[0]
+        if size < 2 or size & (size - 1) or size > 16384:
+            raise ValueError(f"tile size must be a power of two in 2..16384, got {size}")
+        self.step = max(float(np.abs(tile).max()), 1e-12) / 127.0
+        self.tile = np.clip(np.round(tile / self.step) + 128, 0, 255).astype(np.uint8)
         self.texel_mm = float(texel_mm)
-        self._offsets = ((0.0, 0.0), (317.0, 151.0), (611.0, 433.0))
+        # Fixed-point map entries are (x, y) int16 pairs, handled two at a time as one int32:
+        # mask both to the tile, add both offsets (no carry: each stays below 2¹⁵), mask again.
+        self._mask = np.int32((size - 1) | (size - 1) << 16)
+        self._offsets = tuple(np.int32(a | b << 16) for a, b in ((0, 0), (317, 151), (611, 433)))
 
-    def sample(self, points_mm: np.ndarray, normals: np.ndarray) -> np.ndarray:
-        """Tile channels (H, W, C) at points and unit normals given as component planes
+    def sample(
+        self, points_mm: np.ndarray, normals: np.ndarray, origin_mm: np.ndarray | None = None
+    ) -> np.ndarray:
+        """Tile channels (H, W, C) float32 at points and unit normals given as component planes
         (3, H, W): x, y, z in mm, and the normal's x, y, z."""
+        values = self.sample_codes(points_mm, normals, origin_mm).astype(np.float32)
+        values -= np.float32(128.0)
+        values *= np.float32(self.step)
+        return values
+
+    def sample_codes(
+        self, points_mm: np.ndarray, normals: np.ndarray, origin_mm: np.ndarray | None = None
+    ) -> np.ndarray:
+        """The tile's 8-bit codes (H, W, C) uint8 at points and unit normals (3, H, W)."""
         if points_mm.ndim != 3 or points_mm.shape[0] != 3:
             raise ValueError(f"points_mm must be (3, H, W), got {points_mm.shape}")
         scale = np.float32(1.0 / self.texel_mm)
+        period_mm = self.tile.shape[0] * self.texel_mm
+        origin = np.zeros(3) if origin_mm is None else np.asarray(origin_mm, dtype=np.float64)
+        shift = (np.round(origin / period_mm) * period_mm / self.texel_mm).astype(np.float32)
+        coords = [points_mm[k] * scale - shift[k] for k in range(3)]
+        # plane ⟂ x uses (y, z), plane ⟂ y uses (z, x), plane ⟂ z uses (x, y)
+        planes = []
+        for offset, (a, b) in zip(self._offsets, ((1, 2), (2, 0), (0, 1)), strict=True):
+            whole, fraction = cv2.convertMaps(coords[a], coords[b], cv2.CV_16SC2)
+            pairs = whole.view(np.int32)  # wrap onto the tile (two's complement: negatives too)
+            pairs &= self._mask
+            if offset:
+                pairs += offset
+                pairs &= self._mask
+            planes.append(
+                cv2.remap(self.tile, whole, fraction, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+            )
         weights = normals * normals
         weights *= weights  # blend weights ∝ n⁴: narrow transitions between the planes
-        coords = points_mm * scale
-        # plane ⟂ x uses (y, z), plane ⟂ y uses (z, x), plane ⟂ z uses (x, y)
-        planes = [
-            cv2.remap(
-                self.tile,
-                coords[a] + np.float32(self._offsets[axis][0]),
-                coords[b] + np.float32(self._offsets[axis][1]),
-                cv2.INTER_LINEAR,
-                borderMode=cv2.BORDER_WRAP,
-            )
-            for axis, (a, b) in enumerate(((1, 2), (2, 0), (0, 1)))
-        ]
         xy = cv2.blendLinear(planes[0], planes[1], weights[0], weights[1])
-        codes = cv2.blendLinear(xy, planes[2], weights[0] + weights[1], weights[2])
-        values = codes.astype(np.float32)
-        values -= np.float32(128.0)
-        values *= np.float32(self._step)
-        return values
+        return cv2.blendLinear(xy, planes[2], weights[0] + weights[1], weights[2])
 
 
 def value_noise(
