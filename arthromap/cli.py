@@ -16,7 +16,13 @@ from typing import Any
 from arthromap import __version__
 
 # Packages that add subcommands, in the order `--help` lists them.
-COMMAND_MODULES: tuple[str, ...] = ("hw.ndi.cli", "hw.endoscope.cli", "sync.cli")
+COMMAND_MODULES: tuple[str, ...] = (
+    "hw.ndi.cli",
+    "hw.endoscope.cli",
+    "sync.cli",
+    "capture.record_cli",
+    "capture.cli",
+)
 
 
 def command_group(subparsers: argparse._SubParsersAction, name: str, help: str) -> Any:

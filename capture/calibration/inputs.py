@@ -1,0 +1,266 @@
+"""Calibration inputs: folders of image pairs, their frame times, and tracker logs.
+
+A folder holds pairs either flat (``left_007.png`` beside ``right_007.png``: the text after
+``left``/``right`` pairs them) or as a recorded session (``left/000007.png``, ``right/...``).
+PNG and JPEG are read. For hand-eye, ``frames.csv`` in the folder gives each pair's host time:
+a ``t_ns`` column and either ``name`` (the pair's key, e.g. ``_007``) or ``index`` (the number
+in the file name). The tracker log is the CSV that ``arthromap tracker --csv`` writes.
+"""
+
+from __future__ import annotations
+
+import csv
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+from scipy.spatial.transform import Rotation, Slerp
+
+from capture.calibration.detect import Detection, Detector, Rejection, ViewFilter
+from capture.errors import CalibrationError
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+TRACKER_COLUMNS = (
+    "handle",
+    "t_ns",
+    "frame",
+    "status",
+    "port_status",
+    "system_status",
+    "qx",
+    "qy",
+    "qz",
+    "qw",
+    "tx_mm",
+    "ty_mm",
+    "tz_mm",
+    "error_mm",
+)
+
+
+@dataclass(frozen=True)
+class ImagePair:
+    """One stereo pair: `name` (its key), `left`/`right` uint8 BGR, `t_ns` host time if known."""
+
+    name: str
+    left: np.ndarray
+    right: np.ndarray
+    t_ns: int | None = None
+
+
+@dataclass(frozen=True)
+class StereoView:
+    name: str
+    left: Detection | Rejection
+    right: Detection | Rejection
+
+    @property
+    def usable(self) -> bool:
+        return isinstance(self.left, Detection) and isinstance(self.right, Detection)
+
+    @property
+    def reason(self) -> str | None:
+        """Why the pair is not usable (None if it is)."""
+        reasons = [
+            f"{eye}: {d.reason}"
+            for eye, d in (("left", self.left), ("right", self.right))
+            if isinstance(d, Rejection)
+        ]
+        return "; ".join(reasons) or None
+
+
+def _key(path: Path, prefix: str) -> str:
+    return path.stem[len(prefix) :] if path.stem.lower().startswith(prefix) else path.stem
+
+
+def _images(folder: Path, prefix: str) -> dict[str, Path]:
+    return {
+        _key(p, prefix): p
+        for p in sorted(folder.iterdir())
+        if p.suffix.lower() in IMAGE_SUFFIXES and p.stem.lower().startswith(prefix)
+    }
+
+
+def find_image_pairs(folder: str | Path) -> list[tuple[str, Path, Path]]:
+    """(key, left path, right path) of every pair in `folder`, sorted by key."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise CalibrationError(f"{folder}: not a folder of image pairs")
+    if (folder / "left").is_dir() and (folder / "right").is_dir():
+        lefts, rights = _images(folder / "left", ""), _images(folder / "right", "")
+    else:
+        lefts, rights = _images(folder, "left"), _images(folder, "right")
+    if not lefts and not rights:
+        raise CalibrationError(
+            f"{folder}: no images named left*.png|jpg / right*.png|jpg (or left/ and right/ "
+            "folders of them)"
+        )
+    unpaired = sorted(set(lefts) ^ set(rights))
+    if unpaired:
+        key = unpaired[0]
+        path = lefts.get(key) or rights.get(key)
+        raise CalibrationError(
+            f"{path}: has no partner image ({len(unpaired)} unpaired in {folder}); every left "
+            "image needs a right one with the same name after 'left'/'right'"
+        )
+    return [(key, lefts[key], rights[key]) for key in sorted(lefts)]
+
+
+def read_image(path: Path) -> np.ndarray:
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if image is None:
+        raise CalibrationError(f"{path}: unreadable image (not a PNG/JPEG, or truncated)")
+    return image
+
+
+def read_image_pairs(folder: str | Path) -> list[ImagePair]:
+    """Every pair in `folder`, checked to have one image size throughout."""
+    folder = Path(folder)
+    times = read_frame_times(folder)
+    pairs: list[ImagePair] = []
+    size: tuple[tuple[int, ...], Path] | None = None
+    for key, left_path, right_path in find_image_pairs(folder):
+        left, right = read_image(left_path), read_image(right_path)
+        for path, image in ((left_path, left), (right_path, right)):
+            if size is None:
+                size = (image.shape[:2], path)
+            elif image.shape[:2] != size[0]:
+                raise CalibrationError(
+                    f"{path}: image size {image.shape[1]}×{image.shape[0]} differs from "
+                    f"{size[1].name}'s {size[0][1]}×{size[0][0]}; all images must share one size"
+                )
+        pairs.append(ImagePair(key, left, right, _time_of(key, times)))
+    return pairs
+
+
+def read_frame_times(folder: Path) -> dict[str, int] | None:
+    """``frames.csv`` as {key or index: t_ns}, or None when there is none."""
+    path = folder / "frames.csv"
+    if not path.is_file():
+        return None
+    with path.open(newline="") as handle:
+        reader = csv.DictReader(handle)
+        columns = reader.fieldnames or []
+        if "t_ns" not in columns or not ({"name", "index"} & set(columns)):
+            raise CalibrationError(
+                f"{path}: needs a t_ns column and a name or index column, has {columns}"
+            )
+        times: dict[str, int] = {}
+        for line, row in enumerate(reader, start=2):
+            try:
+                key = row["name"] if "name" in columns else str(int(row["index"]))
+                times[key] = int(row["t_ns"])
+            except (TypeError, ValueError) as error:
+                raise CalibrationError(f"{path}:{line}: bad row {row} ({error})") from error
+    return times
+
+
+def _time_of(key: str, times: dict[str, int] | None) -> int | None:
+    if times is None:
+        return None
+    if key in times:
+        return times[key]
+    digits = re.sub(r"\D", "", key)
+    return times.get(str(int(digits))) if digits else None
+
+
+def detect_pairs(
+    pairs: list[ImagePair], detector: Detector
+) -> tuple[list[StereoView], tuple[int, int]]:
+    """Detect the board in every pair and drop duplicates; returns the views (usable or with a
+    reason) and the image size (width, height)."""
+    if not pairs:
+        raise CalibrationError("no image pairs to calibrate on")
+    height, width = pairs[0].left.shape[:2]
+    seen = ViewFilter(detector.config.duplicate_px)
+    views = []
+    for pair in pairs:
+        left, right = detector.detect(pair.left), detector.detect(pair.right)
+        if isinstance(left, Detection) and isinstance(right, Detection):
+            twin = seen.duplicate_of(left)
+            if twin is not None:
+                left = right = Rejection(f"duplicate of view {twin}")
+            else:
+                seen.keep(pair.name, left)
+        views.append(StereoView(pair.name, left, right))
+    return views, (width, height)
+
+
+# ---------------------------------------------------------------------- tracker log
+
+
+@dataclass(frozen=True)
+class TrackerLog:
+    """The valid samples of one tool: `t_ns` (N,) host times, sorted; `T_world_sensor` (N,4,4)."""
+
+    path: Path
+    handle: str
+    t_ns: np.ndarray
+    T_world_sensor: np.ndarray
+
+    def pose_at(self, t_ns: int, max_gap_ns: int = 60_000_000) -> np.ndarray | None:
+        """`T_world_sensor` at `t_ns`, interpolated (SLERP, linear) between the two samples
+        around it; None when there is no sample within `max_gap_ns` on both sides."""
+        i = int(np.searchsorted(self.t_ns, t_ns))
+        if i < len(self.t_ns) and self.t_ns[i] == t_ns:
+            return self.T_world_sensor[i].copy()
+        if i == 0 or i == len(self.t_ns):
+            return None
+        t0, t1 = self.t_ns[i - 1], self.t_ns[i]
+        if t1 - t0 > 2 * max_gap_ns or min(t_ns - t0, t1 - t_ns) > max_gap_ns:
+            return None
+        a = (t_ns - t0) / (t1 - t0)
+        rotations = Rotation.from_matrix(self.T_world_sensor[i - 1 : i + 1, :3, :3])
+        pose = np.eye(4)
+        pose[:3, :3] = Slerp([0.0, 1.0], rotations)([a]).as_matrix()[0]
+        pose[:3, 3] = (1 - a) * self.T_world_sensor[i - 1, :3, 3] + a * self.T_world_sensor[
+            i, :3, 3
+        ]
+        return pose
+
+
+def read_tracker_log(path: str | Path, handle: str | None = None) -> TrackerLog:
+    """The VALID samples of `handle` (hex, e.g. ``0A``; None: the log's only tool)."""
+    path = Path(path)
+    try:
+        with path.open(newline="") as stream:
+            rows = list(csv.DictReader(stream))
+            columns = list(rows[0]) if rows else []
+    except OSError as error:
+        raise CalibrationError(f"{path}: cannot read the tracker log ({error.strerror})") from error
+    missing = [
+        c
+        for c in ("handle", "t_ns", "status", "qx", "qy", "qz", "qw", "tx_mm", "ty_mm", "tz_mm")
+        if c not in columns
+    ]
+    if not rows or missing:
+        raise CalibrationError(
+            f"{path}: not a tracker log (missing columns {missing}; expected {TRACKER_COLUMNS})"
+        )
+    handles = sorted({row["handle"].upper() for row in rows})
+    if handle is None:
+        if len(handles) != 1:
+            raise CalibrationError(f"{path}: has tools {handles}: say which with --handle")
+        handle = handles[0]
+    handle = handle.upper()
+    if handle not in handles:
+        raise CalibrationError(f"{path}: no tool with handle {handle} (has {handles})")
+    times, poses = [], []
+    for line, row in enumerate(rows, start=2):
+        if row["handle"].upper() != handle or row["status"] != "VALID":
+            continue
+        try:
+            quat = [float(row[c]) for c in ("qx", "qy", "qz", "qw")]
+            pose = np.eye(4)
+            pose[:3, :3] = Rotation.from_quat(quat).as_matrix()
+            pose[:3, 3] = [float(row[c]) for c in ("tx_mm", "ty_mm", "tz_mm")]
+            times.append(int(row["t_ns"]))
+        except ValueError as error:
+            raise CalibrationError(f"{path}:{line}: bad sample ({error})") from error
+        poses.append(pose)
+    if not times:
+        raise CalibrationError(f"{path}: tool {handle} has no VALID samples")
+    order = np.argsort(times, kind="stable")
+    return TrackerLog(path, handle, np.asarray(times)[order], np.asarray(poses)[order])

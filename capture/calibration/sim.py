@@ -1,0 +1,161 @@
+"""Simulated calibration sessions with known truth: board views and tracker poses.
+
+A board sits still in the tracker's world; the camera sweeps in front of it along a
+`hw.sim.motion.TiltMotion` (tilting ±23° about two axes: a 46° spread, rolling, wandering and
+changing distance), and each view is rendered for both eyes of `hw.sim.camera.arthroscope_rig`
+through `hw.sim.targets`. The EM sensor rides on the camera (``T_world_sensor = T_world_cam @
+inv(T_sensor_cam)``) and is reported with Aurora-like noise: ``hw.ndi.sim_model``'s model and
+numbers (0.5 mm RMS 3D position, 0.3° RMS rotation angle, isotropic).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from capture.calibration.inputs import ImagePair
+from capture.calibration.targets import BoardConfig
+from hw.sim.camera import StereoRig, arthroscope_rig
+from hw.sim.motion import TiltMotion, make_pose
+
+# The same numbers as hw.sim.rig.RigConfig's defaults (sensor a few mm behind and beside the tip).
+SENSOR_ROTATION_DEG = (4.0, -7.0, 95.0)
+SENSOR_TRANSLATION_MM = (1.8, -2.4, -6.5)
+POSITION_NOISE_MM = 0.5  # hw.ndi.sim_model.ModelConfig.position_noise_mm
+ROTATION_NOISE_DEG = 0.3  # hw.ndi.sim_model.ModelConfig.rotation_noise_deg
+
+
+def default_T_sensor_cam() -> np.ndarray:
+    rotation = Rotation.from_euler("xyz", SENSOR_ROTATION_DEG, degrees=True)
+    return make_pose(rotation, np.array(SENSOR_TRANSLATION_MM))
+
+
+def default_T_world_board() -> np.ndarray:
+    """The board lying in the middle of an Aurora's field volume, facing the generator."""
+    return make_pose(
+        Rotation.from_euler("xyz", [180.0, 10.0, 30.0], degrees=True),
+        np.array([15.0, -20.0, -240.0]),
+    )
+
+
+@dataclass(frozen=True)
+class SimSession:
+    """Rendered `pairs` (calibration views) and `heldout` pairs (validation), with their truth:
+    `T_world_cam` per pair, the tracker's noisy `T_world_sensor` per pair, and the rig."""
+
+    board: BoardConfig
+    rig: StereoRig
+    T_sensor_cam: np.ndarray
+    T_world_board: np.ndarray
+    pairs: list[ImagePair]
+    T_world_cam: np.ndarray
+    T_world_sensor: np.ndarray
+    heldout: list[ImagePair]
+
+
+def noisy(
+    T_true: np.ndarray,
+    rng: np.random.Generator,
+    position_mm: float = POSITION_NOISE_MM,
+    rotation_deg: float = ROTATION_NOISE_DEG,
+) -> np.ndarray:
+    """Poses (N, 4, 4) with the tracker's noise: per-axis σ = RMS / √3 in position and in the
+    rotation vector, composed on the right as `hw.ndi.sim_model` does."""
+    T_true = np.asarray(T_true, dtype=np.float64).reshape(-1, 4, 4)
+    out = T_true.copy()
+    n = len(T_true)
+    out[:, :3, 3] += rng.normal(0.0, position_mm / np.sqrt(3), (n, 3))
+    wobble = Rotation.from_rotvec(rng.normal(0.0, np.radians(rotation_deg) / np.sqrt(3), (n, 3)))
+    out[:, :3, :3] = (Rotation.from_matrix(T_true[:, :3, :3]) * wobble).as_matrix()
+    return out
+
+
+def camera_path(board: BoardConfig, T_world_board: np.ndarray, tilt_rad: float = 0.4):
+    """The sweep in front of `board`: it fills about half the image at the mean distance and
+    wanders far enough for its corners to reach the image corners."""
+    target = board.sim_target()
+    cols, rows = board.squares
+    # ChArUco markers are small: come closer so that their bits stay resolvable
+    distance = (1.15 if board.kind == "checkerboard" else 0.9) * max(cols, rows) * board.square_mm
+    return TiltMotion(
+        T_world_board,
+        aim_mm=tuple(target.centre_mm[:2]),
+        distance_mm=distance,
+        distance_amplitude_mm=0.15 * distance,
+        tilt_amplitude_rad=(tilt_rad, tilt_rad),
+        wander_mm=(0.45 * distance, 0.45 * distance),
+    )
+
+
+def simulate(
+    board: BoardConfig,
+    n_views: int = 30,
+    n_heldout: int = 8,
+    seed: int = 0,
+    tilt_rad: float = 0.4,
+    rig: StereoRig | None = None,
+    T_sensor_cam: np.ndarray | None = None,
+    tracker_noise: tuple[float, float] = (POSITION_NOISE_MM, ROTATION_NOISE_DEG),
+) -> SimSession:
+    """Render `n_views` calibration pairs and `n_heldout` validation pairs (other poses)."""
+    rig = rig or arthroscope_rig()
+    T_sensor_cam = default_T_sensor_cam() if T_sensor_cam is None else T_sensor_cam
+    T_world_board = default_T_world_board()
+    target = board.sim_target()
+    motion = camera_path(board, T_world_board, tilt_rad)
+    rng = np.random.default_rng(seed)
+    candidates = np.arange(0.0, 600.0, 60.0 / max(n_views, 1)) + 0.37 * seed
+    held_candidates = candidates + 30.0 / max(n_views, 1) + 0.11
+    times = _in_view(board, rig, motion, T_world_board, candidates, n_views)
+    held_times = _in_view(board, rig, motion, T_world_board, held_candidates, n_heldout)
+    T_world_cam = motion.poses_at(times)
+
+    def render(poses: np.ndarray, t_s: np.ndarray, prefix: str) -> list[ImagePair]:
+        pairs = []
+        for i, (T, t) in enumerate(zip(poses, t_s, strict=True)):
+            T_left_board = np.linalg.inv(T) @ T_world_board
+            left, right = target.render_stereo(rig, T_left_board, rng)
+            t_ns = 1_000_000_000 + round(t * 1e9)
+            pairs.append(ImagePair(f"{prefix}{i:03d}", left.bgr, right.bgr, t_ns))
+        return pairs
+
+    pairs = render(T_world_cam, times, "_")
+    heldout = render(motion.poses_at(held_times), held_times, "_heldout")
+    T_world_sensor = noisy(T_world_cam @ np.linalg.inv(T_sensor_cam), rng, *tracker_noise)
+    return SimSession(
+        board, rig, T_sensor_cam, T_world_board, pairs, T_world_cam, T_world_sensor, heldout
+    )
+
+
+def _in_view(
+    board: BoardConfig,
+    rig: StereoRig,
+    motion: TiltMotion,
+    T_world_board: np.ndarray,
+    times: np.ndarray,
+    n: int,
+    margin_px: float = 8.0,
+) -> np.ndarray:
+    """The first `n` of `times` at which both eyes see every corner of the board."""
+    points = board.object_points()
+    kept = []
+    for t, T_world_cam in zip(times, motion.poses_at(times), strict=True):
+        T_left_board = np.linalg.inv(T_world_cam) @ T_world_board
+        inside = True
+        for eye, T in ((rig.left, T_left_board), (rig.right, rig.T_right_left @ T_left_board)):
+            cam = points @ T[:3, :3].T + T[:3, 3]
+            px = eye.project(cam) if np.all(cam[:, 2] > 0) else np.full((1, 2), -1.0)
+            inside &= bool(
+                np.all((px > margin_px) & (px < [eye.width - margin_px, eye.height - margin_px]))
+            )
+        if inside:
+            kept.append(t)
+        if len(kept) == n:
+            break
+    return np.asarray(kept)
+
+
+def rotation_error_deg(T_a: np.ndarray, T_b: np.ndarray) -> float:
+    return float(np.degrees(Rotation.from_matrix(T_a[:3, :3].T @ T_b[:3, :3]).magnitude()))

@@ -1,0 +1,223 @@
+"""`arthromap calibrate ...` through the real dispatcher, on folders and on the simulator."""
+
+from __future__ import annotations
+
+import shutil
+import struct
+
+import cv2
+import numpy as np
+import pytest
+
+from arthromap.cli import main
+from capture.calibration.files import read_handeye_yaml, read_stereo_yaml
+from capture.calibration.sim import rotation_error_deg
+from tests.calibration.conftest import CHARUCO, CHECKERBOARD
+
+
+def _folder(tmp_path, sim_folder, n):
+    folder = tmp_path / "in"
+    folder.mkdir()
+    for name in sorted(p.name for p in sim_folder.glob("left_*.png"))[:n]:
+        for eye in ("left", "right"):
+            other = name.replace("left", eye, 1)
+            shutil.copy(sim_folder / other, folder / other)
+    return folder
+
+
+def test_stereo_then_handeye_from_folders(tmp_path, sim_folder, session, capsys):
+    out = tmp_path / "stereo"
+    args = [
+        "calibrate",
+        "stereo",
+        "--images",
+        str(sim_folder),
+        "--board",
+        str(CHECKERBOARD),
+        "--out",
+        str(out),
+    ]
+    assert main(args) == 0
+    line = capsys.readouterr().out
+    assert line.startswith("stereo (pinhole): 30/30 views, RMS ") and "baseline 1.5" in line
+    assert sorted(p.name for p in out.iterdir()) == [
+        "left.yaml",
+        "report.png",
+        "right.yaml",
+        "stereo.yaml",
+        "summary.txt",
+        "views.csv",
+    ]
+    calibration, rect = read_stereo_yaml(out / "stereo.yaml")
+    assert calibration.K1.shape == (3, 3) and rect.size == (256, 256)
+    assert abs(calibration.baseline_mm - session.rig.baseline_mm) < 0.015
+    assert "distortion_model: plumb_bob" in (out / "left.yaml").read_text()
+    report = cv2.imread(str(out / "report.png"))
+    assert report is not None and report.shape[1] == 1040 and report.shape[0] > 900
+
+    handeye = tmp_path / "handeye"
+    args = [
+        "calibrate",
+        "handeye",
+        "--images",
+        str(sim_folder),
+        "--tracker",
+        str(sim_folder / "tracker.csv"),
+        "--handle",
+        "0a",
+        "--stereo",
+        str(out / "stereo.yaml"),
+        "--board",
+        str(CHECKERBOARD),
+        "--out",
+        str(handeye),
+    ]
+    assert main(args) == 0
+    assert "hand-eye (park + refinement, 30 views" in capsys.readouterr().out
+    T_sensor_cam = read_handeye_yaml(handeye / "handeye.yaml")
+    assert rotation_error_deg(T_sensor_cam, session.T_sensor_cam) <= 0.3
+    assert np.linalg.norm(T_sensor_cam[:3, 3] - session.T_sensor_cam[:3, 3]) <= 0.5
+
+
+def test_stereo_and_handeye_on_the_simulator(tmp_path, capsys):
+    args = [
+        "calibrate",
+        "stereo",
+        "--sim",
+        "--views",
+        "8",
+        "--heldout",
+        "2",
+        "--board",
+        str(CHARUCO),
+        "--out",
+        str(tmp_path / "s"),
+    ]
+    assert main(args) == 0
+    assert "truth: intrinsics within" in capsys.readouterr().out
+    args = [
+        "calibrate",
+        "handeye",
+        "--sim",
+        "--views",
+        "8",
+        "--stereo",
+        str(tmp_path / "s" / "stereo.yaml"),
+        "--board",
+        str(CHARUCO),
+        "--out",
+        str(tmp_path / "h"),
+    ]
+    assert main(args) == 0
+    assert "truth: within" in capsys.readouterr().out
+
+
+def _fails(capsys, args, message, out=None):
+    assert main(args) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and message in err, err
+    if out is not None:
+        assert not out.exists()
+        assert not [p for p in out.parent.iterdir() if p.name.startswith(f".{out.name}")]
+
+
+def _stereo(folder, out):
+    return [
+        "calibrate",
+        "stereo",
+        "--images",
+        str(folder),
+        "--board",
+        str(CHECKERBOARD),
+        "--out",
+        str(out),
+    ]
+
+
+def test_no_boards_found(tmp_path, capsys):
+    folder = tmp_path / "in"
+    folder.mkdir()
+    for name in ("left_0.png", "right_0.png", "left_1.png", "right_1.png"):
+        cv2.imwrite(str(folder / name), np.full((384, 384, 3), 90, np.uint8))
+    out = tmp_path / "out"
+    _fails(capsys, _stereo(folder, out), "no board found in any of the 2 pairs", out)
+
+
+def test_too_few_views(tmp_path, sim_folder, capsys):
+    out = tmp_path / "out"
+    _fails(capsys, _stereo(_folder(tmp_path, sim_folder, 3), out), "only 3 usable", out)
+
+
+def test_mismatched_sizes(tmp_path, sim_folder, capsys):
+    folder = _folder(tmp_path, sim_folder, 7)
+    cv2.imwrite(str(folder / "right_003.png"), np.zeros((200, 300, 3), np.uint8))
+    out = tmp_path / "out"
+    _fails(capsys, _stereo(folder, out), "right_003.png: image size 300×200 differs", out)
+
+
+def test_unreadable_and_unpaired_files(tmp_path, sim_folder, capsys):
+    folder = _folder(tmp_path, sim_folder, 7)
+    (folder / "left_002.png").write_bytes(b"not a png")
+    out = tmp_path / "out"
+    _fails(capsys, _stereo(folder, out), "left_002.png: unreadable image", out)
+    (folder / "left_002.png").unlink()
+    _fails(capsys, _stereo(folder, out), "right_002.png: has no partner image", out)
+    _fails(capsys, _stereo(tmp_path / "nowhere", out), "not a folder of image pairs", out)
+
+
+def test_existing_output_is_kept_unless_forced(tmp_path, sim_folder, capsys):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "keep.txt").write_text("x")
+    folder = _folder(tmp_path, sim_folder, 7)
+    _fails(capsys, _stereo(folder, out), "already exists and is not empty (use --force")
+    assert (out / "keep.txt").exists()
+    assert main([*_stereo(folder, out), "--force"]) == 0
+    assert (out / "stereo.yaml").exists() and not (out / "keep.txt").exists()
+
+
+def test_handeye_needs_times_and_a_matching_tracker(tmp_path, sim_folder, capsys):
+    folder = _folder(tmp_path, sim_folder, 7)
+    base = [
+        "calibrate",
+        "handeye",
+        "--images",
+        str(folder),
+        "--board",
+        str(CHECKERBOARD),
+        "--stereo",
+        str(tmp_path / "stereo.yaml"),
+        "--tracker",
+        str(sim_folder / "tracker.csv"),
+        "--out",
+        str(tmp_path / "h"),
+    ]
+    _fails(capsys, base, "has no time: add frames.csv")
+    shutil.copy(sim_folder / "frames.csv", folder / "frames.csv")
+    _fails(capsys, [*base, "--handle", "0B"], "no tool with handle 0B (has ['0A'])")
+    _fails(capsys, base, "stereo.yaml: no such stereo calibration file")
+    bad_log = tmp_path / "log.csv"
+    bad_log.write_text("a,b\n1,2\n")
+    base[base.index(str(sim_folder / "tracker.csv"))] = str(bad_log)
+    _fails(capsys, base, "not a tracker log (missing columns")
+
+
+def test_board_png_carries_its_dpi(tmp_path, capsys):
+    out = tmp_path / "board.png"
+    assert (
+        main(["calibrate", "board", "--board", str(CHARUCO), "--out", str(out), "--dpi", "300"])
+        == 0
+    )
+    assert "20.0 x" in capsys.readouterr().out
+    data = out.read_bytes()
+    at = data.index(b"pHYs")
+    assert struct.unpack(">IIB", data[at + 4 : at + 13]) == (11811, 11811, 1)
+    assert cv2.imread(str(out)).shape[1] == round(10 * 2.0 / 25.4 * 300)
+    _fails(capsys, ["calibrate", "board", "--out", str(tmp_path / "b.pdf")], "name it *.png")
+
+
+@pytest.mark.parametrize("command", ["stereo", "handeye", "board"])
+def test_calibrate_help_lists_the_commands(command, capsys):
+    with pytest.raises(SystemExit):
+        main(["calibrate", command, "--help"])
+    assert "--out" in capsys.readouterr().out
