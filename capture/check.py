@@ -1,0 +1,400 @@
+"""`arthromap dataset check` and `repair`: integrity of a recorded session, and finishing the
+index of one whose recorder was killed.
+
+`check_session` reads everything and names every problem by file (and line or field): missing
+or unreadable images, checksum mismatches, counts that disagree with the manifest, malformed
+rows, digests of the append-only files. A session that was not closed (state `recording`) or was
+interrupted is not a problem by itself (it is noted): its indexed frames must still all be good.
+
+`repair_session` rebuilds what a crash can leave unfinished, from the data on disk: torn last
+lines are cut, complete frames that never got their index row are indexed from the row each
+left PNG carries (in order, up to the first frame that is not complete), missing sync rows and
+checksums are added, poses.tum is rebuilt from sync.csv, temporary files are removed, and the
+manifest is rewritten (interrupted, with the counts found and what was repaired). Repair only
+appends to the index files; it never rewrites a frame.
+"""
+
+from __future__ import annotations
+
+import datetime
+import hashlib
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from capture import layout
+from capture.diskio import DiskIO
+from capture.manifest import Counts, FileDigest, Manifest, read_manifest, write_manifest
+from capture.session_errors import SessionFormatError, SessionUsageError
+from hw.endoscope.errors import EndoscopeReplayError
+from hw.endoscope.replay import FrameRecord, read_frames_csv
+
+APPEND_FILES = (layout.FRAMES_CSV, layout.SYNC_CSV, layout.POSES_TUM, layout.TRACKER_CSV,
+                layout.CHECKSUMS_CSV)  # fmt: skip
+
+
+@dataclass
+class CheckReport:
+    session: Path
+    problems: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+    frames: int = 0
+
+    @property
+    def ok(self) -> bool:
+        return not self.problems
+
+
+def _sha(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def check_session(path: str | Path) -> CheckReport:
+    session = Path(path)
+    report = CheckReport(session)
+    problem, note = report.problems.append, report.notes.append
+    if not session.is_dir():
+        problem(f"{session}: not a folder")
+        return report
+    manifest: Manifest | None = None
+    try:
+        manifest = read_manifest(session)
+    except SessionFormatError as exc:
+        problem(str(exc))
+    if manifest is not None and manifest.state != "complete":
+        note(f"{session}: state {manifest.state}"
+             + (f" ({manifest.reason})" if manifest.reason else "")
+             + ("; the recorder did not close: run `arthromap dataset repair`"
+                if manifest.state == "recording" else ""))  # fmt: skip
+    complete = manifest is not None and (manifest.state == "complete" or bool(manifest.repaired))
+    try:
+        records = read_frames_csv(session)
+    except EndoscopeReplayError as exc:
+        problem(str(exc))
+        records = []
+    report.frames = len(records)
+    try:
+        checksums = layout.read_checksums(session)
+    except SessionFormatError as exc:
+        problem(str(exc))
+        checksums = {}
+
+    def verify(rel: str, *, image: bool = True) -> np.ndarray | None:
+        file = session / rel
+        try:
+            data = file.read_bytes()
+        except FileNotFoundError:
+            problem(f"{file}: missing")
+            return None
+        except OSError as exc:
+            problem(f"{file}: cannot read: {exc}")
+            return None
+        row = checksums.get(rel)
+        if row is None:
+            problem(f"{file}: no checksum in {layout.CHECKSUMS_CSV}")
+        elif row.nbytes != len(data):
+            problem(f"{file}: {len(data)} bytes, the checksum row says {row.nbytes} (truncated?)")
+        elif row.sha256 != _sha(data):
+            problem(f"{file}: sha256 does not match {layout.CHECKSUMS_CSV} (corrupted)")
+        if not image:
+            return None
+        decoded = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+        if decoded is None:
+            problem(f"{file}: not a readable image")
+        return decoded
+
+    gt_eyes = (manifest.gt or {}).get("eyes", []) if manifest else []
+    for record in records:
+        images = [verify(f"{eye}/{record.index:06d}.png") for eye in layout.EYES]
+        if images[0] is not None and images[1] is not None and images[0].shape != images[1].shape:
+            problem(f"{session}: frame {record.index}: left {images[0].shape} and right "
+                    f"{images[1].shape} differ")  # fmt: skip
+        for eye in gt_eyes:
+            for kind in ("depth", "labels"):
+                rel = f"gt/{eye}/{kind}/{record.index:06d}.png"
+                if rel in checksums or (session / rel).exists():
+                    verify(rel)
+    indexed = {r.index for r in records}
+    orphans = sorted(
+        p.name for p in (session / "left").glob("[0-9]*.png") if int(p.stem) not in indexed
+    ) if (session / "left").is_dir() else []  # fmt: skip
+    if orphans:
+        note(f"{session / 'left'}: {len(orphans)} frames on disk not indexed ({orphans[0]} ...)"
+             "; `repair` indexes the complete ones")  # fmt: skip
+    temps = list(session.rglob(".*.tmp"))
+    if temps:
+        note(f"{session}: {len(temps)} temporary files left by a crash ({temps[0]})")
+    _check_sync(session, records, complete, report)
+    try:
+        tracker = layout.read_tracker_csv(session)
+    except SessionFormatError as exc:
+        problem(str(exc))
+        tracker = None
+    if manifest is None:
+        return report
+    for rel, digest in manifest.calibration.items():
+        _check_digest(session / layout.CALIBRATION_DIR / rel, digest, report)
+    if complete:
+        counts = manifest.counts
+        expected = {"frames": (counts.frames, len(records)),
+                    "dropped_frames": (counts.dropped_frames,
+                                       sum(r.dropped_before for r in records))}  # fmt: skip
+        if tracker is not None:
+            expected["tracker_samples"] = (counts.tracker_samples, len(tracker))
+        for name, (said, found) in expected.items():
+            if said != found:
+                problem(f"{session / layout.MANIFEST}: counts.{name} is {said}, found {found}")
+        for rel, digest in manifest.files.items():
+            _check_digest(session / rel, digest, report)
+        missing = sorted(set(APPEND_FILES) - set(manifest.files))
+        if missing:
+            problem(f"{session / layout.MANIFEST}: no digests for {missing}")
+    return report
+
+
+def _check_digest(file: Path, digest: FileDigest, report: CheckReport) -> None:
+    try:
+        data = file.read_bytes()
+    except OSError:
+        report.problems.append(f"{file}: missing or unreadable")
+        return
+    if len(data) != digest.bytes:
+        report.problems.append(f"{file}: {len(data)} bytes, the manifest says {digest.bytes}")
+    elif _sha(data) != digest.sha256:
+        report.problems.append(f"{file}: sha256 does not match the manifest (corrupted)")
+
+
+def _check_sync(session: Path, records: list[FrameRecord], complete: bool,
+                report: CheckReport) -> None:  # fmt: skip
+    try:
+        rows = layout.read_sync_csv(session)
+    except SessionFormatError as exc:
+        report.problems.append(str(exc))
+        return
+    frame_ids = [r.index for r in records]
+    sync_ids = [r.index for r in rows]
+    if sync_ids != frame_ids[: len(sync_ids)]:
+        report.problems.append(f"{session / layout.SYNC_CSV}: indices do not follow frames.csv")
+    elif len(sync_ids) < len(frame_ids):
+        message = (f"{session / layout.SYNC_CSV}: {len(frame_ids) - len(sync_ids)} frames have "
+                   "no sync row")  # fmt: skip
+        (report.problems if complete else report.notes).append(message)
+    ok = sum(r.T_world_cam is not None for r in rows)
+    tum = _tum_lines(session / layout.POSES_TUM, report)
+    if tum is not None and tum != ok and (complete or tum > ok):
+        report.problems.append(
+            f"{session / layout.POSES_TUM}: {tum} poses, sync.csv has {ok} frames with a pose"
+        )
+
+
+def _tum_lines(path: Path, report: CheckReport) -> int | None:
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        report.problems.append(f"{path}: missing or unreadable ({exc})")
+        return None
+    lines = text.splitlines(keepends=True)
+    if lines and not lines[-1].endswith("\n"):
+        lines = lines[:-1]
+    count = 0
+    for no, line in enumerate(lines, start=1):
+        if line.startswith("#") or not line.strip():
+            continue
+        fields = line.split()
+        try:
+            values = [float(v) for v in fields]
+        except ValueError:
+            values = []
+        if len(fields) != 8 or len(values) != 8 or not np.all(np.isfinite(values)):
+            report.problems.append(f"{path}: line {no} is not 't_s tx ty tz qx qy qz qw'")
+            return None
+        count += 1
+    return count
+
+
+# -- repair ---------------------------------------------------------------------------------------
+@dataclass
+class RepairReport:
+    session: Path
+    torn_lines_removed: list[str] = field(default_factory=list)
+    frames_indexed: int = 0
+    sync_rows_added: int = 0
+    checksums_added: int = 0
+    temp_files_removed: int = 0
+    stopped_at: str | None = None
+
+    def summary(self) -> str:
+        return (f"{self.session}: {self.frames_indexed} frames indexed, "
+                f"{self.sync_rows_added} sync rows and {self.checksums_added} checksums added, "
+                f"torn lines cut in {self.torn_lines_removed or 'no file'}, "
+                f"{self.temp_files_removed} temporary files removed"
+                + (f"; stopped at {self.stopped_at}" if self.stopped_at else ""))  # fmt: skip
+
+
+def _cut_torn_line(path: Path) -> bool:
+    if not path.exists():
+        return False
+    data = path.read_bytes()
+    if not data or data.endswith(b"\n"):
+        return False
+    os.truncate(path, data.rfind(b"\n") + 1)
+    return True
+
+
+def _frame_meta(png: bytes) -> dict | None:
+    text = layout.png_text(png)
+    if text is None:
+        return None
+    try:
+        meta = json.loads(text)
+    except ValueError:
+        return None
+    keys = {"index", "t_ns", "t_device_ns", "sequence", "dropped_before", "sync_t_ns", "reason",
+            "pose"}  # fmt: skip
+    return meta if isinstance(meta, dict) and keys <= set(meta) else None
+
+
+def repair_session(path: str | Path, disk: DiskIO | None = None) -> RepairReport:
+    """See the module docstring. Refuses a session that was closed cleanly."""
+    session = Path(path)
+    disk = disk or DiskIO()
+    report = RepairReport(session)
+    try:
+        manifest: Manifest | None = read_manifest(session)
+    except SessionFormatError:
+        manifest = None
+    if manifest is not None and manifest.state == "complete":
+        raise SessionUsageError(f"{session}: complete (closed cleanly); nothing to repair")
+    if not (session / layout.FRAMES_CSV).exists():
+        raise SessionFormatError(f"{session / layout.FRAMES_CSV}: missing; not a session")
+    for tmp in session.rglob(".*.tmp"):
+        tmp.unlink()
+        report.temp_files_removed += 1
+    for name in APPEND_FILES:
+        if _cut_torn_line(session / name):
+            report.torn_lines_removed.append(name)
+    try:
+        records = read_frames_csv(session)
+        sync_rows = layout.read_sync_csv(session)
+        checksums = layout.read_checksums(session)
+    except (EndoscopeReplayError, SessionFormatError) as exc:
+        raise SessionFormatError(f"cannot repair: {exc}") from exc
+    indexed = {r.index for r in records}
+    last = records[-1].index if records else -1
+    candidates = sorted(int(p.stem) for p in (session / "left").glob("[0-9]*.png")
+                        if p.stem.isdigit() and int(p.stem) > last)  # fmt: skip
+    new_frames: list[dict] = []
+    new_checksums: list[str] = []
+    for index in candidates:
+        files = {eye: session / eye / f"{index:06d}.png" for eye in layout.EYES}
+        if not all(f.exists() for f in files.values()):
+            report.stopped_at = f"frame {index}: an eye is missing"
+            break
+        data = {eye: f.read_bytes() for eye, f in files.items()}
+        meta = _frame_meta(data["left"])
+        if (
+            meta is None
+            or meta["index"] != index
+            or any(
+                cv2.imdecode(np.frombuffer(d, np.uint8), cv2.IMREAD_UNCHANGED) is None
+                for d in data.values()
+            )
+        ):
+            report.stopped_at = f"frame {index}: not complete or not readable"
+            break
+        for rel in [f"{eye}/{index:06d}.png" for eye in layout.EYES] + [
+            p.relative_to(session).as_posix() for p in (session / layout.GT_DIR).glob(
+                f"*/*/{index:06d}.png")
+        ]:  # fmt: skip
+            if rel not in checksums:
+                blob = (session / rel).read_bytes()
+                new_checksums.append(layout.checksum_line(rel, len(blob), _sha(blob)))
+        new_frames.append(meta)
+        indexed.add(index)
+    # rows for frames indexed but without sync rows (a crash between the two appends)
+    sync_ids = {r.index for r in sync_rows}
+    missing_sync = []
+    for record in records:
+        if record.index not in sync_ids:
+            meta = _frame_meta((session / "left" / f"{record.index:06d}.png").read_bytes())
+            if meta is None:
+                raise SessionFormatError(f"{session}: frame {record.index} has no sync row and "
+                                         "its PNG carries no frame row")  # fmt: skip
+            missing_sync.append(meta)
+    for name, lines in (
+        (layout.CHECKSUMS_CSV, new_checksums),
+        (layout.SYNC_CSV, [_sync(m) for m in missing_sync]),
+        (
+            layout.FRAMES_CSV,
+            [
+                layout.frame_line(
+                    m["index"], m["t_ns"], m["t_device_ns"], m["sequence"], m["dropped_before"]
+                )
+                for m in new_frames
+            ],
+        ),
+        (layout.SYNC_CSV, [_sync(m) for m in new_frames]),
+    ):
+        if lines:
+            fd = disk.open_existing_append(session / name)
+            try:
+                disk.write_all(fd, "".join(lines).encode())
+                disk.fsync(fd)
+            finally:
+                disk.close(fd)
+    report.frames_indexed = len(new_frames)
+    report.sync_rows_added = len(missing_sync) + len(new_frames)
+    report.checksums_added = len(new_checksums)
+    _rewrite_manifest(session, manifest, report, disk)
+    return report
+
+
+def _sync(meta: dict) -> str:
+    pose = None if meta["pose"] is None else layout.pose_from_fields(meta["pose"])
+    return layout.sync_line(meta["index"], meta["sync_t_ns"], meta["reason"], pose)
+
+
+def _rewrite_manifest(session: Path, manifest: Manifest | None, report: RepairReport,
+                      disk: DiskIO) -> None:  # fmt: skip
+    records = read_frames_csv(session)
+    rows = layout.read_sync_csv(session)
+    tum = "".join(layout.tum_line(r.t_ns, r.T_world_cam) for r in rows if r.T_world_cam is not None)
+    head = "# T_world_cam at each frame time: t_s tx ty tz qx qy qz qw (mm)\n"
+    disk.write_file_atomic(session / layout.POSES_TUM, (head + tum).encode())
+    tracker = layout.read_tracker_csv(session)
+    refused: dict[str, int] = {}
+    for r in rows:
+        if r.T_world_cam is None:
+            refused[r.reason] = refused.get(r.reason, 0) + 1
+    gt_frames = sum(any((session / layout.GT_DIR).glob(f"*/depth/{r.index:06d}.png"))
+                    for r in records)  # fmt: skip
+    counts = Counts(frames=len(records), tracker_samples=len(tracker),
+                    poses=sum(r.T_world_cam is not None for r in rows),
+                    dropped_frames=sum(r.dropped_before for r in records),
+                    gt_frames=gt_frames)  # fmt: skip
+    base = manifest or Manifest(reason="the manifest was unreadable; rebuilt by repair")
+    files = {}
+    for name in APPEND_FILES:
+        data = (session / name).read_bytes()
+        files[name] = FileDigest(len(data), _sha(data))
+    now = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="milliseconds")
+    reason = base.reason or "the recorder did not close (killed or crashed)"
+    repaired = {"utc": now, "frames_indexed": report.frames_indexed,
+                "sync_rows_added": report.sync_rows_added,
+                "checksums_added": report.checksums_added,
+                "torn_lines_removed": report.torn_lines_removed,
+                "temp_files_removed": report.temp_files_removed,
+                "stopped_at": report.stopped_at}  # fmt: skip
+    gt = base.gt
+    if gt is None and gt_frames:
+        gt = {"eyes": sorted(p.name for p in (session / "gt").iterdir()),
+              "depth_units_per_mm": 256}  # fmt: skip
+    write_manifest(session, base.with_(
+        state="interrupted", reason=reason, counts=counts, refused_poses=refused, files=files,
+        repaired=repaired, gt=gt,
+        t_stop_ns=int(records[-1].t_ns) if records else base.t_stop_ns,
+    ), disk)  # fmt: skip

@@ -1,0 +1,344 @@
+"""The recorded session's files, their row formats and strict readers (DESIGN.md §6).
+
+::
+
+    <session>/
+      session.json      manifest (capture.manifest), replaced atomically
+      calibration/      the calibration in use, copied (stereo YAML, hand-eye, time offset)
+      frames.csv        index,t_ns,t_device_ns,sequence,dropped_before    (hw.endoscope.replay)
+      left/NNNNNN.png   right/NNNNNN.png     raw BGR frames, lossless; each PNG carries its own
+                        frame row in a tEXt chunk, so that `repair` can re-index it
+      sync.csv          index,t_ns,reason,tx_mm,ty_mm,tz_mm,qx,qy,qz,qw — the synchronised
+                        T_world_cam of each frame at its common-clock time t_ns; empty pose
+                        fields when refused, `reason` says why (sync.interpolate.Refusal)
+      poses.tum         the OK rows of sync.csv as TUM: t_s tx ty tz qx qy qz qw (mm)
+      tracker.csv       every raw tracker sample (columns of hw.ndi.console.CSV_COLUMNS)
+      checksums.csv     path,bytes,sha256 of every image written (appended before its index row)
+      gt/<eye>/depth/NNNNNN.png  (uint16, `depth_units_per_mm` in the manifest; 0 = invalid)
+      gt/<eye>/labels/NNNNNN.png (uint8 classes)
+
+Appending is by whole lines: a crash can tear only the last line of a file, and every reader here
+ignores a last line without its newline (a torn line anywhere else is an error naming the file
+and line).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+import struct
+import zlib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from capture.session_errors import SessionFormatError
+from hw.endoscope.replay import COLUMNS as FRAME_COLUMNS
+from hw.endoscope.replay import FRAMES_CSV, image_path
+from hw.ndi.console import CSV_COLUMNS as TRACKER_COLUMNS
+from hw.ndi.sample import ToolSample
+
+MANIFEST = "session.json"
+CALIBRATION_DIR = "calibration"
+SYNC_CSV = "sync.csv"
+POSES_TUM = "poses.tum"
+TRACKER_CSV = "tracker.csv"
+CHECKSUMS_CSV = "checksums.csv"
+GT_DIR = "gt"
+EYES = ("left", "right")
+SYNC_COLUMNS = ("index", "t_ns", "reason", "tx_mm", "ty_mm", "tz_mm", "qx", "qy", "qz", "qw")
+CHECKSUM_COLUMNS = ("path", "bytes", "sha256")
+PNG_KEYWORD = b"arthromap-frame"
+
+__all__ = [
+    "CALIBRATION_DIR", "CHECKSUMS_CSV", "CHECKSUM_COLUMNS", "EYES", "FRAMES_CSV", "FRAME_COLUMNS",
+    "GT_DIR", "MANIFEST", "POSES_TUM", "SYNC_COLUMNS", "SYNC_CSV", "TRACKER_COLUMNS",
+    "TRACKER_CSV", "image_path",
+]  # fmt: skip
+
+
+def gt_path(session: Path, eye: str, kind: str, index: int) -> Path:
+    """``gt/<eye>/<kind>/NNNNNN.png`` (kind: depth or labels)."""
+    return Path(session) / GT_DIR / eye / kind / f"{index:06d}.png"
+
+
+# -- rows ---------------------------------------------------------------------------------------
+def frame_line(index: int, t_ns: int, t_device_ns: int, sequence: int, dropped: int) -> str:
+    return f"{int(index)},{int(t_ns)},{int(t_device_ns)},{int(sequence)},{int(dropped)}\n"
+
+
+def tracker_line(sample: ToolSample) -> str:
+    """One tracker.csv row, formatted as `arthromap tracker --csv` writes it."""
+    rotation = sample.rotation_xyzw or ("",) * 4
+    translation = sample.translation_mm or ("",) * 3
+    fields = [f"{sample.handle:02X}", sample.t_ns, sample.frame, sample.status.name,
+              f"{sample.port_status:08X}", f"{sample.system_status:04X}", *rotation,
+              *translation, "" if sample.error_mm is None else sample.error_mm]  # fmt: skip
+    return ",".join(str(v) for v in fields) + "\n"
+
+
+@dataclass(frozen=True, eq=False)
+class SyncRow:
+    """One row of sync.csv: frame `index`, common-clock `t_ns`, `reason` (OK or the refusal)
+    and `T_world_cam` (4×4, mm) or None."""
+
+    index: int
+    t_ns: int
+    reason: str
+    T_world_cam: np.ndarray | None
+
+
+def pose_fields(T: np.ndarray) -> tuple[float, ...]:
+    """(tx, ty, tz, qx, qy, qz, qw) of a 4×4 transform."""
+    from scipy.spatial.transform import Rotation
+
+    q = Rotation.from_matrix(np.asarray(T)[:3, :3]).as_quat()
+    return (*(float(v) for v in np.asarray(T)[:3, 3]), *(float(v) for v in q))
+
+
+def pose_from_fields(values: tuple[float, ...] | list[float]) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_quat(values[3:7]).as_matrix()
+    T[:3, 3] = values[:3]
+    return T
+
+
+def sync_line(index: int, t_ns: int, reason: str, T_world_cam: np.ndarray | None) -> str:
+    if T_world_cam is None:
+        return f"{int(index)},{int(t_ns)},{reason},,,,,,,\n"
+    values = pose_fields(T_world_cam)
+    return f"{int(index)},{int(t_ns)},{reason}," + ",".join(f"{v:.9g}" for v in values) + "\n"
+
+
+def tum_line(t_ns: int, T_world_cam: np.ndarray) -> str:
+    values = pose_fields(T_world_cam)
+    return (
+        f"{int(t_ns) // 10**9}.{int(t_ns) % 10**9:09d} "
+        + " ".join(f"{v:.9g}" for v in values)
+        + "\n"
+    )
+
+
+def checksum_line(relpath: str, nbytes: int, sha256: str) -> str:
+    return f"{relpath},{int(nbytes)},{sha256}\n"
+
+
+# -- strict readers -----------------------------------------------------------------------------
+def _complete_rows(path: Path, header: tuple[str, ...] | None) -> list[tuple[int, list[str]]]:
+    """(line number, fields) of every complete row; a torn last line is dropped."""
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError as exc:
+        raise SessionFormatError(f"{path}: missing") from exc
+    except OSError as exc:
+        raise SessionFormatError(f"{path}: cannot read: {exc}") from exc
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise SessionFormatError(f"{path}: not UTF-8 text ({exc})") from exc
+    lines = text.splitlines(keepends=True)
+    if lines and not lines[-1].endswith("\n"):
+        lines = lines[:-1]
+    if "\0" in text or "\r" in "".join(lines):
+        raise SessionFormatError(f"{path}: contains NUL or carriage-return characters")
+    rows = list(csv.reader(io.StringIO("".join(lines))))
+    numbered = list(enumerate(rows, start=1))
+    if header is None:
+        return numbered
+    if not numbered or tuple(numbered[0][1]) != header:
+        got = numbered[0][1] if numbered else "nothing"
+        raise SessionFormatError(f"{path}: header must be {','.join(header)}, got {got}")
+    out = numbered[1:]
+    for line_no, row in out:
+        if len(row) != len(header):
+            raise SessionFormatError(
+                f"{path}: line {line_no} has {len(row)} fields, expected {len(header)}"
+            )
+    return out
+
+
+def _int(path: Path, line_no: int, name: str, value: str) -> int:
+    try:
+        return int(value)
+    except ValueError as exc:
+        raise SessionFormatError(
+            f"{path}: line {line_no}, field {name}: {value!r} is not an integer"
+        ) from exc
+
+
+def _float(path: Path, line_no: int, name: str, value: str) -> float:
+    try:
+        number = float(value)
+    except ValueError as exc:
+        raise SessionFormatError(
+            f"{path}: line {line_no}, field {name}: {value!r} is not a number"
+        ) from exc
+    if not math.isfinite(number):
+        raise SessionFormatError(f"{path}: line {line_no}, field {name}: {value!r} not finite")
+    return number
+
+
+def read_sync_csv(session: Path) -> list[SyncRow]:
+    """The rows of sync.csv, checked (header, numbers, unit quaternions, increasing index)."""
+    path = Path(session) / SYNC_CSV
+    out: list[SyncRow] = []
+    for line_no, row in _complete_rows(path, SYNC_COLUMNS):
+        index = _int(path, line_no, "index", row[0])
+        t_ns = _int(path, line_no, "t_ns", row[1])
+        reason = row[2]
+        if not reason.replace("_", "").isalpha() or not reason.isupper():
+            raise SessionFormatError(f"{path}: line {line_no}, field reason: {reason!r}")
+        if out and index <= out[-1].index:
+            raise SessionFormatError(
+                f"{path}: line {line_no}, field index: {index} does not follow {out[-1].index}"
+            )
+        pose = None
+        if reason == "OK":
+            values = [
+                _float(path, line_no, n, v) for n, v in zip(SYNC_COLUMNS[3:], row[3:], strict=False)
+            ]
+            norm = math.sqrt(sum(v * v for v in values[3:]))
+            if not 0.99 < norm < 1.01:
+                raise SessionFormatError(
+                    f"{path}: line {line_no}: quaternion norm {norm:.4f} is not 1"
+                )
+            pose = pose_from_fields(values)
+        elif any(row[3:]):
+            raise SessionFormatError(f"{path}: line {line_no}: a refused row carries a pose")
+        out.append(SyncRow(index, t_ns, reason, pose))
+    return out
+
+
+@dataclass(frozen=True)
+class TrackerLog:
+    """tracker.csv as arrays: handle, t_ns, frame, valid (bool), and the pose fields (NaN when
+    not valid)."""
+
+    handle: np.ndarray
+    t_ns: np.ndarray
+    frame: np.ndarray
+    valid: np.ndarray
+    translation_mm: np.ndarray
+    rotation_xyzw: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.t_ns)
+
+
+def read_tracker_csv(session: Path) -> TrackerLog:
+    path = Path(session) / TRACKER_CSV
+    rows = _complete_rows(path, TRACKER_COLUMNS)
+    n = len(rows)
+    handle = np.zeros(n, np.int64)
+    t_ns = np.zeros(n, np.int64)
+    frame = np.zeros(n, np.int64)
+    valid = np.zeros(n, bool)
+    pose = np.full((n, 7), np.nan)
+    for i, (line_no, row) in enumerate(rows):
+        try:
+            handle[i] = int(row[0], 16)
+        except ValueError as exc:
+            raise SessionFormatError(f"{path}: line {line_no}, field handle: {row[0]!r}") from exc
+        t_ns[i] = _int(path, line_no, "t_ns", row[1])
+        frame[i] = _int(path, line_no, "frame", row[2])
+        if row[3] not in ("VALID", "MISSING", "DISABLED"):
+            raise SessionFormatError(f"{path}: line {line_no}, field status: {row[3]!r}")
+        valid[i] = row[3] == "VALID"
+        if valid[i]:
+            names = TRACKER_COLUMNS[6:13]
+            pose[i] = [_float(path, line_no, k, v) for k, v in zip(names, row[6:13], strict=False)]
+    return TrackerLog(handle, t_ns, frame, valid, pose[:, 4:7], pose[:, :4])
+
+
+@dataclass(frozen=True)
+class ChecksumRow:
+    path: str
+    nbytes: int
+    sha256: str
+
+
+def read_checksums(session: Path) -> dict[str, ChecksumRow]:
+    """checksums.csv by relative path (the last row of a path wins)."""
+    path = Path(session) / CHECKSUMS_CSV
+    out: dict[str, ChecksumRow] = {}
+    for line_no, row in _complete_rows(path, CHECKSUM_COLUMNS):
+        rel, nbytes, digest = row
+        check_relative(path, rel, f"line {line_no}")
+        if len(digest) != 64 or any(c not in "0123456789abcdef" for c in digest):
+            raise SessionFormatError(f"{path}: line {line_no}, field sha256: {digest!r}")
+        out[rel] = ChecksumRow(rel, _int(path, line_no, "bytes", nbytes), digest)
+    return out
+
+
+def check_relative(source: Path, rel: str, where: str) -> None:
+    """A path named by a session file must stay inside the session (DESIGN.md §10)."""
+    parts = Path(rel).parts
+    if not rel or Path(rel).is_absolute() or ".." in parts or "\\" in rel or "\0" in rel:
+        raise SessionFormatError(f"{source}: {where}: path {rel!r} leaves the session folder")
+
+
+# -- self-describing PNGs -----------------------------------------------------------------------
+def png_with_text(png: bytes, text: str) -> bytes:
+    """`png` with a tEXt chunk (keyword `PNG_KEYWORD`) inserted before IEND."""
+    if png[-12:-8] != b"\0\0\0\0" or png[-8:-4] != b"IEND":
+        raise ValueError("not a PNG ending in IEND")
+    data = PNG_KEYWORD + b"\0" + text.encode("latin-1")
+    chunk = struct.pack(">I", len(data)) + b"tEXt" + data
+    chunk += struct.pack(">I", zlib.crc32(b"tEXt" + data) & 0xFFFFFFFF)
+    return png[:-12] + chunk + png[-12:]
+
+
+def png_text(png: bytes) -> str | None:
+    """The text of our tEXt chunk in `png`, or None (no chunk, or not a well-formed PNG)."""
+    if png[:8] != b"\x89PNG\r\n\x1a\n":
+        return None
+    pos = 8
+    while pos + 12 <= len(png):
+        (length,) = struct.unpack(">I", png[pos : pos + 4])
+        kind = png[pos + 4 : pos + 8]
+        data = png[pos + 8 : pos + 8 + length]
+        if len(data) != length:
+            return None
+        if kind == b"tEXt" and data.startswith(PNG_KEYWORD + b"\0"):
+            (crc,) = struct.unpack(">I", png[pos + 8 + length : pos + 12 + length])
+            if crc != zlib.crc32(kind + data) & 0xFFFFFFFF:
+                return None
+            return data[len(PNG_KEYWORD) + 1 :].decode("latin-1")
+        if kind == b"IEND":
+            return None
+        pos += 12 + length
+    return None
+
+
+def _chunk(kind: bytes, data: bytes) -> bytes:
+    crc = zlib.crc32(kind + data) & 0xFFFFFFFF
+    return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", crc)
+
+
+def encode_png(image: np.ndarray, level: int = 1, text: str | None = None) -> bytes:
+    """A lossless PNG of a uint8 BGR (H, W, 3) or grey (H, W) image: filter "Sub" on every row
+    (numpy) and zlib at `level`, which releases the GIL, so writer threads scale with cores
+    (OpenCV's encoder holds it). `text` goes into our tEXt chunk. `cv2.imread` reads it back
+    as the same BGR array."""
+    if image.dtype != np.uint8 or image.ndim not in (2, 3):
+        raise ValueError(f"encode_png: uint8 (H, W[, 3]) expected, got {image.dtype} {image.shape}")
+    channels = 1 if image.ndim == 2 else image.shape[2]
+    if channels not in (1, 3):
+        raise ValueError(f"encode_png: 1 or 3 channels expected, got {channels}")
+    h, w = image.shape[:2]
+    rows = (image if channels == 1 else image[..., ::-1]).reshape(h, w * channels)
+    raw = np.empty((h, w * channels + 1), np.uint8)
+    raw[:, 0] = 1  # Sub: each byte minus the byte one pixel to the left
+    raw[:, 1 : 1 + channels] = rows[:, :channels]
+    np.subtract(rows[:, channels:], rows[:, :-channels], out=raw[:, 1 + channels :])
+    colour_type = 0 if channels == 1 else 2
+    out = b"\x89PNG\r\n\x1a\n" + _chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, colour_type,
+                                                              0, 0, 0))  # fmt: skip
+    out += _chunk(b"IDAT", zlib.compress(raw.tobytes(), level))
+    if text is not None:
+        out += _chunk(b"tEXt", PNG_KEYWORD + b"\0" + text.encode("latin-1"))
+    return out + _chunk(b"IEND", b"")

@@ -1,0 +1,150 @@
+"""`arthromap record` (a lab session into a crash-safe dataset), `arthromap dataset
+check|info|repair|export-tum` and `arthromap sim truth-calibration`.
+
+Only argparse at module level: the handlers import the work when they run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    from arthromap.cli import command_group
+
+    record = subparsers.add_parser(
+        "record", help="record a lab session (simulated rig) into a dataset folder",
+        description="Record frames, tracker samples and synchronised poses into a new folder.",
+    )  # fmt: skip
+    source = record.add_mutually_exclusive_group(required=True)
+    source.add_argument("--sim", action="store_true", help="the simulated rig")
+    record.add_argument("--seconds", type=float, default=10.0, help="simulated seconds (10)")
+    record.add_argument("--look", choices=("printed", "cadaver"), default="printed")
+    record.add_argument("--seed", type=int, default=0)
+    record.add_argument("--pace", choices=("render", "realtime"), default="render",
+                        help="render: every frame, as fast as the renderer can (default); "
+                        "realtime: 25 fps on the clock; frames the renderer misses are lost",
+                        )  # fmt: skip
+    record.add_argument("--calib", type=Path, required=True, help="calibration folder to use")
+    record.add_argument("--out", type=Path, required=True, help="new session folder")
+    record.add_argument("--no-fsync", action="store_true", help="skip fsync (not power-safe)")
+    record.set_defaults(handler=_record)
+
+    dataset = command_group(subparsers, "dataset", "check, summarise, repair recorded sessions")
+    check = dataset.add_parser("check", help="integrity: files, counts, checksums")
+    check.add_argument("session", type=Path)
+    check.set_defaults(handler=_check)
+    info = dataset.add_parser("info", help="duration, frames, drops, pose coverage, motion")
+    info.add_argument("session", type=Path)
+    info.add_argument("--plot", type=Path, metavar="PNG", help="trajectory and steps figure")
+    info.add_argument("--json", action="store_true", help="print JSON")
+    info.set_defaults(handler=_info)
+    repair = dataset.add_parser("repair", help="finish the index of an interrupted session")
+    repair.add_argument("session", type=Path)
+    repair.set_defaults(handler=_repair)
+    export = dataset.add_parser("export-tum", help="camera poses as a TUM file (for evo)")
+    export.add_argument("session", type=Path)
+    export.add_argument("out", type=Path)
+    export.set_defaults(handler=_export_tum)
+
+    sim = command_group(subparsers, "sim", "simulated devices")
+    truth = sim.add_parser("truth-calibration",
+                           help="write the simulated rig's true calibration folder")  # fmt: skip
+    truth.add_argument("--out", type=Path, required=True)
+    truth.set_defaults(handler=_truth_calibration)
+
+
+def _record(args: argparse.Namespace) -> int:
+    from capture.rig_record import record_simulated
+    from capture.session import RecorderConfig
+    from capture.session_errors import SessionError
+    from hw.sim.rig import RigConfig
+
+    rig_config = RigConfig(
+        look=args.look, seed=args.seed, realtime=args.pace == "realtime",
+        n_frames=round(args.seconds * 25.0), camera_queue_size=64, truth_history=256,
+        render_threads=1,  # leave a core to the tracker and the writers (2-core machines)
+    )  # fmt: skip
+    try:
+        recorder_config = RecorderConfig(durable=not args.no_fsync)
+        manifest = record_simulated(args.out, args.calib, rig_config=rig_config,
+                                    recorder_config=recorder_config)  # fmt: skip
+    except SessionError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    counts = manifest.counts
+    print(f"{args.out}: {manifest.state}; {counts.frames} frames, {counts.poses} poses, "
+          f"{counts.tracker_samples} tracker samples, {counts.dropped_frames} dropped, "
+          f"refused {manifest.refused_poses or 0}")  # fmt: skip
+    return 0 if manifest.state == "complete" else 1
+
+
+def _check(args: argparse.Namespace) -> int:
+    from capture.check import check_session
+
+    report = check_session(args.session)
+    for note in report.notes:
+        print(f"note: {note}")
+    for problem in report.problems:
+        print(f"PROBLEM: {problem}")
+    verdict = "OK" if report.ok else f"{len(report.problems)} problems"
+    print(f"{args.session}: {report.frames} frames checked: {verdict}")
+    return 0 if report.ok else 1
+
+
+def _info(args: argparse.Namespace) -> int:
+    from capture.dataset import Session, session_info
+    from capture.plot import plot_session
+    from capture.session_errors import SessionError
+
+    try:
+        session = Session(args.session)
+    except SessionError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    info = session_info(session)
+    if args.json:
+        print(json.dumps(info, indent=2))
+    else:
+        m = info["motion"]
+        print(f"{info['session']}: {info['state']}, {info['duration_s']:.2f} s, "
+              f"{info['frames']} frames ({info['fps']:.2f} fps), {info['dropped_frames']} dropped "
+              f"({100 * info['drop_rate']:.2f} %)\n"
+              f"  poses: {100 * info['pose_coverage']:.1f} % of frames; refused "
+              f"{info['refused_poses'] or 0}\n  tracker: {info['tracker']}\n"
+              f"  motion: path {m['path_mm']:.1f} mm, {m['mean_speed_mm_s']:.2f} mm/s; step "
+              f"{m['step_mm']['mean']:.3f} mm mean / {m['step_mm']['max']:.3f} max, "
+              f"{m['step_deg']['mean']:.3f}° mean / {m['step_deg']['max']:.3f}° max")  # fmt: skip
+    if args.plot:
+        print(f"plot: {plot_session(session, args.plot)}")
+    return 0
+
+
+def _repair(args: argparse.Namespace) -> int:
+    from capture.check import repair_session
+    from capture.session_errors import SessionError
+
+    try:
+        print(repair_session(args.session).summary())
+    except SessionError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _export_tum(args: argparse.Namespace) -> int:
+    from capture.dataset import export_tum
+
+    print(f"{args.out}: {export_tum(args.session, args.out)} poses")
+    return 0
+
+
+def _truth_calibration(args: argparse.Namespace) -> int:
+    from capture.calib_files import write_rig_truth
+    from hw.sim.rig import SimulatedRig
+
+    print(write_rig_truth(args.out, SimulatedRig().truth))
+    return 0

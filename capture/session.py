@@ -1,0 +1,625 @@
+"""The session recorder: raw frames, raw tracker samples and synchronised poses, crash-safe.
+
+Owner's view::
+
+    with SessionRecorder(out, T_sensor_cam, calibration_dir=calib, devices=...) as rec:
+        rec.add_sample(tool_sample)                  # every raw tracker sample (tracker.csv)
+        rec.add_synced(synced_frame, gt=truth)       # or add_frame(frame, t_ns, T_world_sensor)
+        print(format_status(rec.status()))
+    # leaving the block closes: complete, or interrupted with the reason of a failure
+
+Writing is off the capture path: `add_frame` only enqueues (a bounded queue, `queue_frames`
+deep); `writer_threads` threads encode PNGs (low compression), write each file under a
+temporary name, fsync and rename it, and then *commit* frames in index order: the checksum rows,
+an fsync of the image folders, then the frames.csv / sync.csv / poses.tum rows. So a row exists
+only for a frame whose files are complete on disk, and a SIGKILL (or, with `durable`, a power
+loss) at any instant leaves every indexed frame readable; a torn last line is ignored by every
+reader. Each left PNG also carries its own row (a tEXt chunk) so that `repair` can index frames
+whose row was never written.
+
+Back-pressure is visible (`status().queue_depth`); when the queue stays full for `block_s`
+`add_frame` raises `RecorderBehindError` rather than dropping a frame. A write error, a full
+disk (or less than `min_free_bytes` left) stops the recording: the error is kept, raised by the
+next `add_*` call and reported by `status()`, and `close()` marks the manifest interrupted with
+the reason. A recording never overwrites: `open()` refuses an existing, non-empty folder.
+
+Lifecycle: created --open()--> recording --close()--> closed (idempotent; safe half-opened).
+"""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import dataclasses
+import datetime
+import hashlib
+import json
+import queue
+import sys
+import threading
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from arthromap import __version__
+from capture import layout
+from capture.diskio import DiskIO
+from capture.manifest import Counts, FileDigest, Manifest, write_manifest
+from capture.session_errors import (
+    DiskWriteError,
+    RecorderBehindError,
+    SessionExistsError,
+    SessionUsageError,
+)
+from hw.endoscope.source import StereoFrame
+from hw.ndi.sample import ToolSample
+
+_JOIN_TIMEOUT_S = 60.0
+
+
+@dataclass(frozen=True)
+class RecorderConfig:
+    """Every setting of the recorder, with its default (saved in the manifest).
+
+    `writer_threads` encode and write frames; `queue_frames` frames may wait for them;
+    `add_frame` waits up to `block_s` on a full queue before refusing (`RecorderBehindError`).
+    `png_compression` 0-9 (1: fast, ~2× smaller than raw). `durable`: fsync files and folders
+    (power-loss safety); index files are fsynced every `sync_interval_s`, the manifest rewritten
+    every `manifest_interval_s`. The recording stops when less than `min_free_bytes` are free.
+    Ground truth is kept for `gt_eyes`, depth as uint16 PNG in 1/`depth_units_per_mm` mm.
+    """
+
+    writer_threads: int = 2
+    queue_frames: int = 32
+    block_s: float = 1.0
+    png_compression: int = 1
+    durable: bool = True
+    sync_interval_s: float = 1.0
+    manifest_interval_s: float = 2.0
+    min_free_bytes: int = 64 * 1024 * 1024
+    gt_eyes: tuple[str, ...] = ("left",)
+    depth_units_per_mm: int = 256
+
+    def __post_init__(self) -> None:
+        checks = {
+            "writer_threads": self.writer_threads >= 1,
+            "queue_frames": self.queue_frames >= 1,
+            "block_s": self.block_s >= 0,
+            "png_compression": 0 <= self.png_compression <= 9,
+            "sync_interval_s": self.sync_interval_s >= 0,
+            "manifest_interval_s": self.manifest_interval_s >= 0,
+            "min_free_bytes": self.min_free_bytes >= 0,
+            "gt_eyes": set(self.gt_eyes) <= set(layout.EYES),
+            "depth_units_per_mm": 1 <= self.depth_units_per_mm <= 1000,
+        }
+        for name, ok in checks.items():
+            if not ok:
+                raise SessionUsageError(f"RecorderConfig.{name}: bad value {getattr(self, name)!r}")
+
+    @classmethod
+    def from_dict(cls, values: Mapping[str, Any]) -> RecorderConfig:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise SessionUsageError(
+                f"RecorderConfig: unknown keys {unknown}; known {sorted(known)}"
+            )
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()
+        }
+
+
+@dataclass(frozen=True, eq=False)
+class GroundTruth:
+    """Ground-truth depth (float32 mm, 0 = invalid) and labels (uint8 classes) by eye."""
+
+    depth_mm: dict[str, np.ndarray] = field(default_factory=dict)
+    labels: dict[str, np.ndarray] = field(default_factory=dict)
+
+    @classmethod
+    def from_frame_truth(cls, truth: Any) -> GroundTruth:
+        """From the simulated endoscope's `FrameTruth`."""
+        return cls(
+            depth_mm={"left": truth.left_depth_mm, "right": truth.right_depth_mm},
+            labels={"left": truth.left_labels, "right": truth.right_labels},
+        )
+
+
+@dataclass(frozen=True)
+class RecorderStatus:
+    """A snapshot for the status line. `frames` are committed (indexed); `queue_depth` frames
+    wait for the writers; `behind` is set once the queue has been full; `failure` is the
+    message of the error that stopped the recording."""
+
+    elapsed_s: float
+    frames: int
+    fps: float
+    tracker_samples: int
+    tracker_hz: float
+    dropped: int
+    refused: int
+    queue_depth: int
+    queue_capacity: int
+    disk_free_bytes: int | None
+    behind: bool
+    failure: str | None
+
+
+def format_status(status: RecorderStatus) -> str:
+    free = "?" if status.disk_free_bytes is None else f"{status.disk_free_bytes / 2**30:.1f} GiB"
+    line = (
+        f"{status.elapsed_s:7.1f} s  frames {status.frames} ({status.fps:.1f} fps)  "
+        f"tracker {status.tracker_hz:.1f} Hz  drops {status.dropped}  refused {status.refused}  "
+        f"queue {status.queue_depth}/{status.queue_capacity}  disk {free} free"
+    )
+    if status.behind:
+        line += "  WRITERS BEHIND"
+    if status.failure:
+        line += f"  STOPPED: {status.failure}"
+    return line
+
+
+@dataclass(eq=False)
+class _Job:
+    index: int
+    frame: StereoFrame
+    t_ns: int
+    T_world_cam: np.ndarray | None
+    reason: str
+    gt: GroundTruth | None
+
+
+def _utc_now() -> str:
+    return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="milliseconds")
+
+
+class SessionRecorder:
+    """See the module docstring. `T_sensor_cam` (4×4, mm) is the hand-eye transform that turns
+    synchronised sensor poses into camera poses; `calibration_dir` is copied into the session."""
+
+    def __init__(
+        self,
+        path: str | Path,
+        T_sensor_cam: np.ndarray,
+        *,
+        config: RecorderConfig | None = None,
+        calibration_dir: str | Path | None = None,
+        devices: Mapping[str, Any] | None = None,
+        settings: Mapping[str, Any] | None = None,
+        disk: DiskIO | None = None,
+        clock: Callable[[], int] = time.monotonic_ns,
+    ) -> None:
+        T = np.asarray(T_sensor_cam, dtype=np.float64)
+        if T.shape != (4, 4) or not np.allclose(T[3], [0, 0, 0, 1]):
+            raise SessionUsageError(f"T_sensor_cam must be a 4×4 transform, got {T!r}")
+        self.path = Path(path)
+        self.T_sensor_cam = T
+        self.config = config or RecorderConfig()
+        self.calibration_dir = None if calibration_dir is None else Path(calibration_dir)
+        self.disk = disk or DiskIO(durable=self.config.durable)
+        self.clock = clock
+        self._devices = dict(devices or {})
+        self._settings = dict(settings or {})
+        self._state = "created"
+        self._queue: queue.Queue[_Job | None] = queue.Queue(self.config.queue_frames)
+        self._threads: list[threading.Thread] = []
+        self._fds: dict[str, int] = {}
+        self._commit_lock = threading.Lock()
+        self._tracker_lock = threading.Lock()
+        self._manifest_lock = threading.Lock()
+        self._done: dict[int, tuple[_Job, list[tuple[str, int, str]]]] = {}
+        self._next_index = 0
+        self._next_commit = 0
+        self._failure: BaseException | None = None
+        self._behind = False
+        self._manifest = Manifest()
+        self._counts = Counts()
+        self._refused: collections.Counter[str] = collections.Counter()
+        self._commit_times: collections.deque[int] = collections.deque(maxlen=64)
+        self._sample_times: collections.deque[int] = collections.deque(maxlen=128)
+        self._last_sync_ns = 0
+        self._last_manifest_ns = 0
+        self._last_free_ns = 0
+        self._free: int | None = None
+        self._lost_on_failure = 0
+        self._tracker_count = 0  # under _tracker_lock (frames' counts are under _commit_lock)
+        self._dirs: list[Path] = []
+
+    # -- lifecycle ----------------------------------------------------------------------------
+    def open(self) -> SessionRecorder:
+        if self._state != "created":
+            raise SessionUsageError(f"{self.path}: open() on a recorder that is {self._state}")
+        if self.path.exists() and (not self.path.is_dir() or any(self.path.iterdir())):
+            raise SessionExistsError(
+                f"{self.path}: exists and is not empty; a recording never overwrites a session"
+            )
+        self._state = "recording"
+        try:
+            self._create()
+        except OSError as exc:
+            self._state = "closed"
+            self._close_fds()
+            raise DiskWriteError(
+                f"{self.path}: cannot create the session: {exc}", exc.errno
+            ) from exc
+        except BaseException:
+            self._state = "closed"
+            self._close_fds()
+            raise
+        for i in range(self.config.writer_threads):
+            thread = threading.Thread(target=self._writer, name=f"session-writer-{i}")
+            thread.start()
+            self._threads.append(thread)
+        return self
+
+    def _create(self) -> None:
+        path = self.path
+        path.mkdir(parents=True, exist_ok=True)
+        self._dirs = [path / eye for eye in layout.EYES]
+        for eye in self.config.gt_eyes:
+            self._dirs += [
+                path / layout.GT_DIR / eye / "depth",
+                path / layout.GT_DIR / eye / "labels",
+            ]
+        for folder in self._dirs:
+            folder.mkdir(parents=True, exist_ok=False)
+        calibration = self._copy_calibration()
+        heads = {
+            layout.FRAMES_CSV: ",".join(layout.FRAME_COLUMNS),
+            layout.SYNC_CSV: ",".join(layout.SYNC_COLUMNS),
+            layout.POSES_TUM: "# T_world_cam at each frame time: t_s tx ty tz qx qy qz qw (mm)",
+            layout.TRACKER_CSV: ",".join(layout.TRACKER_COLUMNS),
+            layout.CHECKSUMS_CSV: ",".join(layout.CHECKSUM_COLUMNS),
+        }
+        for name, head in heads.items():
+            self._fds[name] = self.disk.open_append(path / name)
+            self.disk.write_all(self._fds[name], (head + "\n").encode())
+        now = self.clock()
+        self._manifest = Manifest(
+            software={"name": "arthromap", "version": __version__,
+                      "python": sys.version.split()[0], "opencv": cv2.__version__},
+            devices=self._devices,
+            settings={"recorder": self.config.as_dict(),
+                      "T_sensor_cam": self.T_sensor_cam.tolist(), **self._settings},
+            calibration_source=None if self.calibration_dir is None else str(self.calibration_dir),
+            calibration=calibration,
+            started_utc=_utc_now(),
+            t_start_ns=now,
+            image={"format": "png", "png_compression": self.config.png_compression,
+                   "color": "bgr8"},
+            gt=None,
+        )  # fmt: skip
+        self._last_manifest_ns = self._last_sync_ns = now
+        write_manifest(path, self._manifest, self.disk)
+
+    def _copy_calibration(self) -> dict[str, FileDigest]:
+        digests: dict[str, FileDigest] = {}
+        target = self.path / layout.CALIBRATION_DIR
+        target.mkdir()
+        if self.calibration_dir is None:
+            return digests
+        if not self.calibration_dir.is_dir():
+            raise SessionUsageError(f"{self.calibration_dir}: calibration folder not found")
+        for source in sorted(self.calibration_dir.rglob("*")):
+            if not source.is_file() or source.is_symlink():
+                continue
+            rel = source.relative_to(self.calibration_dir)
+            data = source.read_bytes()
+            (target / rel).parent.mkdir(parents=True, exist_ok=True)
+            self.disk.write_file_atomic(target / rel, data)
+            digests[rel.as_posix()] = FileDigest(len(data), hashlib.sha256(data).hexdigest())
+        self.disk.fsync_dir(target)
+        return digests
+
+    def close(self, reason: str | None = None) -> Manifest:
+        """Finish: wait for the writers, fsync, and write the final manifest — `complete`, or
+        `interrupted` with `reason` (or the failure's message). Idempotent."""
+        if self._state != "recording":
+            return self._manifest
+        self._state = "closing"
+        for _ in self._threads:
+            self._queue.put(None)
+        for thread in self._threads:
+            thread.join(_JOIN_TIMEOUT_S)
+        state, why = "complete", reason
+        if self._failure is not None:
+            state, why = "interrupted", str(self._failure)
+        elif reason is not None:
+            state = "interrupted"
+        files: dict[str, FileDigest] = {}
+        try:
+            for _name, fd in self._fds.items():
+                self.disk.fsync(fd)
+            self.disk.fsync_dir(self.path)
+        except OSError as exc:
+            state, why = "interrupted", why or f"fsync failed: {exc}"
+        self._close_fds()
+        if state == "complete":
+            files = {name: _digest(self.path / name) for name in _APPEND_FILES}
+        manifest = self._snapshot(state=state, reason=why, stopped_utc=_utc_now(),
+                                  t_stop_ns=self.clock(), files=files)  # fmt: skip
+        try:
+            with self._manifest_lock:
+                write_manifest(self.path, manifest, self.disk)
+        except OSError as exc:
+            self._state = "closed"
+            raise DiskWriteError(
+                f"{self.path}: the final manifest could not be written ({exc}); the frames are "
+                "kept: run `arthromap dataset repair` on it",
+                exc.errno,
+            ) from exc
+        self._manifest = manifest
+        self._state = "closed"
+        return manifest
+
+    def _close_fds(self) -> None:
+        fds, self._fds = self._fds, {}
+        for fd in fds.values():
+            with contextlib.suppress(OSError):
+                self.disk.close(fd)
+
+    def __enter__(self) -> SessionRecorder:
+        return self if self._state == "recording" else self.open()
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: object) -> None:  # fmt: skip
+        if exc is None or isinstance(exc, KeyboardInterrupt):
+            self.close()  # Ctrl-C is how a live recording ends
+        else:
+            self.close(reason=f"{type(exc).__name__}: {exc}")
+
+    @property
+    def failure(self) -> BaseException | None:
+        return self._failure
+
+    # -- producer side ------------------------------------------------------------------------
+    def _check_recording(self) -> None:
+        if self._failure is not None:
+            raise self._failure
+        if self._state != "recording":
+            raise SessionUsageError(f"{self.path}: the recorder is {self._state}")
+
+    def add_sample(self, sample: ToolSample) -> None:
+        """Append one raw tracker sample to tracker.csv (a line write: microseconds)."""
+        self._check_recording()
+        line = layout.tracker_line(sample).encode()
+        with self._tracker_lock:
+            try:
+                self.disk.write_all(self._fds[layout.TRACKER_CSV], line)
+            except OSError as exc:
+                message = f"{self.path / layout.TRACKER_CSV}: write failed: {exc}"
+                self._fail(DiskWriteError(message, exc.errno))
+                raise self._failure from exc  # type: ignore[misc]
+            self._tracker_count += 1
+            self._sample_times.append(sample.t_ns)
+
+    def add_frame(
+        self,
+        frame: StereoFrame,
+        t_ns: int | None = None,
+        T_world_sensor: np.ndarray | None = None,
+        reason: object = "OK",
+        gt: GroundTruth | None = None,
+    ) -> int:
+        """Queue one frame with its synchronised sensor pose at common-clock time `t_ns`
+        (None: the frame's receipt time) or None with the refusal `reason`; its index."""
+        self._check_recording()
+        reason_name = getattr(reason, "name", str(reason))
+        if T_world_sensor is None and reason_name == "OK":
+            raise SessionUsageError("add_frame: no pose, but reason is OK")
+        T_world_cam = None
+        if T_world_sensor is not None:
+            T_world_cam = np.asarray(T_world_sensor, dtype=np.float64) @ self.T_sensor_cam
+            reason_name = "OK"
+        job = _Job(self._next_index, frame, frame.t_ns if t_ns is None else int(t_ns),
+                   T_world_cam, reason_name, gt)  # fmt: skip
+        try:
+            self._queue.put(job, timeout=self.config.block_s)
+        except queue.Full:
+            self._behind = True
+            raise RecorderBehindError(
+                f"{self.path}: the disk cannot keep up: {self.config.queue_frames} frames have "
+                f"waited for the writers for {self.config.block_s} s (frame {job.index} refused)"
+            ) from None
+        if self._queue.qsize() >= self.config.queue_frames:
+            self._behind = True
+        self._next_index += 1
+        return job.index
+
+    def add_synced(self, synced: Any, gt: GroundTruth | None = None) -> int:
+        """Queue a `sync.synchronizer.SyncedFrame`."""
+        return self.add_frame(synced.frame, synced.t_ns, synced.T_world_sensor, synced.reason, gt)
+
+    # -- status -------------------------------------------------------------------------------
+    def status(self) -> RecorderStatus:
+        now = self.clock()
+        with self._commit_lock:
+            counts = self._counts_now()
+            times = list(self._commit_times)
+            refused = sum(self._refused.values())
+        samples = list(self._sample_times)
+        start = self._manifest.t_start_ns or now
+        return RecorderStatus(
+            elapsed_s=(now - start) / 1e9,
+            frames=counts.frames,
+            fps=_rate(times),
+            tracker_samples=counts.tracker_samples,
+            tracker_hz=_rate(samples),
+            dropped=counts.dropped_frames,
+            refused=refused,
+            queue_depth=self._queue.qsize(),
+            queue_capacity=self.config.queue_frames,
+            disk_free_bytes=self._free_bytes(now),
+            behind=self._behind,
+            failure=None if self._failure is None else str(self._failure),
+        )
+
+    def _free_bytes(self, now: int) -> int | None:
+        if now - self._last_free_ns >= 500_000_000 or self._free is None:
+            self._last_free_ns = now
+            try:
+                self._free = self.disk.free_bytes(self.path)
+            except OSError:
+                self._free = None
+        return self._free
+
+    # -- the writers --------------------------------------------------------------------------
+    def _fail(self, error: BaseException) -> None:
+        if self._failure is None:
+            self._failure = error
+
+    def _writer(self) -> None:
+        while True:
+            job = self._queue.get()
+            if job is None:
+                return
+            if self._failure is not None:
+                self._lost_on_failure += 1
+                continue
+            try:
+                files = self._write_files(job)
+                self._commit(job, files)
+            except OSError as exc:
+                self._fail(DiskWriteError(f"{self.path}: frame {job.index}: {exc}", exc.errno))
+            except BaseException as exc:  # a bug: stop the recording, surface it to the owner
+                self._fail(exc)
+
+    def _encode(self, image: np.ndarray) -> bytes:
+        ok, buffer = cv2.imencode(".png", image, [cv2.IMWRITE_PNG_COMPRESSION,
+                                                  self.config.png_compression])  # fmt: skip
+        if not ok:
+            raise SessionUsageError(f"PNG encoding failed for an image {image.shape} {image.dtype}")
+        return buffer.tobytes()
+
+    def _write_files(self, job: _Job) -> list[tuple[str, int, str]]:
+        frame = job.frame
+        meta = {
+            "index": job.index, "t_ns": frame.t_ns, "t_device_ns": frame.t_device_ns,
+            "sequence": frame.sequence, "dropped_before": frame.dropped_before,
+            "sync_t_ns": job.t_ns, "reason": job.reason,
+            "pose": None if job.T_world_cam is None else list(layout.pose_fields(job.T_world_cam)),
+        }  # fmt: skip
+        blobs: list[tuple[str, bytes]] = []
+        text = json.dumps(meta, separators=(",", ":"))
+        level = self.config.png_compression
+        for eye, image in (("left", frame.left), ("right", frame.right)):
+            png = layout.encode_png(np.ascontiguousarray(image), level, text)
+            blobs.append((f"{eye}/{job.index:06d}.png", png))
+        if job.gt is not None:
+            scale = self.config.depth_units_per_mm
+            for eye in self.config.gt_eyes:
+                depth = job.gt.depth_mm.get(eye)
+                if depth is not None:
+                    units = np.clip(np.nan_to_num(depth) * scale + 0.5, 0, 65535).astype(np.uint16)
+                    blobs.append((f"gt/{eye}/depth/{job.index:06d}.png", self._encode(units)))
+                labels = job.gt.labels.get(eye)
+                if labels is not None:
+                    labels_png = layout.encode_png(np.ascontiguousarray(labels, np.uint8), level)
+                    blobs.append((f"gt/{eye}/labels/{job.index:06d}.png", labels_png))
+        out = []
+        for rel, data in blobs:
+            self.disk.write_file_atomic(self.path / rel, data)
+            out.append((rel, len(data), hashlib.sha256(data).hexdigest()))
+        return out
+
+    def _commit(self, job: _Job, files: list[tuple[str, int, str]]) -> None:
+        with self._commit_lock:
+            self._done[job.index] = (job, files)
+            ready = []
+            while self._next_commit in self._done:
+                ready.append(self._done.pop(self._next_commit))
+                self._next_commit += 1
+            if not ready:
+                return
+            if self._failure is not None:
+                return
+            self._append_rows(ready)
+            now = self.clock()
+            if now - self._last_sync_ns >= self.config.sync_interval_s * 1e9:
+                self._last_sync_ns = now
+                for fd in self._fds.values():
+                    self.disk.fsync(fd)
+            free = self._free_bytes(now)
+            if free is not None and free < self.config.min_free_bytes:
+                limit = self.config.min_free_bytes / 2**20
+                raise OSError(28, f"only {free / 2**20:.0f} MiB left on the disk (the recording "
+                              f"stops below {limit:.0f} MiB)")  # fmt: skip
+            due = now - self._last_manifest_ns >= self.config.manifest_interval_s * 1e9
+            if due:
+                self._last_manifest_ns = now
+                snapshot = self._snapshot()
+        if due:
+            with self._manifest_lock:
+                if self._state == "recording":
+                    write_manifest(self.path, snapshot, self.disk)
+
+    def _append_rows(self, ready: list[tuple[_Job, list[tuple[str, int, str]]]]) -> None:
+        checksums = "".join(layout.checksum_line(*f) for _, files in ready for f in files)
+        self.disk.write_all(self._fds[layout.CHECKSUMS_CSV], checksums.encode())
+        for folder in self._dirs:  # the renamed files are durable before their rows
+            self.disk.fsync_dir(folder)
+        frames, syncs, tums = [], [], []
+        counts = self._counts
+        poses = dropped = gt_frames = 0
+        for job, files in ready:
+            f = job.frame
+            frames.append(layout.frame_line(job.index, f.t_ns, f.t_device_ns, f.sequence,
+                                            f.dropped_before))  # fmt: skip
+            syncs.append(layout.sync_line(job.index, job.t_ns, job.reason, job.T_world_cam))
+            if job.T_world_cam is not None:
+                tums.append(layout.tum_line(job.t_ns, job.T_world_cam))
+                poses += 1
+            else:
+                self._refused[job.reason] += 1
+            dropped += f.dropped_before
+            gt_frames += any(rel.startswith("gt/") for rel, _, _ in files)
+            self._commit_times.append(f.t_ns)
+        self.disk.write_all(self._fds[layout.FRAMES_CSV], "".join(frames).encode())
+        self.disk.write_all(self._fds[layout.SYNC_CSV], "".join(syncs).encode())
+        if tums:
+            self.disk.write_all(self._fds[layout.POSES_TUM], "".join(tums).encode())
+        self._counts = dataclasses.replace(
+            counts, frames=counts.frames + len(ready), poses=counts.poses + poses,
+            dropped_frames=counts.dropped_frames + dropped, gt_frames=counts.gt_frames + gt_frames,
+        )  # fmt: skip
+
+    def _counts_now(self) -> Counts:
+        with self._tracker_lock:
+            return dataclasses.replace(self._counts, tracker_samples=self._tracker_count)
+
+    def _snapshot(self, **changes: Any) -> Manifest:
+        gt = None
+        if self._counts.gt_frames:
+            gt = {"eyes": list(self.config.gt_eyes),
+                  "depth_units_per_mm": self.config.depth_units_per_mm}  # fmt: skip
+        settings = dict(self._manifest.settings)
+        if self._lost_on_failure:
+            settings["frames_lost_on_failure"] = self._lost_on_failure
+        return self._manifest.with_(counts=self._counts_now(), refused_poses=dict(self._refused),
+                                    gt=gt, settings=settings, **changes)  # fmt: skip
+
+
+_APPEND_FILES = (layout.FRAMES_CSV, layout.SYNC_CSV, layout.POSES_TUM, layout.TRACKER_CSV,
+                 layout.CHECKSUMS_CSV)  # fmt: skip
+
+
+def _digest(path: Path) -> FileDigest:
+    data = path.read_bytes()
+    return FileDigest(len(data), hashlib.sha256(data).hexdigest())
+
+
+def _rate(times_ns: list[int]) -> float:
+    if len(times_ns) < 2 or times_ns[-1] <= times_ns[0]:
+        return 0.0
+    return (len(times_ns) - 1) / ((times_ns[-1] - times_ns[0]) / 1e9)
+
+
+__all__ = ["GroundTruth", "RecorderConfig", "RecorderStatus", "SessionRecorder", "format_status"]

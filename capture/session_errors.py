@@ -1,0 +1,42 @@
+"""The errors of recording and reading sessions (a branch of `capture.CaptureError`).
+
+Two kinds, as elsewhere: the *data* is bad (`SessionFormatError`: a manifest, index or image
+that does not parse, naming the file, line and field) or the *disk* failed us
+(`DiskWriteError`, also an `OSError` with the errno; `RecorderBehindError` when the writers
+cannot keep up). Misuse of the API is a `SessionUsageError` (also a `ValueError`); refusing to
+overwrite a session is a `SessionExistsError` (also a `FileExistsError`).
+"""
+
+from __future__ import annotations
+
+from capture.errors import CaptureError
+
+
+class SessionError(CaptureError):
+    """Base of the session recorder's and reader's errors."""
+
+
+class SessionUsageError(SessionError, ValueError):
+    """The caller used the recorder or reader wrongly (bad argument, wrong state)."""
+
+
+class SessionExistsError(SessionError, FileExistsError):
+    """The output folder already holds something: a recording never overwrites."""
+
+
+class SessionFormatError(SessionError, ValueError):
+    """A session file is missing, unreadable or malformed (the message names file and field)."""
+
+
+class DiskWriteError(SessionError, OSError):
+    """Writing the session failed (disk full, I/O error, read-only folder): the recording
+    stops; what was written is kept."""
+
+    def __init__(self, message: str, errno: int | None = None) -> None:
+        super().__init__(message)
+        self.errno = errno
+
+
+class RecorderBehindError(SessionError):
+    """The writers could not keep up: the frame queue stayed full past the allowed wait.
+    Nothing was dropped silently: this frame was refused, and the owner must stop or slow."""

@@ -1,0 +1,134 @@
+"""The recorder: layout that ReplaySource plays, crash safety under SIGKILL, write failures."""
+
+from __future__ import annotations
+
+import errno
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from capture import layout
+from capture.check import check_session, repair_session
+from capture.diskio import DiskIO
+from capture.manifest import read_manifest
+from capture.session import RecorderConfig, format_status
+from capture.session_errors import DiskWriteError, SessionExistsError
+from hw.endoscope.replay import ReplaySource, read_frames_csv
+from tests.capture.support import T_world_cam, calibration, frame, record
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def replay_all(session: Path) -> list:
+    with ReplaySource(session, realtime=False, queue_size=1000) as source:
+        return list(source)
+
+
+def test_a_closed_session_replays_checks_and_says_complete(tmp_path):
+    calib = calibration(tmp_path / "calib")
+    rec = record(tmp_path / "s", 30, gt=True, calib=calib)
+    status = rec.status()
+    manifest = rec.close()
+    assert manifest.state == "complete" and manifest.counts.frames == 30
+    assert manifest.counts.poses == 30 - 4 and manifest.refused_poses == {"NO_SAMPLE_AFTER": 4}
+    assert manifest.counts.dropped_frames == 2 and manifest.counts.gt_frames == 30
+    assert set(manifest.calibration) == {"stereo.yaml", "handeye.yaml", "time_offset.yaml"}
+    assert "queue" in format_status(status) and "disk" in format_status(status)
+    frames = replay_all(tmp_path / "s")
+    assert [f.sequence for f in frames] == [frame(i).sequence for i in range(30)]
+    assert np.array_equal(frames[5].left, frame(5).left)  # lossless
+    report = check_session(tmp_path / "s")
+    assert report.ok, report.problems
+    rows = layout.read_sync_csv(tmp_path / "s")
+    assert np.allclose(rows[2].T_world_cam, T_world_cam(2), atol=1e-6)  # T_ws @ T_sensor_cam
+    assert read_manifest(tmp_path / "s") == manifest
+
+
+def test_never_overwrites(tmp_path):
+    record(tmp_path / "s", 2).close()
+    with pytest.raises(SessionExistsError):
+        record(tmp_path / "s", 2)
+
+
+class FullDisk(DiskIO):
+    """ENOSPC at the `os.write` layer once `budget` bytes are written."""
+
+    def __init__(self, budget: int) -> None:
+        super().__init__(durable=False)
+        self.budget = budget
+
+    def _write(self, fd, data):
+        if self.budget <= 0:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        n = min(len(data), self.budget)
+        self.budget -= n
+        return os.write(fd, data[:n])
+
+
+def test_disk_full_manifest_says_interrupted(tmp_path):
+    from capture.session import SessionRecorder
+    from tests.capture.support import T_SENSOR_CAM
+
+    disk = FullDisk(budget=2_500_000)
+    rec = SessionRecorder(tmp_path / "s", T_SENSOR_CAM, config=RecorderConfig(durable=False),
+                          disk=disk)  # fmt: skip
+    rec.open()
+    with pytest.raises(DiskWriteError):
+        for i in range(500):
+            rec.add_frame(frame(i), None, T_world_cam(i))
+            time.sleep(0.002)
+    assert "No space left" in format_status(rec.status())
+    disk.budget = 10**9  # space freed: the manifest can be written
+    manifest = rec.close()
+    assert manifest.state == "interrupted" and "No space left" in manifest.reason
+    frames = replay_all(tmp_path / "s")
+    assert 0 < len(frames) == manifest.counts.frames < 500
+    assert check_session(tmp_path / "s").ok
+
+
+def _kill_at_random(tmp_path: Path, run: int, durable: bool) -> Path:
+    out = tmp_path / f"run{run}"
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.Popen([sys.executable, "-m", "tests.capture.killed_recorder", str(out),
+                             "1" if durable else "0"], cwd=ROOT, env=env,
+                            stdout=subprocess.PIPE)  # fmt: skip
+    assert proc.stdout.readline().strip() == b"ready"
+    time.sleep(random.Random(run).uniform(0.3, 1.5))
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    return out
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("run", range(5))
+def test_sigkill_at_any_instant_leaves_every_indexed_frame_readable(tmp_path, run):
+    out = _kill_at_random(tmp_path, run, durable=run % 2 == 0)
+    records = read_frames_csv(out)
+    assert records, "the recorder was killed before indexing anything; lengthen the wait"
+    frames = replay_all(out)
+    assert len(frames) == len(records)
+    report = check_session(out)
+    assert report.ok, report.problems
+    assert read_manifest(out).state == "recording"
+    repaired = repair_session(out)
+    after = read_frames_csv(out)
+    assert len(after) == len(records) + repaired.frames_indexed
+    assert [r.index for r in after] == sorted({r.index for r in after})
+    report = check_session(out)
+    assert report.ok, report.problems
+    manifest = read_manifest(out)
+    assert manifest.state == "interrupted" and manifest.counts.frames == len(after)
+    assert len(replay_all(out)) == len(after)
+
+
+def test_a_folder_that_cannot_be_created_is_a_clear_error(tmp_path):
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(DiskWriteError, match="cannot create"):
+        record(tmp_path / "file" / "s", 1)
