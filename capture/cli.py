@@ -99,7 +99,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "board",
         help="write a printable board at true scale",
         description="Render the board of a config as a PNG at true scale for --dpi, with a "
-        "10 mm ruler to check the print (print at 100%%, no fit-to-page).",
+        "10 mm ruler to check the print (print at 100%, no fit-to-page).",
     )
     board.add_argument(
         "--board",
