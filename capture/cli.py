@@ -1,6 +1,6 @@
 """`arthromap calibrate stereo|handeye|board`. Only argparse is imported here; the handlers
-import OpenCV and the calibration code when they run. Live capture from the devices
-(``--device``) is not there yet: capture views into a folder and use ``--images``."""
+import OpenCV and the calibration code when they run. ``calibrate stereo`` also captures live
+(``--device`` V4L2, ``--sim-live``: `capture.calibration.live`); hand-eye reads folders."""
 
 from __future__ import annotations
 
@@ -27,7 +27,47 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     source.add_argument(
         "--images", type=Path, metavar="DIR", help="folder of left*.png|jpg / right*.png|jpg pairs"
     )
+    source.add_argument(
+        "--device",
+        action="append",
+        metavar="PATH",
+        help="capture live from a V4L2 stereo device; give it twice for the left and right eye",
+    )
+    source.add_argument(
+        "--sim-live",
+        action="store_true",
+        help="capture live from the simulated rig sweeping in front of the board",
+    )
     _common(stereo, "stereo")
+    live = stereo.add_argument_group(
+        "live capture (--device, --sim-live)",
+        "A candidate frame every --interval s goes through the detector (blurred, partial and "
+        "duplicate views are rejected, with the reason); capture stops at --views accepted "
+        "pairs or after --timeout s, saves them in OUT/views/ (left_NNN.png, right_NNN.png: "
+        "rerun with --images OUT/views) and calibrates as --images does.",
+    )
+    live.add_argument(
+        "--interval", type=float, default=0.5, metavar="S", help="seconds between candidates (0.5)"
+    )
+    live.add_argument(
+        "--timeout", type=float, default=180.0, metavar="S", help="give up after (180 s)"
+    )
+    live.add_argument(
+        "--format", choices=("MJPG", "YUYV"), default="MJPG", help="V4L2 pixel format (MJPG)"
+    )
+    live.add_argument(
+        "--size",
+        type=_size,
+        metavar="WxH",
+        help="V4L2 frame size (default: 384x384 per eye device, 768x384 for one stereo device)",
+    )
+    live.add_argument("--fps", type=float, default=25.0, help="camera frame rate (25)")
+    live.add_argument(
+        "--layout",
+        choices=("side-by-side", "top-bottom"),
+        default="side-by-side",
+        help="how one stereo device packs the eyes (side-by-side)",
+    )
     stereo.add_argument(
         "--model",
         choices=("pinhole", "rational", "fisheye"),
@@ -127,8 +167,18 @@ def _common(parser: argparse.ArgumentParser, what: str) -> None:
         help=f"folder for the {what} files (must be new or empty)",
     )
     parser.add_argument("--force", action="store_true", help="replace an existing --out")
-    parser.add_argument("--views", type=int, default=30, help="with --sim: views to render (30)")
-    parser.add_argument("--seed", type=int, default=0, help="with --sim: noise seed (0)")
+    parser.add_argument(
+        "--views", type=int, default=30, help="views to render (--sim) or to capture (30)"
+    )
+    parser.add_argument("--seed", type=int, default=0, help="simulator seed (0)")
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        width, height = (int(part) for part in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be WxH, e.g. 768x384, got {text!r}") from None
+    return width, height
 
 
 def _run_stereo(args: argparse.Namespace) -> int:

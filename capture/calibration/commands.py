@@ -19,6 +19,7 @@ import numpy as np
 from capture.calibration.detect import Detection, Detector
 from capture.calibration.files import (
     atomic_output_dir,
+    check_output_dir,
     read_stereo_yaml,
     write_camera_infos,
     write_handeye_yaml,
@@ -33,6 +34,7 @@ from capture.calibration.inputs import (
     read_image_pairs,
     read_tracker_log,
 )
+from capture.calibration.live import LiveCapture, capture_views, live_source, save_views
 from capture.calibration.rectify import Rectification, Rectifier, rectify, vertical_misalignment
 from capture.calibration.report import stereo_report
 from capture.calibration.sim import SimSession, rotation_error_deg, simulate
@@ -45,6 +47,8 @@ from capture.calibration.targets import (
     write_png_with_dpi,
 )
 from capture.errors import CalibrationError
+from hw.endoscope.syscalls import Syscalls
+from hw.sim.camera import StereoRig, arthroscope_rig
 
 DEFAULT_BOARD = EXAMPLE_DIR / "checkerboard_9x6_1.5mm.toml"
 
@@ -106,8 +110,7 @@ def stereo_from_pairs(
     )
 
 
-def truth_summary(session: SimSession, calibration: StereoCalibration) -> str:
-    rig = session.rig
+def truth_summary(rig: StereoRig, calibration: StereoCalibration) -> str:
     errors = []
     for eye, K in ((rig.left, calibration.K1), (rig.right, calibration.K2)):
         got = np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]])
@@ -167,17 +170,34 @@ def save_sim_folder(folder: Path, session: SimSession, handle: str = "0A") -> No
             )
 
 
-def run_stereo(args: argparse.Namespace) -> int:
+def run_stereo(args: argparse.Namespace, syscalls: Syscalls | None = None) -> int:
+    """`syscalls`: the kernel that ``--device`` goes through (tests pass a `FakeV4L2`)."""
     try:
         board = load_board(args.board or DEFAULT_BOARD)
-        session = None
+        session: SimSession | None = None
+        live: LiveCapture | None = None
+        rig = None
         if args.sim:
             session = simulate(board, args.views, args.heldout, args.seed)
-            pairs, heldout = session.pairs, session.heldout
-        else:
+            pairs, heldout, rig = session.pairs, session.heldout, session.rig
+        elif args.images is not None:
             if args.board is None:
                 raise CalibrationError("--images needs --board CONFIG (the printed board)")
             pairs, heldout = read_image_pairs(args.images), None
+        else:
+            if args.device and args.board is None:
+                raise CalibrationError("--device needs --board CONFIG (the printed board)")
+            check_output_dir(Path(args.out), args.force)  # before the capture, not after it
+            rig = arthroscope_rig() if args.sim_live else None
+            source = live_source(args, board, syscalls, rig)
+            live = capture_views(source, Detector(board), args.views, args.interval, args.timeout)
+            if live.timed_out:
+                print(
+                    f"warning: stopped after {live.elapsed_s:.0f} s with {len(live.pairs)} of "
+                    f"the {args.views} views asked for; calibrating on those",
+                    file=sys.stderr,
+                )
+            pairs, heldout = live.pairs, None
         outcome = stereo_from_pairs(
             pairs,
             board,
@@ -188,8 +208,8 @@ def run_stereo(args: argparse.Namespace) -> int:
             args.max_view_error,
         )
         summary = outcome.summary
-        if session is not None:
-            summary += "; " + truth_summary(session, outcome.calibration)
+        if rig is not None:
+            summary += "; " + truth_summary(rig, outcome.calibration)
         example = next((p for p in (heldout or pairs)), pairs[0])
         with atomic_output_dir(args.out, args.force) as tmp:
             write_stereo_yaml(tmp / "stereo.yaml", outcome.calibration, outcome.rectification)
@@ -201,6 +221,8 @@ def run_stereo(args: argparse.Namespace) -> int:
             )
             cv2.imwrite(str(tmp / "report.png"), report)
             (tmp / "summary.txt").write_text(summary + "\n")
+            if live is not None:
+                save_views(tmp / "views", live.pairs)
         if session is not None and args.save_views:
             save_sim_folder(Path(args.save_views), session)
     except CalibrationError as error:

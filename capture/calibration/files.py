@@ -29,13 +29,18 @@ from capture.errors import CalibrationError
 ROS_MODELS = {"pinhole": "plumb_bob", "rational": "rational_polynomial", "fisheye": "equidistant"}
 
 
+def check_output_dir(out: Path, force: bool = False) -> None:
+    """Raise if `out` may not be written: it exists, is not empty, and `force` is not given."""
+    if out.exists() and (not out.is_dir() or any(out.iterdir())) and not force:
+        raise CalibrationError(f"{out}: already exists and is not empty (use --force to replace)")
+
+
 @contextlib.contextmanager
 def atomic_output_dir(out: Path, force: bool = False) -> Iterator[Path]:
     """Yield a temporary folder that becomes `out` when the block succeeds. An existing,
     non-empty `out` is an error unless `force` (then it is replaced)."""
     out = Path(out)
-    if out.exists() and (not out.is_dir() or any(out.iterdir())) and not force:
-        raise CalibrationError(f"{out}: already exists and is not empty (use --force to replace)")
+    check_output_dir(out, force)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
     try:

@@ -6,6 +6,9 @@ changing distance), and each view is rendered for both eyes of `hw.sim.camera.ar
 through `hw.sim.targets`. The EM sensor rides on the camera (``T_world_sensor = T_world_cam @
 inv(T_sensor_cam)``) and is reported with Aurora-like noise: ``hw.ndi.sim_model``'s model and
 numbers (0.5 mm RMS 3D position, 0.3° RMS rotation angle, isotropic).
+
+`sim_live_source` is the same board and sweep as a live camera: a `hw.endoscope.sim.
+SimulatedEndoscope` whose renderer, `BoardRenderer`, draws the board for the pose of each frame.
 """
 
 from __future__ import annotations
@@ -17,8 +20,10 @@ from scipy.spatial.transform import Rotation
 
 from capture.calibration.inputs import ImagePair
 from capture.calibration.targets import BoardConfig
-from hw.sim.camera import StereoRig, arthroscope_rig
+from hw.endoscope.sim import SimulatedEndoscope
+from hw.sim.camera import PinholeCamera, StereoRig, arthroscope_rig
 from hw.sim.motion import TiltMotion, make_pose
+from hw.sim.targets import PlanarTarget
 
 # The same numbers as hw.sim.rig.RigConfig's defaults (sensor a few mm behind and beside the tip).
 SENSOR_ROTATION_DEG = (4.0, -7.0, 95.0)
@@ -159,3 +164,80 @@ def _in_view(
 
 def rotation_error_deg(T_a: np.ndarray, T_b: np.ndarray) -> float:
     return float(np.degrees(Rotation.from_matrix(T_a[:3, :3].T @ T_b[:3, :3]).magnitude()))
+
+
+# ---------------------------------------------------------------------- live
+
+
+@dataclass(frozen=True)
+class BoardEyeRender:
+    """One eye's view of the board: `bgr` (H, W, 3) uint8, `depth_mm` (H, W) float32 z-depth of
+    the printed area (0 elsewhere), `labels` (H, W) uint8 (1 on the printed area, 0 elsewhere)."""
+
+    bgr: np.ndarray
+    depth_mm: np.ndarray
+    labels: np.ndarray
+
+
+@dataclass(frozen=True)
+class BoardStereoRender:
+    left: BoardEyeRender
+    right: BoardEyeRender
+
+
+class BoardRenderer:
+    """A still board at `T_world_board` seen through `rig` (`hw.endoscope.sim.Renderer`):
+    `render(T_world_cam)` (the left eye's pose) draws both eyes with `PlanarTarget.render`,
+    the noise drawn from one generator seeded `seed`. Called from the source's capture thread
+    only (the generator is not shared)."""
+
+    def __init__(
+        self, target: PlanarTarget, rig: StereoRig, T_world_board: np.ndarray, seed: int = 0
+    ) -> None:
+        self.target = target
+        self.rig = rig
+        self.T_world_board = np.asarray(T_world_board, dtype=np.float64)
+        self._rng = np.random.default_rng(seed)
+
+    def render(self, T_world_cam: np.ndarray) -> BoardStereoRender:
+        T_left_board = np.linalg.inv(T_world_cam) @ self.T_world_board
+        left, right = self.target.render_stereo(self.rig, T_left_board, self._rng)
+        T_right_board = self.rig.T_right_left @ T_left_board
+        return BoardStereoRender(
+            self._eye(left.bgr, self.rig.left, T_left_board),
+            self._eye(right.bgr, self.rig.right, T_right_board),
+        )
+
+    def _eye(
+        self, bgr: np.ndarray, camera: PinholeCamera, T_cam_board: np.ndarray
+    ) -> BoardEyeRender:
+        T_board_cam = np.linalg.inv(T_cam_board)
+        rays_cam = camera.ray_directions()
+        rays = rays_cam @ T_board_cam[:3, :3].T
+        origin = T_board_cam[:3, 3]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = -origin[2] / rays[..., 2]
+        x, y = origin[0] + t * rays[..., 0], origin[1] + t * rays[..., 1]
+        width, height = self.target.size_mm
+        x0, y0 = self.target.origin_mm
+        on_board = (t > 0) & (x >= x0) & (x <= x0 + width) & (y >= y0) & (y <= y0 + height)
+        depth = np.where(on_board, t * rays_cam[..., 2], 0.0).astype(np.float32)
+        return BoardEyeRender(bgr, depth, on_board.astype(np.uint8))
+
+
+def sim_live_source(
+    board: BoardConfig,
+    fps: float = 25.0,
+    seed: int = 0,
+    tilt_rad: float = 0.4,
+    rig: StereoRig | None = None,
+    **kwargs: object,
+) -> SimulatedEndoscope:
+    """A live simulated camera sweeping in front of `board` (`camera_path`), in real time at
+    `fps`: frames the renderer is too slow for are lost, as from a real camera (`kwargs` go to
+    `SimulatedEndoscope`)."""
+    rig = rig or arthroscope_rig()
+    T_world_board = default_T_world_board()
+    renderer = BoardRenderer(board.sim_target(), rig, T_world_board, seed)
+    motion = camera_path(board, T_world_board, tilt_rad)
+    return SimulatedEndoscope(renderer, motion, fps, seed=seed, **kwargs)  # type: ignore[arg-type]
