@@ -14,8 +14,14 @@ uniformly, 5 % lost, 1 % 10–80 ms late, the counter wrapping) and a 25 fps cam
   30 s of linear speed with Aurora-like noise (0.5 mm) smoothed by 80 ms;
 - `frames_per_s`: offline synchroniser throughput (frames, with their tracker samples, per
   second of wall time on one core).
+- with ``--images``: `offset_err_ms_images`, the worst |estimated − true| offset over offsets
+  0–80 ms when the camera-side signal comes from the *rendered images* of the simulated rig
+  (knee phantom, camera sweeping at 30 mm/s, rendered as fast as possible; the Aurora sim read
+  by the real driver, its noise on): image flow against the sensor's body velocity
+  (`sync.offset`); `offset_sigma_ms_images` the mean reported uncertainty. Slow: rendering
+  runs at a few frames per second on 2 cores (``--image-seconds`` of camera time per offset).
 
-Usage: ``python bench/sync.py [--seconds 120]``.
+Usage: ``python bench/sync.py [--seconds 120] [--images [--image-seconds 20]]``.
 """
 
 from __future__ import annotations
@@ -121,13 +127,45 @@ def offset_figures(offsets_ms=(0.0, 20.0, 40.0, 60.0, 80.0)) -> dict:
     }
 
 
+def image_offset_figures(seconds: float, offsets_ms=(0.0, 20.0, 40.0, 60.0, 80.0)) -> dict:
+    from sync.offset import estimate_recording_offset, record_sim
+
+    errors, sigmas = [], []
+    for offset_ms in offsets_ms:
+        sim = record_sim(seconds, offset_ms)
+        est, _ = estimate_recording_offset(sim.recording)
+        errors.append(abs(est.offset_ns - sim.true_offset_ns) / 1e6)
+        sigmas.append(est.uncertainty_ns / 1e6)
+        print(json.dumps({"offset_ms": offset_ms, "error_ms": round(errors[-1], 4),
+                          "sigma_ms": round(sigmas[-1], 4)}), file=sys.stderr)  # fmt: skip
+    return {
+        "offset_err_ms_images": round(float(max(errors)), 4),
+        "offset_err_ms_images_mean": round(float(np.mean(errors)), 4),
+        "offset_sigma_ms_images": round(float(np.mean(sigmas)), 4),
+        "image_seconds": seconds,
+    }
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=120.0, help="simulated run length")
+    parser.add_argument(
+        "--images",
+        action="store_true",
+        help="also the image-based offset on the rendered rig (minutes)",
+    )
+    parser.add_argument(
+        "--image-seconds",
+        type=float,
+        default=20.0,
+        help="camera time recorded per offset with --images (default 20)",
+    )
     args = parser.parse_args()
     result = {"bench": "sync", "seconds": args.seconds}
     result.update(sync_figures(args.seconds))
     result.update(offset_figures())
+    if args.images:
+        result.update(image_offset_figures(args.image_seconds))
     print(json.dumps(result))
 
 

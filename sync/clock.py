@@ -98,7 +98,8 @@ class ClockSample:
 
 @dataclass(frozen=True)
 class ClockStats:
-    """A model's counters and figures. `drift_ppm`: fitted period against the nominal one.
+    """A model's counters and figures. `lost`: counter ticks skipped within segments (frames
+    the device made that never arrived: drops). `drift_ppm`: fitted period against the nominal one.
     `jitter_ns`: RMS of the receipt delays above the line over the recent window;
     `delay_p50_ns`, `delay_p95_ns`: their median and 95th percentile (late samples excluded)."""
 
@@ -109,6 +110,7 @@ class ClockStats:
     resets: int
     wraps: int
     clamped: int
+    lost: int
     period_ns: float
     drift_ppm: float
     jitter_ns: float
@@ -221,7 +223,7 @@ class ClockModel:
         self._late_run: list[tuple[int, int]] = []
         self._delays: deque[float] = deque(maxlen=self.window)
         self._counts = dict.fromkeys(
-            ("samples", "fitted", "duplicates", "late", "resets", "wraps", "clamped"), 0
+            ("samples", "fitted", "duplicates", "late", "resets", "wraps", "clamped", "lost"), 0
         )
         self._reset_points()
 
@@ -295,6 +297,7 @@ class ClockModel:
         return step
 
     def _advance(self, counter: int, unwrapped: int, t_receipt_ns: int) -> None:
+        self._counts["lost"] += max(0, unwrapped - self._last_unwrapped - 1)
         if self.modulus is not None and counter < self._last_raw:
             self._counts["wraps"] += 1
         self._last_raw, self._last_unwrapped, self._last_receipt = counter, unwrapped, t_receipt_ns
@@ -472,6 +475,45 @@ def filter_timestamps(
     return out
 
 
+def refit_offline(counters: np.ndarray, t_receipt_ns: np.ndarray, model: ClockModel) -> np.ndarray:
+    """Filtered times for a whole recording at once (int64): `model` finds the segments, the
+    unwrapped counters and which samples are fit (not late, not duplicates); then each segment
+    gets one lower-envelope line over all of its fitted samples, and every sample is mapped by
+    it (minus ``model.latency_ns``).
+
+    Offline only (it looks ahead): a constant drift is then fitted over the whole segment, so
+    the first seconds — where a causal model still leans on its prior — are as good as the
+    rest. The result stays strictly increasing within a segment."""
+    counters = np.asarray(counters)
+    t_receipt_ns = np.asarray(t_receipt_ns, dtype=np.int64)
+    if counters.shape != t_receipt_ns.shape or counters.ndim != 1:
+        raise ClockUsageError(
+            f"counters {counters.shape} and t_receipt_ns {t_receipt_ns.shape} must be equal 1-D"
+        )
+    n = len(counters)
+    segment = np.empty(n, np.int64)
+    unwrapped = np.empty(n, np.int64)
+    fitted = np.zeros(n, bool)
+    causal = np.empty(n, np.int64)
+    for i, (c, t) in enumerate(zip(counters.tolist(), t_receipt_ns.tolist(), strict=True)):
+        sample = model.update(c, t)
+        segment[i], unwrapped[i], causal[i] = sample.segment, sample.counter_unwrapped, sample.t_ns
+        fitted[i] = sample.event in (ClockEvent.FIT, ClockEvent.FIRST, ClockEvent.RESET)
+    out = causal.copy()
+    for seg in np.unique(segment):
+        rows = segment == seg
+        fit = rows & fitted
+        x, first = np.unique(unwrapped[fit], return_index=True)
+        if len(x) < 2:
+            continue
+        y = t_receipt_ns[fit][first]
+        x0, y0 = int(x[0]), int(y[0])
+        slope, intercept = lower_envelope_fit((x - x0).astype(float), (y - y0).astype(float))
+        line = y0 + np.round(intercept + slope * (unwrapped[rows] - x0)).astype(np.int64)
+        out[rows] = line - model.latency_ns
+    return out
+
+
 __all__ = [
     "ClockEvent",
     "ClockModel",
@@ -482,4 +524,5 @@ __all__ = [
     "filter_timestamps",
     "lower_envelope_fit",
     "ndi_clock",
+    "refit_offline",
 ]

@@ -126,15 +126,68 @@ def interpolate_poses(
 
 
 def _interpolate_pair(T0: np.ndarray, T1: np.ndarray, alpha: np.ndarray) -> np.ndarray:
-    R0 = Rotation.from_matrix(T0[:, :3, :3])
-    R1 = Rotation.from_matrix(T1[:, :3, :3])
-    delta = (R0.inv() * R1).as_rotvec()
-    R = R0 * Rotation.from_rotvec(alpha[:, None] * delta)
+    # SLERP on unit quaternions in plain numpy (scipy's Rotation costs ~0.5 ms per call, which
+    # is most of a frame's synchronisation): q(α) = q₀ · (q₀⁻¹ q₁)^α along the shorter arc.
+    q0 = _quat_from_matrix(T0[:, :3, :3])
+    q1 = _quat_from_matrix(T1[:, :3, :3])
+    rel = _quat_mul(q0 * np.array([-1.0, -1.0, -1.0, 1.0]), q1)
+    rel *= np.where(rel[:, 3:] < 0, -1.0, 1.0)  # the shorter way round
+    sin_half = np.linalg.norm(rel[:, :3], axis=1)
+    half = np.arctan2(sin_half, rel[:, 3])  # half the relative angle
+    small = sin_half < 1e-12
+    ratio = np.where(small, alpha, np.sin(alpha * half) / np.where(small, 1.0, sin_half))
+    step = np.concatenate([rel[:, :3] * ratio[:, None], np.cos(alpha * half)[:, None]], axis=1)
     pose = np.zeros((len(alpha), 4, 4))
-    pose[:, :3, :3] = R.as_matrix()
+    pose[:, :3, :3] = _matrix_from_quat(_quat_mul(q0, step))
     pose[:, :3, 3] = (1.0 - alpha)[:, None] * T0[:, :3, 3] + alpha[:, None] * T1[:, :3, 3]
     pose[:, 3, 3] = 1.0
     return pose
+
+
+def _quat_from_matrix(R: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) rotation matrices → (N, 4) unit quaternions (x, y, z, w), Shepperd's method:
+    the largest of the four candidates is computed from the diagonal, the others from it."""
+    m = R
+    trace = m[:, 0, 0] + m[:, 1, 1] + m[:, 2, 2]
+    choice = np.argmax(np.stack([m[:, 0, 0], m[:, 1, 1], m[:, 2, 2], trace], axis=1), axis=1)
+    q = np.empty((len(R), 4))
+    for k in range(4):
+        rows = np.flatnonzero(choice == k)
+        if not len(rows):
+            continue
+        a = m[rows]
+        if k == 3:
+            q[rows, 3] = 1.0 + trace[rows]
+            q[rows, 0] = a[:, 2, 1] - a[:, 1, 2]
+            q[rows, 1] = a[:, 0, 2] - a[:, 2, 0]
+            q[rows, 2] = a[:, 1, 0] - a[:, 0, 1]
+        else:
+            i, j, k2 = k, (k + 1) % 3, (k + 2) % 3
+            q[rows, i] = 1.0 - trace[rows] + 2.0 * a[:, i, i]
+            q[rows, j] = a[:, j, i] + a[:, i, j]
+            q[rows, k2] = a[:, k2, i] + a[:, i, k2]
+            q[rows, 3] = a[:, k2, j] - a[:, j, k2]
+    return q / np.linalg.norm(q, axis=1, keepdims=True)
+
+
+def _quat_mul(p: np.ndarray, q: np.ndarray) -> np.ndarray:
+    px, py, pz, pw = p.T
+    qx, qy, qz, qw = q.T
+    return np.stack([
+        pw * qx + px * qw + py * qz - pz * qy,
+        pw * qy - px * qz + py * qw + pz * qx,
+        pw * qz + px * qy - py * qx + pz * qw,
+        pw * qw - px * qx - py * qy - pz * qz,
+    ], axis=1)  # fmt: skip
+
+
+def _matrix_from_quat(q: np.ndarray) -> np.ndarray:
+    x, y, z, w = (q / np.linalg.norm(q, axis=1, keepdims=True)).T
+    return np.stack([
+        1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
+        2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
+        2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y),
+    ], axis=1).reshape(-1, 3, 3)  # fmt: skip
 
 
 def pose_at(
