@@ -58,16 +58,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _record(args: argparse.Namespace) -> int:
-    from capture.rig_record import record_simulated
+    from capture.rig_record import record_simulated, sim_rig_config
     from capture.session import RecorderConfig
     from capture.session_errors import SessionError
-    from hw.sim.rig import RigConfig
 
-    rig_config = RigConfig(
-        look=args.look, seed=args.seed, realtime=args.pace == "realtime",
-        n_frames=round(args.seconds * 25.0), camera_queue_size=64, truth_history=256,
-        render_threads=1,  # leave a core to the tracker and the writers (2-core machines)
-    )  # fmt: skip
+    rig_config = sim_rig_config(args.seconds, look=args.look, seed=args.seed,
+                                realtime=args.pace == "realtime")  # fmt: skip
     try:
         recorder_config = RecorderConfig(durable=not args.no_fsync)
         manifest = record_simulated(args.out, args.calib, rig_config=rig_config,

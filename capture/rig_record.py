@@ -10,6 +10,13 @@ up with are lost and counted); ``realtime=False`` renders every frame as fast as
 can while keeping the frames' times on the clock's grid, for renderers slower than real time
 (the ray-cast knee is ~0.3 s a pair on 2 cores): the tracker runs in real time meanwhile, and the
 synchroniser's buffer is sized to hold the tracker samples of the whole lag.
+
+Start order: the rig powers the tracker up, the driver connects and starts tracking, and only
+once its first sample has arrived (and gone to the synchroniser) is the camera switched on, so
+that no frame is exposed before the tracker's first sample (those could only be refused,
+NO_SAMPLE_BEFORE). Every frame still goes through the synchroniser and every refusal is
+counted. With ``rig_config.tracker_process`` the simulated Aurora runs in its own process, as
+a real device would, instead of competing with the driver and the renderer for the GIL.
 """
 
 from __future__ import annotations
@@ -26,9 +33,25 @@ from capture.calib_files import load_calibration
 from capture.manifest import Manifest
 from capture.session import GroundTruth, RecorderConfig, SessionRecorder, format_status
 from capture.session_errors import SessionFormatError
+from hw.ndi.errors import NdiTimeoutError
 from hw.ndi.tracker import Tracker
 from hw.sim.rig import RigConfig, SimulatedRig
 from sync.synchronizer import Synchronizer
+
+
+def sim_rig_config(
+    seconds: float, *, look: str = "printed", seed: int = 0, realtime: bool = False,
+    **overrides: Any,
+) -> RigConfig:  # fmt: skip
+    """The rig `arthromap record --sim` records: `seconds` of camera frames (25 fps), one
+    ray-casting thread (a core left to the tracker and the writers on 2-core machines), the
+    simulated Aurora in its own process; `overrides`: other `RigConfig` fields."""
+    values: dict[str, Any] = dict(
+        look=look, seed=seed, realtime=realtime, n_frames=round(seconds * 25.0),
+        camera_queue_size=64, truth_history=256, render_threads=1, tracker_process=True,
+    )  # fmt: skip
+    values.update(overrides)
+    return RigConfig(**values)
 
 
 def record_simulated(
@@ -40,8 +63,10 @@ def record_simulated(
     make_rig: Callable[[RigConfig], SimulatedRig] = SimulatedRig,
     status: TextIO | None = sys.stderr,
     status_every_s: float = 1.0,
+    first_sample_timeout_s: float = 10.0,
 ) -> Manifest:
-    """Record `rig_config.n_frames` camera frames of the simulated rig into `out`."""
+    """Record `rig_config.n_frames` camera frames of the simulated rig into `out`; the camera
+    starts once the tracker has delivered its first sample (within `first_sample_timeout_s`)."""
     if rig_config.n_frames is None:
         raise SessionFormatError("record_simulated: rig_config.n_frames must be set")
     calibration = load_calibration(calibration_dir)
@@ -92,11 +117,19 @@ def record_simulated(
 
     threads: list[threading.Thread] = []
     truths: dict[int, GroundTruth | None] = {}
+    rig.open(camera=False)
     with rig, recorder:
         tracker = Tracker(rig.tracker_path)
         try:
             tracker.connect()
             tracker.start()
+            first = tracker.get(timeout=first_sample_timeout_s)
+            if first is None:
+                raise NdiTimeoutError(f"the simulated tracker delivered no sample within "
+                                      f"{first_sample_timeout_s} s of TSTART")  # fmt: skip
+            recorder.add_sample(first)
+            synchronizer.on_sample(first)  # no frame is pending yet: nothing to release
+            rig.start_camera()
             threads = [threading.Thread(target=camera_reader, name="record-camera"),
                        threading.Thread(target=tracker_reader, args=(tracker,),
                                         name="record-tracker")]  # fmt: skip

@@ -51,7 +51,9 @@ def check_sim(
     from sync.synchronizer import Synchronizer
     from sync.synthetic import merge_by_arrival
 
-    config = RigConfig(position_noise_mm=0.0, rotation_noise_deg=0.0, motion="sweep")
+    config = RigConfig(
+        position_noise_mm=0.0, rotation_noise_deg=0.0, motion="sweep", tracker_process=True
+    )
     # timing, not images, is checked: a blank renderer keeps the camera on time on few cores
     rig = SimulatedRig(config, renderer=_BlankRenderer())
     received: list[ToolSample] = []

@@ -203,7 +203,8 @@ def record_sim(
     values = dict(realtime=False, n_frames=n, camera_queue_size=n, truth_history=n,
                   motion="sweep", speed_mm_s=speed_mm_s, seed=seed, drop_probability=0.0,
                   camera_latency_ns=camera_latency,
-                  tracker_latency_ns=camera_latency + round(offset_ms * 1e6))  # fmt: skip
+                  tracker_latency_ns=camera_latency + round(offset_ms * 1e6),
+                  tracker_process=True)  # fmt: skip
     values.update(config_overrides or {})
     rig = SimulatedRig(RigConfig(**values), renderer=renderer, trajectory=trajectory)  # type: ignore[arg-type]
     received: list = []

@@ -100,8 +100,9 @@ class ClockLog:
 class SimulatedEndoscope(StereoSource):
     """See the module docstring. `n_frames` ends the stream after that many sensor frames
     (delivered or dropped; None: endless). `t0_ns` is the first exposure on the host clock
-    (default: when opened). `host_clock` is the host clock (ns, ticking in real time; default
-    `time.monotonic_ns`): real-time pacing and receipt times read it."""
+    (default: when opened); `epoch_ns` the motion's time zero (default: `t0_ns`), for a camera
+    switched on after the scene started moving. `host_clock` is the host clock (ns, ticking in
+    real time; default `time.monotonic_ns`): real-time pacing and receipt times read it."""
 
     def __init__(
         self,
@@ -117,6 +118,7 @@ class SimulatedEndoscope(StereoSource):
         realtime: bool = True,
         n_frames: int | None = None,
         t0_ns: int | None = None,
+        epoch_ns: int | None = None,
         truth_history: int = 64,
         queue_size: int = 4,
         host_clock: Callable[[], int] = time.monotonic_ns,
@@ -144,6 +146,7 @@ class SimulatedEndoscope(StereoSource):
         self.realtime = realtime
         self.n_frames = n_frames
         self.t0_ns = t0_ns
+        self.epoch_ns = epoch_ns
         self.host_clock = host_clock
         self.overruns = 0
         jitter_seed, drop_seed = np.random.SeedSequence(seed).spawn(2)
@@ -234,7 +237,8 @@ class SimulatedEndoscope(StereoSource):
 
     def _render(self, k: int, t_exposure: int, t_device: int) -> StereoFrame:
         assert self.t0_ns is not None
-        T_world_cam = np.asarray(self.motion.pose_at((t_exposure - self.t0_ns) / 1e9))
+        epoch_ns = self.t0_ns if self.epoch_ns is None else self.epoch_ns
+        T_world_cam = np.asarray(self.motion.pose_at((t_exposure - epoch_ns) / 1e9))
         view = self.renderer.render(T_world_cam)
         sequence = k % _SEQ_MOD
         truth = FrameTruth(

@@ -95,7 +95,7 @@ class TrackerConfig:
     priority: str = "D"
     rom_files: tuple[Path, ...] = ()
     reply_timeout_s: float = 1.0
-    poll_timeout_s: float | None = None  # default: 4× the wire time of a reply, at least 0.1 s
+    poll_timeout_s: float | None = None  # default: 4× the wire time of a reply, at least 0.2 s
     pinit_timeout_s: float = 10.0
     reset_timeout_s: float = 15.0
     break_s: float = 0.3
@@ -643,7 +643,7 @@ class Tracker:
         if self.config.poll_timeout_s is not None:
             return self.config.poll_timeout_s
         reply_bytes = 12 + 70 * max(1, len(self.tools))  # TX; a BX reply is smaller
-        return max(0.1, 4 * reply_bytes * 10 / self._port().baudrate)
+        return max(0.2, 4 * reply_bytes * 10 / self._port().baudrate)
 
     def _take_strays(self) -> None:
         if self._pending_bytes():

@@ -168,3 +168,25 @@ class TiltMotion:
 
     def pose_at(self, t_s: float) -> np.ndarray:
         return self.poses_at(np.array([t_s]))[0]
+
+
+@dataclass(frozen=True, eq=False)
+class SensorMotion:
+    """A sensor rigidly fixed to a carrier, seen by a tracker `latency_ns` late:
+    ``T_world_sensor(t) = T_world_carrier(t − latency) @ inv(T_sensor_carrier)``.
+
+    With the camera trajectory as carrier and ``T_sensor_cam`` this is the EM sensor on the
+    endoscope tip; with the identity it is a plain tool delayed by the latency.
+    """
+
+    carrier: Motion
+    T_sensor_carrier: np.ndarray
+    latency_ns: int = 0
+
+    def poses_at(self, t_s: np.ndarray) -> np.ndarray:
+        t = np.atleast_1d(np.asarray(t_s, dtype=float)) - self.latency_ns / 1e9
+        T_carrier_sensor = np.linalg.inv(self.T_sensor_carrier)
+        return np.asarray(self.carrier.poses_at(t)) @ T_carrier_sensor
+
+    def pose_at(self, t_s: float) -> np.ndarray:
+        return self.poses_at(np.array([t_s]))[0]

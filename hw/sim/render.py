@@ -29,7 +29,7 @@ from hw.sim.camera import StereoRig
 from hw.sim.phantom import Phantom
 
 _MISS_T_MM = np.float32(1e4)  # where missed rays are parked for shading (lit by nothing)
-_RAYS_PER_CAST = 16_384  # ~3 ms of Embree per call on this CPU: see StereoRenderer.__init__
+_RAYS_PER_CAST = 4_096  # ~1 ms of Embree per call, GIL held: see StereoRenderer.__init__
 
 
 @dataclass(frozen=True)
@@ -139,7 +139,8 @@ class StereoRenderer:
         self._rays = np.empty((len(self._rays_cam), 6), dtype=np.float32)
         # Cast in chunks: `cast_rays` holds the interpreter lock for the whole call, and a
         # whole stereo pair (~60 ms of CPU) would starve the process's other threads (the
-        # tracker driver polls every 12.5 ms). A chunk costs a few milliseconds.
+        # tracker driver polls every 12.5 ms). A chunk costs about a millisecond (a thread
+        # preempted by a busy machine while holding the lock holds it longer: keep it short).
         bounds = range(0, len(self._rays), _RAYS_PER_CAST)
         self._ray_chunks = [
             (start, o3d.core.Tensor.from_numpy(self._rays[start : start + _RAYS_PER_CAST]))
@@ -152,6 +153,12 @@ class StereoRenderer:
         codes = np.arange(65536, dtype=np.float64) / 65535.0
         srgb = np.where(codes <= 0.0031308, 12.92 * codes, 1.055 * codes ** (1 / 2.4) - 0.055)
         self._tone = np.round(255.0 * srgb).astype(np.uint8)
+
+    def prepare(self) -> None:
+        """Build the ray-casting acceleration structure now: the first cast does it (a few
+        hundred ms holding the interpreter lock), which would otherwise stall the process's
+        other threads at the first frame. Idempotent and cheap afterwards."""
+        self._scene.cast_rays(self._ray_chunks[0][1][:1], self._threads)
 
     def render(self, T_world_cam: np.ndarray, exposure: float = 1.0) -> RenderedStereo:
         """Both eyes with the left camera at ``T_world_cam`` (4×4, mm); ``exposure`` scales the

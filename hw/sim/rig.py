@@ -34,6 +34,19 @@ time, never by arrival order. A source queue drops its oldest frame when the con
 behind (counted in `dropped_before`); to keep every frame of a fast-as-possible run, set
 ``camera_queue_size`` to ``n_frames``.
 
+**The tracker in its own process.** With ``tracker_process=True`` the simulated Aurora runs in
+a child process (`hw.ndi.sim_process.AuroraProcess`), as a real device runs on its own
+firmware: in one process its service thread, the driver's reader and the renderer share the
+GIL and the tracker falls behind its 40 Hz. The child serves the same measurements (same model
+config, seed and power-up time ``t0`` on the system-wide monotonic clock) and the rig computes
+the tracker truth in this process. In-process (the default) keeps the `SimulatedAurora` object
+itself at hand, for tests that reach into it.
+
+**Camera start.** `open(camera=False)` powers the tracker up at ``t0`` and leaves the camera
+off; `start_camera()` switches it on later (its first exposure then, the motion's time zero
+still ``t0``), so that a recorder can connect the tracker and see it deliver before the first
+frame is exposed: frames before the tracker's first sample cannot get a pose.
+
 Ground truth for scoring: `truth` (`RigTruth`: ``T_sensor_cam``, the stereo calibration, the
 latencies and the camera clock), `T_world_cam(t_ns)` at any time, `camera_frame(sequence)` (true
 exposure time and pose of every camera frame, delivered or not; depth and labels of recent
@@ -56,8 +69,9 @@ from hw.endoscope.sim import ClockLog, DeviceClock, Renderer, SimulatedEndoscope
 from hw.ndi.replies import HandleRecord
 from hw.ndi.sim import FaultRates, SimulatedAurora
 from hw.ndi.sim_model import FIRST_HANDLE, FRAME_PERIOD_NS, ModelConfig, SimTool, default_tools
+from hw.ndi.sim_process import AuroraProcess
 from hw.sim.camera import StereoRig, arthroscope_rig
-from hw.sim.motion import Motion, SweepMotion, make_pose
+from hw.sim.motion import Motion, SensorMotion, SweepMotion, make_pose
 from hw.sim.phantom import LOOKS, Look, Phantom, knee_phantom
 from hw.sim.render import StereoRenderer
 
@@ -88,7 +102,8 @@ class RigConfig:
     Aurora-like noise `position_noise_mm` (RMS 3D) and `rotation_noise_deg` (RMS angle), 0 for
     exact poses; `sensor_missing_probability` per frame; `extra_tools` more tools sweeping
     through the field (`hw.ndi.sim_model.default_tools`); `tracker_faults` as
-    `FaultRates.parse` reads them (``"crc=0.01,split=0.05"``; empty: none).
+    `FaultRates.parse` reads them (``"crc=0.01,split=0.05"``; empty: none); `tracker_process`
+    runs the simulated Aurora in a child process (see the module docstring).
     """
 
     look: Look = "printed"
@@ -120,6 +135,7 @@ class RigConfig:
     sensor_missing_probability: float = 0.0
     extra_tools: int = 0
     tracker_faults: str = ""
+    tracker_process: bool = False
 
     def __post_init__(self) -> None:
         def check(name: str, ok: bool, wanted: str) -> None:
@@ -220,28 +236,6 @@ class TrackerFrameTruth:
     record: HandleRecord
 
 
-@dataclass(frozen=True, eq=False)
-class SensorMotion:
-    """A sensor rigidly fixed to a carrier, seen by a tracker `latency_ns` late:
-    ``T_world_sensor(t) = T_world_carrier(t − latency) @ inv(T_sensor_carrier)``.
-
-    With the camera trajectory as carrier and ``T_sensor_cam`` this is the EM sensor on the
-    endoscope tip; with the identity it is a plain tool delayed by the latency.
-    """
-
-    carrier: Motion
-    T_sensor_carrier: np.ndarray
-    latency_ns: int = 0
-
-    def poses_at(self, t_s: np.ndarray) -> np.ndarray:
-        t = np.atleast_1d(np.asarray(t_s, dtype=float)) - self.latency_ns / 1e9
-        T_carrier_sensor = np.linalg.inv(self.T_sensor_carrier)
-        return np.asarray(self.carrier.poses_at(t)) @ T_carrier_sensor
-
-    def pose_at(self, t_s: float) -> np.ndarray:
-        return self.poses_at(np.array([t_s]))[0]
-
-
 def rms_speed_mm_s(motion: SweepMotion) -> float:
     """The RMS translational speed of a sweep, mm/s: ``sqrt(Σ (A_i·2π/P_i)² / 2)``, exact over
     a long time when the axes' periods are incommensurate."""
@@ -305,8 +299,9 @@ class SimulatedRig:
         if extra_tools is None:
             extra_tools = default_tools(self.config.extra_tools)
         self._extra_tools = tuple(extra_tools)
-        self.tracker: SimulatedAurora | None = None
+        self.tracker: SimulatedAurora | AuroraProcess | None = None
         self.camera: SimulatedEndoscope | None = None
+        self._camera_args: dict[str, Any] | None = None
         self._t0_ns: int | None = None
         self._state = "created"
 
@@ -326,17 +321,30 @@ class SimulatedRig:
             self._trajectory = knee_trajectory(self.phantom, self.config)
         return self._trajectory
 
-    def open(self) -> SimulatedRig:
+    def open(self, *, camera: bool = True) -> SimulatedRig:
+        """Power the tracker up at ``t0_ns`` and, unless `camera` is False, start the camera
+        with its first exposure at ``t0_ns`` too (else `start_camera` does, later)."""
         if self._state != "created":
             raise RuntimeError(f"SimulatedRig.open() on a rig that is {self._state}")
         self._state = "opening"
         try:
             self._start()
+            if camera:
+                self._start_camera(self.t0_ns)
         except BaseException:
             self.close()
             raise
         self._state = "open"
         return self
+
+    def start_camera(self) -> SimulatedEndoscope:
+        """Switch the camera on now (first exposure: the clock's reading), after
+        ``open(camera=False)``. Its frames show the trajectory at their exposure time since
+        ``t0_ns``, like the tracker's."""
+        if self._state != "open" or self.camera is not None:
+            state = "camera already started" if self.camera is not None else self._state
+            raise RuntimeError(f"SimulatedRig.start_camera() on a rig that is {state}")
+        return self._start_camera(int(self.clock()))
 
     def _start(self) -> None:
         config, truth = self.config, self.truth
@@ -345,6 +353,7 @@ class SimulatedRig:
         if renderer is None:
             renderer = StereoRenderer(self.phantom, truth.stereo, seed=config.seed,
                                       threads=config.render_threads)  # fmt: skip
+            renderer.prepare()  # before the devices start: the first cast stalls the GIL
         latency = truth.tracker_latency_ns
         sensor = SimTool(
             motion=SensorMotion(trajectory, truth.T_sensor_cam, latency),
@@ -361,15 +370,25 @@ class SimulatedRig:
             position_noise_mm=config.position_noise_mm,
             rotation_noise_deg=config.rotation_noise_deg,
         )
-        t0_ns = int(self.clock())  # the one time origin of both devices
+        if config.tracker_process and self.clock is not time.monotonic_ns:
+            raise ValueError("RigConfig.tracker_process needs the default clock "
+                             "(time.monotonic_ns, shared by both processes)")  # fmt: skip
         faults = FaultRates.parse(config.tracker_faults)
-        self.tracker = SimulatedAurora(
-            model, faults, seed=config.seed, clock=self.clock, start_ns=t0_ns
-        )
-        self.camera = SimulatedEndoscope(
-            renderer,
-            trajectory,
-            config.fps,
+        if config.tracker_process:  # powered up once its interpreter has started: that is t0
+            self.tracker = process = AuroraProcess(model, faults, seed=config.seed)
+            process.start()  # close() stops it if anything below fails
+            assert process.start_ns is not None
+            t0_ns = process.start_ns  # the one time origin of both devices
+        else:
+            t0_ns = int(self.clock())  # the one time origin of both devices
+            self.tracker = SimulatedAurora(
+                model, faults, seed=config.seed, clock=self.clock, start_ns=t0_ns
+            )
+            self.tracker.start()
+        self._camera_args = dict(
+            renderer=renderer,
+            motion=trajectory,
+            fps=config.fps,
             clock=truth.camera_clock,
             latency_ns=truth.camera_latency_ns,
             drop_probability=config.drop_probability,
@@ -377,14 +396,18 @@ class SimulatedRig:
             seed=config.seed,
             realtime=config.realtime,
             n_frames=config.n_frames,
-            t0_ns=t0_ns,
+            epoch_ns=t0_ns,
             truth_history=config.truth_history,
             queue_size=config.camera_queue_size,
             host_clock=self.clock,
         )
         self._t0_ns = t0_ns
-        self.tracker.start()
+
+    def _start_camera(self, first_exposure_ns: int) -> SimulatedEndoscope:
+        assert self._camera_args is not None
+        self.camera = SimulatedEndoscope(**self._camera_args, t0_ns=first_exposure_ns)
         self.camera.open()
+        return self.camera
 
     def close(self) -> None:
         """Stop the camera and the tracker; idempotent. Truth accessors keep working."""
@@ -406,7 +429,8 @@ class SimulatedRig:
 
     @property
     def t0_ns(self) -> int:
-        """The shared time origin: first camera exposure, tracker power-up (clock ns)."""
+        """The shared time origin: tracker power-up and motion time zero, and the first
+        camera exposure unless the camera was started later (clock ns)."""
         if self._t0_ns is None:
             raise RuntimeError("the rig has not been opened: no time origin yet")
         return self._t0_ns
@@ -430,14 +454,14 @@ class SimulatedRig:
     def extra_handles(self) -> tuple[int, ...]:
         return tuple(FIRST_HANDLE + 1 + i for i in range(len(self._extra_tools)))
 
-    def _opened_tracker(self) -> SimulatedAurora:
+    def _opened_tracker(self) -> SimulatedAurora | AuroraProcess:
         if self.tracker is None:
             raise RuntimeError("the rig has not been opened: no tracker device yet")
         return self.tracker
 
     def _opened_camera(self) -> SimulatedEndoscope:
         if self.camera is None:
-            raise RuntimeError("the rig has not been opened: no camera yet")
+            raise RuntimeError("the rig has not been opened or its camera started: no camera yet")
         return self.camera
 
     # ------------------------------------------------------------------------------ truth

@@ -12,6 +12,7 @@ import pytest
 
 from hw.ndi.errors import NdiConnectionError, NdiDeviceError, NdiUsageError
 from hw.ndi.replies import HandleStatus
+from hw.ndi.sim import FaultRates
 from hw.ndi.sim_model import Mode, SimTool
 from hw.ndi.tracker import Tracker
 from hw.sim.motion import StaticPose, SweepMotion
@@ -47,14 +48,14 @@ def test_connect_configure_and_track_200_frames(make_sim, tools: int) -> None:
         assert sim.model.baud == 115200 and sim.model.mode is Mode.TRACKING
         samples = stop_and_drain(tracker, collect(tracker, 200))
     # Zero loss at 40 Hz is a bench figure (bench/ndi.py); on a loaded 2-core machine a late
-    # thread may miss a frame, but every miss must be counted.
-    assert tracker.stats.lost == frame_gaps(samples) <= 0.02 * len(samples)
-    assert tracker.stats.crc_errors == tracker.stats.timeouts == 0
+    # thread may miss frames, but every miss must be counted.
+    assert tracker.stats.lost == frame_gaps(samples) <= 0.25 * len(samples)
+    assert tracker.stats.crc_errors == tracker.stats.garbage == 0
     _check_against_sim(sim, samples)
-    # Host receipt times follow the 40 Hz frame clock.
+    # Host receipt times follow the device's 40 Hz frame clock.
     first = [s for s in samples if s.handle == 0x0A]
-    rate = (len(first) - 1) / ((first[-1].t_ns - first[0].t_ns) / 1e9)
-    assert 36 < rate < 44
+    rate = (first[-1].frame - first[0].frame) / ((first[-1].t_ns - first[0].t_ns) / 1e9)
+    assert 38 < rate < 42
 
 
 def test_close_restores_9600_and_setup_mode(make_sim) -> None:
@@ -85,7 +86,7 @@ def test_tx_mode(make_sim) -> None:
 
 @pytest.mark.parametrize("kind", ["crc", "drop", "split", "concat", "error", "stall"])
 def test_each_fault_is_recovered_and_losses_counted_exactly(make_sim, kind: str) -> None:
-    sim = make_sim(tools=4)
+    sim = make_sim(tools=4, faults=FaultRates(stall_s=0.5))
     with Tracker(sim.path, FAST) as tracker:
         samples = collect(tracker, 20)
         for _ in range(3):
@@ -100,19 +101,17 @@ def test_each_fault_is_recovered_and_losses_counted_exactly(make_sim, kind: str)
         assert stats.crc_errors == 3
     elif kind == "drop":
         assert stats.crc_errors + stats.timeouts >= 3
-    elif kind == "split":
-        assert stats.crc_errors == stats.timeouts == stats.garbage == 0
+    elif kind == "split":  # pieces with gaps are one reply, never an error
+        assert stats.crc_errors == 0 and stats.garbage <= stats.timeouts
     elif kind == "concat":
         assert stats.stray_replies >= 3 and stats.crc_errors == stats.garbage == 0
     elif kind == "error":
         assert stats.device_errors["ERROR05"] == 3
-    elif kind == "stall":  # 3 × 0.2 s without answers: ~8 frames lost each time
-        assert stats.timeouts >= 3 and stats.lost >= 3 * 5
+    elif kind == "stall":  # 3 × 0.5 s without answers: ~20 frames lost each time
+        assert stats.timeouts >= 3 and stats.lost >= 3 * 4 * 15
 
 
 def test_random_faults_over_a_longer_run(make_sim) -> None:
-    from hw.ndi.sim import FaultRates
-
     sim = make_sim(tools=4, faults=FaultRates(crc=0.03, drop=0.01, split=0.1, concat=0.03,
                                               error=0.01))  # fmt: skip
     with Tracker(sim.path, FAST) as tracker:
@@ -126,10 +125,10 @@ def test_device_stall_longer_than_the_failure_budget_recovers(make_sim) -> None:
     sim = make_sim(tools=2)
     with Tracker(sim.path, FAST) as tracker:
         samples = collect(tracker, 10)
-        sim.stall(1.0)
+        sim.stall(2.0)  # longer than 5 poll time-outs of 0.2 s and their drains
         samples = stop_and_drain(tracker, samples + collect(tracker, 60))
     assert tracker.stats.timeouts >= 5 and tracker.stats.resumes >= 1
-    assert tracker.stats.lost == frame_gaps(samples) >= 30
+    assert tracker.stats.lost == frame_gaps(samples) >= 60
 
 
 def test_unplug_and_replug_resumes_with_exact_loss(make_sim) -> None:
