@@ -138,7 +138,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     board = calibrate.add_parser(
         "board",
         help="write a printable board at true scale",
-        description="Render the board of a config as a PNG at true scale for --dpi, with a "
+        description="Render the board of a config as a PNG or PDF at true scale for --dpi, with a "
         "10 mm ruler to check the print (print at 100%, no fit-to-page).",
     )
     board.add_argument(
@@ -147,7 +147,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         metavar="CONFIG",
         help="board config (.toml; default: the simulated 9x6 checkerboard)",
     )
-    board.add_argument("--out", type=Path, required=True, metavar="PNG")
+    board.add_argument("--out", type=Path, required=True, metavar="PNG|PDF")
     board.add_argument("--dpi", type=float, default=600.0, help="printer resolution (600)")
     board.set_defaults(handler=_run_board)
 

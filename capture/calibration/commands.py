@@ -44,6 +44,7 @@ from capture.calibration.targets import (
     BoardConfig,
     board_image,
     load_board,
+    write_pdf,
     write_png_with_dpi,
 )
 from capture.errors import CalibrationError
@@ -305,12 +306,14 @@ def run_board(args: argparse.Namespace) -> int:
     try:
         board = load_board(args.board or DEFAULT_BOARD)
         out = Path(args.out)
-        if out.suffix.lower() != ".png":
-            raise CalibrationError(f"{out}: the board is written as PNG; name it *.png")
+        writer = {".png": write_png_with_dpi, ".pdf": write_pdf}.get(out.suffix.lower())
+        if writer is None:
+            raise CalibrationError(f"{out}: the board is written as PNG or PDF; name it *.png "
+                                   "or *.pdf")  # fmt: skip
         image = board_image(board, args.dpi)
         out.parent.mkdir(parents=True, exist_ok=True)
         tmp = out.with_name(f".{out.name}.tmp")
-        write_png_with_dpi(tmp, image, args.dpi)
+        writer(tmp, image, args.dpi)
         tmp.replace(out)
     except CalibrationError as error:
         return _fail(error)

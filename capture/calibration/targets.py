@@ -257,6 +257,41 @@ def board_image(board: BoardConfig, dpi: float = 600.0, caption: bool = True) ->
     return np.vstack([image, strip])
 
 
+def write_pdf(path: Path, image: np.ndarray, dpi: float) -> None:
+    """Write a one-page PDF whose page is exactly the image's physical size at `dpi` (points
+    = 1/72 inch), the grey image embedded losslessly (Flate), so it prints at true scale."""
+    if image.ndim != 2 or image.dtype != np.uint8:
+        raise CalibrationError(f"{path}: the board image must be grey uint8")
+    height, width = image.shape
+    page_w, page_h = width / dpi * 72.0, height / dpi * 72.0
+    pixels = zlib.compress(np.ascontiguousarray(image).tobytes())
+    content = f"q {page_w:.4f} 0 0 {page_h:.4f} 0 0 cm /Im0 Do Q".encode()
+    objects = [
+        b"<< /Type /Catalog /Pages 2 0 R >>",
+        b"<< /Type /Pages /Kids [3 0 R] /Count 1 >>",
+        f"<< /Type /Page /Parent 2 0 R /MediaBox [0 0 {page_w:.4f} {page_h:.4f}] "
+        "/Resources << /XObject << /Im0 4 0 R >> >> /Contents 5 0 R >>".encode(),
+        f"<< /Type /XObject /Subtype /Image /Width {width} /Height {height} /ColorSpace "
+        f"/DeviceGray /BitsPerComponent 8 /Filter /FlateDecode /Length {len(pixels)} >>\n"
+        "stream\n".encode()
+        + pixels
+        + b"\nendstream",
+        f"<< /Length {len(content)} >>\nstream\n".encode() + content + b"\nendstream",
+    ]
+    out = bytearray(b"%PDF-1.4\n")
+    offsets = []
+    for number, body in enumerate(objects, start=1):
+        offsets.append(len(out))
+        out += f"{number} 0 obj\n".encode() + body + b"\nendobj\n"
+    xref = len(out)
+    out += f"xref\n0 {len(objects) + 1}\n0000000000 65535 f \n".encode()
+    out += b"".join(f"{offset:010d} 00000 n \n".encode() for offset in offsets)
+    out += (
+        f"trailer\n<< /Size {len(objects) + 1} /Root 1 0 R >>\nstartxref\n{xref}\n%%EOF\n".encode()
+    )
+    path.write_bytes(bytes(out))
+
+
 def write_png_with_dpi(path: Path, image: np.ndarray, dpi: float) -> None:
     """Write a PNG carrying a pHYs chunk, so that print dialogs default to true scale."""
     ok, encoded = cv2.imencode(".png", image)

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import re
 import shutil
 import struct
+import zlib
 
 import cv2
 import numpy as np
@@ -213,7 +215,28 @@ def test_board_png_carries_its_dpi(tmp_path, capsys):
     at = data.index(b"pHYs")
     assert struct.unpack(">IIB", data[at + 4 : at + 13]) == (11811, 11811, 1)
     assert cv2.imread(str(out)).shape[1] == round(10 * 2.0 / 25.4 * 300)
-    _fails(capsys, ["calibrate", "board", "--out", str(tmp_path / "b.pdf")], "name it *.png")
+    _fails(capsys, ["calibrate", "board", "--out", str(tmp_path / "b.svg")], "name it *.png")
+
+
+def test_board_pdf_page_is_the_board_at_true_scale(tmp_path):
+    out = tmp_path / "board.pdf"
+    assert main(["calibrate", "board", "--board", str(CHARUCO), "--out", str(out),
+                 "--dpi", "300"]) == 0  # fmt: skip
+    data = out.read_bytes()
+    assert data.startswith(b"%PDF-1.4") and data.rstrip().endswith(b"%%EOF")
+    width = int(re.search(rb"/Width (\d+)", data)[1])
+    height = int(re.search(rb"/Height (\d+)", data)[1])
+    page = [float(v) for v in re.search(rb"/MediaBox \[0 0 ([\d.]+) ([\d.]+)\]", data).groups()]
+    assert page == pytest.approx([width / 300 * 72, height / 300 * 72], abs=1e-3)
+    assert width == round(10 * 2.0 / 25.4 * 300)  # the board's 10 squares (with margins) of 2 mm
+    # The xref table points at every object, and the image stream holds the board's pixels.
+    xref = int(re.search(rb"startxref\n(\d+)", data)[1])
+    offsets = [int(m) for m in re.findall(rb"(\d{10}) 00000 n", data[xref:])]
+    assert [data[o : o + 7] for o in offsets] == [f"{i} 0 obj".encode() for i in range(1, 6)]
+    start = data.index(b"stream\n", data.index(b"/Subtype /Image")) + 7
+    length = int(re.search(rb"/Length (\d+) >>\nstream", data[data.index(b"/Subtype /Image") :])[1])
+    pixels = np.frombuffer(zlib.decompress(data[start : start + length]), np.uint8)
+    assert pixels.size == width * height and {0, 255} <= set(np.unique(pixels))
 
 
 @pytest.mark.parametrize("command", ["stereo", "handeye", "board"])
