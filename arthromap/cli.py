@@ -21,6 +21,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "hw.endoscope.cli",
     "sync.cli",
     "capture.record_cli",
+    "capture.export_cli",
     "capture.cli",
 )
 
