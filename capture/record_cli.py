@@ -10,18 +10,27 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from hw.endoscope.syscalls import Syscalls
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     from arthromap.cli import command_group
 
     record = subparsers.add_parser(
-        "record", help="record a lab session (simulated rig) into a dataset folder",
+        "record", help="record a lab session (the rig of a config file, or the simulated one)",
         description="Record frames, tracker samples and synchronised poses into a new folder.",
     )  # fmt: skip
     source = record.add_mutually_exclusive_group(required=True)
     source.add_argument("--sim", action="store_true", help="the simulated rig")
-    record.add_argument("--seconds", type=float, default=10.0, help="simulated seconds (10)")
+    source.add_argument("--config", type=Path, metavar="RIG.toml",
+                        help="the real rig of this file (see capture/rigs/example.toml)",
+                        )  # fmt: skip
+    record.add_argument("--seconds", type=float, default=None,
+                        help="--sim: simulated seconds (10); --config: seconds to record "
+                        "(default: until Ctrl-C)")  # fmt: skip
     record.add_argument("--look", choices=("printed", "cadaver"), default="printed")
     record.add_argument("--seed", type=int, default=0)
     record.add_argument("--pace", choices=("render", "realtime"), default="render",
@@ -31,7 +40,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     record.add_argument("--calib", type=Path, required=True, help="calibration folder to use")
     record.add_argument("--out", type=Path, required=True, help="new session folder")
     record.add_argument("--no-fsync", action="store_true", help="skip fsync (not power-safe)")
-    record.set_defaults(handler=_record)
+    record.set_defaults(handler=run_record)
 
     dataset = command_group(subparsers, "dataset", "check, summarise, repair recorded sessions")
     check = dataset.add_parser("check", help="integrity: files, counts, checksums")
@@ -57,18 +66,29 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     truth.set_defaults(handler=_truth_calibration)
 
 
-def _record(args: argparse.Namespace) -> int:
-    from capture.rig_record import record_simulated, sim_rig_config
+def run_record(args: argparse.Namespace, syscalls: Syscalls | None = None) -> int:
+    """`syscalls`: the kernel the ``--config`` cameras go through (tests pass a `FakeV4L2`)."""
+    from capture.errors import CaptureError
+    from capture.rig_config import load_rig_config
+    from capture.rig_record import record_devices, record_simulated, sim_rig_config
     from capture.session import RecorderConfig
-    from capture.session_errors import SessionError
+    from hw.endoscope.errors import EndoscopeError
+    from hw.ndi.errors import NdiError
 
-    rig_config = sim_rig_config(args.seconds, look=args.look, seed=args.seed,
-                                realtime=args.pace == "realtime")  # fmt: skip
     try:
         recorder_config = RecorderConfig(durable=not args.no_fsync)
-        manifest = record_simulated(args.out, args.calib, rig_config=rig_config,
-                                    recorder_config=recorder_config)  # fmt: skip
-    except SessionError as exc:
+        if args.config is not None:
+            manifest = record_devices(args.out, args.calib, rig=load_rig_config(args.config),
+                                      seconds=args.seconds, recorder_config=recorder_config,
+                                      syscalls=syscalls, status=sys.stderr)  # fmt: skip
+        else:
+            seconds = 10.0 if args.seconds is None else args.seconds
+            rig_config = sim_rig_config(seconds, look=args.look, seed=args.seed,
+                                        realtime=args.pace == "realtime")  # fmt: skip
+            manifest = record_simulated(args.out, args.calib, rig_config=rig_config,
+                                        recorder_config=recorder_config,
+                                        status=sys.stderr)  # fmt: skip
+    except (CaptureError, NdiError, EndoscopeError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
     counts = manifest.counts

@@ -1,5 +1,7 @@
-"""A recording from the simulated rig: camera + tracker (through the real driver) → the
-synchroniser → the session recorder, with a live status line.
+"""A recording from a rig: camera + tracker (through the real driver) → the synchroniser → the
+session recorder, with a live status line. `record_simulated` (``record --sim``) runs the
+simulated rig, `record_devices` (``record --config RIG.toml``) the real one — an Aurora and
+V4L2 cameras as `capture.rig_config` describes them; both run the one loop, `record_loop`.
 
 Two forwarder threads (one per device) put arrivals on one queue in arrival order; this thread
 feeds the synchroniser (pure logic, not thread-safe) and the recorder. The camera's ground truth
@@ -29,11 +31,17 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any, TextIO
 
-from capture.calib_files import load_calibration
+from capture.calib_files import TIME_OFFSET_YAML, load_calibration
 from capture.manifest import Manifest
+from capture.rig_config import CALIBRATION
+from capture.rig_config import RigConfig as DeviceRigConfig
 from capture.session import GroundTruth, RecorderConfig, SessionRecorder, format_status
 from capture.session_errors import SessionFormatError
-from hw.ndi.errors import NdiTimeoutError
+from hw.endoscope.errors import EndoscopeEndOfStream, EndoscopeTimeoutError
+from hw.endoscope.source import StereoFrame, StereoSource
+from hw.endoscope.syscalls import Syscalls
+from hw.endoscope.v4l2 import V4L2StereoSource
+from hw.ndi.errors import NdiTimeoutError, NdiUsageError
 from hw.ndi.tracker import Tracker
 from hw.sim.rig import RigConfig, SimulatedRig
 from sync.synchronizer import Synchronizer
@@ -88,25 +96,135 @@ def record_simulated(
                            "max_wait_ns": synchronizer.max_wait_ns,
                            "max_gap_ns": synchronizer.max_gap_ns}},
     )  # fmt: skip
+    rig.open(camera=False)
+    with rig, recorder:
+        record_loop(
+            Tracker(rig.tracker_path), synchronizer, recorder, start_camera=rig.start_camera,
+            truth=_sim_truth, status=status, status_every_s=status_every_s,
+            first_sample_timeout_s=first_sample_timeout_s, tracker_name="the simulated tracker",
+        )  # fmt: skip
+    if status is not None:
+        print(format_status(recorder.status()), file=status, flush=True)
+    return recorder.close()
+
+
+def record_devices(
+    out: str | Path,
+    calibration_dir: str | Path,
+    *,
+    rig: DeviceRigConfig,
+    seconds: float | None,
+    recorder_config: RecorderConfig | None = None,
+    syscalls: Syscalls | None = None,
+    status: TextIO | None = sys.stderr,
+    status_every_s: float = 1.0,
+    first_sample_timeout_s: float = 10.0,
+) -> Manifest:
+    """Record the real rig of `rig` (an Aurora on `rig.tracker.port`, V4L2 cameras) into `out`
+    for `seconds` after the camera starts (None: until Ctrl-C, which ends the session cleanly).
+    `syscalls`: the kernel the cameras go through (tests pass a `FakeV4L2`). The effective rig
+    configuration (defaults filled in, the offset used and where it came from) is saved in the
+    session's manifest."""
+    calibration_dir = Path(calibration_dir)
+    calibration = load_calibration(calibration_dir)
+    if calibration.T_sensor_cam is None:
+        raise SessionFormatError(f"{calibration_dir}: no hand-eye (T_sensor_cam) calibration")
+    offset_ns = rig.time_offset_ns(calibration.time_offset_ns)
+    offset_from = (str(rig.path or "rig config") if rig.sync.time_offset_ms != CALIBRATION
+                   else str(calibration_dir / TIME_OFFSET_YAML)
+                   if (calibration_dir / TIME_OFFSET_YAML).is_file()
+                   else f"{calibration_dir} (time_offset_ns, 0 when absent)")  # fmt: skip
+    camera_period_ns = round(1e9 / rig.camera.fps)
+    synchronizer = Synchronizer(
+        handle=rig.tracker.handle, offset_ns=offset_ns, max_wait_ns=rig.sync.max_wait_ns,
+        camera_period_ns=camera_period_ns, buffer_capacity=1024,
+    )  # fmt: skip
+    tracker = Tracker(rig.tracker.port, rig.tracker.driver_config())
+    devices = rig.camera.devices
+    source = V4L2StereoSource(
+        devices[0], devices[1] if len(devices) == 2 else None,
+        fmt=rig.camera.capture_format(), layout=rig.camera.layout, syscalls=syscalls,
+    )  # fmt: skip
+    recorder = SessionRecorder(
+        out, calibration.T_sensor_cam, config=recorder_config, calibration_dir=calibration_dir,
+        devices={"rig_config": rig.as_dict(),
+                 "tracker": {"driver": "hw.ndi.tracker", "port": rig.tracker.port,
+                             "sensor_handle": rig.tracker.sensor_handle},
+                 "camera": {"source": "hw.endoscope.v4l2", "devices": list(devices)}},
+        settings={"sync": {"offset_ns": offset_ns, "offset_from": offset_from,
+                           "max_wait_ns": synchronizer.max_wait_ns,
+                           "max_gap_ns": synchronizer.max_gap_ns}},
+    )  # fmt: skip
+
+    def start_camera() -> StereoSource:
+        handles = [tool.handle for tool in tracker.tools]
+        wanted = rig.tracker.handle
+        if wanted is not None and wanted not in handles:
+            where = rig.path or "rig config"
+            raise NdiUsageError(f"{where}: [tracker] sensor_handle {wanted} is not a tool of "
+                                f"{rig.tracker.port} (handles: {handles})")  # fmt: skip
+        return source.open()
+
+    with recorder:
+        try:
+            record_loop(
+                tracker, synchronizer, recorder, start_camera=start_camera, seconds=seconds,
+                stop_on_interrupt=True, status=status, status_every_s=status_every_s,
+                first_sample_timeout_s=first_sample_timeout_s,
+                tracker_name=f"the tracker on {rig.tracker.port}",
+            )  # fmt: skip
+        finally:
+            source.close()
+    if status is not None:
+        print(format_status(recorder.status()), file=status, flush=True)
+    return recorder.close()
+
+
+def _sim_truth(camera: StereoSource, frame: StereoFrame) -> GroundTruth | None:
+    try:
+        return GroundTruth.from_frame_truth(camera.truth(frame.sequence))  # type: ignore[attr-defined]
+    except KeyError:
+        return None
+
+
+def record_loop(
+    tracker: Tracker,
+    synchronizer: Synchronizer,
+    recorder: SessionRecorder,
+    *,
+    start_camera: Callable[[], StereoSource],
+    truth: Callable[[StereoSource, StereoFrame], GroundTruth | None] | None = None,
+    seconds: float | None = None,
+    stop_on_interrupt: bool = False,
+    status: TextIO | None = sys.stderr,
+    status_every_s: float = 1.0,
+    first_sample_timeout_s: float = 10.0,
+    tracker_name: str = "the tracker",
+) -> None:
+    """The recording loop of every rig: connect and start `tracker`, wait for its first sample,
+    then `start_camera()` (an open `StereoSource`, closed by its owner), and feed every sample
+    and frame, in arrival order, to `synchronizer` and `recorder` until the camera's stream ends,
+    `seconds` after the camera started, or (``stop_on_interrupt``) Ctrl-C; then flush the
+    synchroniser. `truth(camera, frame)`: ground truth to store beside each frame. The tracker is
+    closed on the way out; the recorder is left open for its owner to close."""
     events: queue.Queue[tuple[str, Any, Any]] = queue.Queue()
     stop = threading.Event()
 
-    def camera_reader() -> None:
+    def camera_reader(camera: StereoSource) -> None:
         try:
-            assert rig.camera is not None
-            for frame in rig.camera:
+            while not stop.is_set():
                 try:
-                    truth = GroundTruth.from_frame_truth(rig.camera.truth(frame.sequence))
-                except KeyError:
-                    truth = None
-                events.put(("frame", frame, truth))
-                if stop.is_set():
+                    frame = camera.read(timeout=0.2)
+                except EndoscopeTimeoutError:
+                    continue
+                except EndoscopeEndOfStream:
                     break
+                events.put(("frame", frame, None if truth is None else truth(camera, frame)))
             events.put(("end", None, None))
         except BaseException as exc:
             events.put(("error", exc, None))
 
-    def tracker_reader(tracker: Tracker) -> None:
+    def tracker_reader() -> None:
         try:
             while not stop.is_set():
                 sample = tracker.get(timeout=0.1)
@@ -117,28 +235,26 @@ def record_simulated(
 
     threads: list[threading.Thread] = []
     truths: dict[int, GroundTruth | None] = {}
-    rig.open(camera=False)
-    with rig, recorder:
-        tracker = Tracker(rig.tracker_path)
+    try:
+        tracker.connect()
+        tracker.start()
+        first = tracker.get(timeout=first_sample_timeout_s)
+        if first is None:
+            raise NdiTimeoutError(f"{tracker_name} delivered no sample within "
+                                  f"{first_sample_timeout_s} s of TSTART")  # fmt: skip
+        recorder.add_sample(first)
+        synchronizer.on_sample(first)  # no frame is pending yet: nothing to release
+        camera = start_camera()
+        end_s = None if seconds is None else time.monotonic() + seconds
+        threads = [threading.Thread(target=camera_reader, args=(camera,), name="record-camera"),
+                   threading.Thread(target=tracker_reader, name="record-tracker")]  # fmt: skip
+        for thread in threads:
+            thread.start()
+        last_status = time.monotonic()
         try:
-            tracker.connect()
-            tracker.start()
-            first = tracker.get(timeout=first_sample_timeout_s)
-            if first is None:
-                raise NdiTimeoutError(f"the simulated tracker delivered no sample within "
-                                      f"{first_sample_timeout_s} s of TSTART")  # fmt: skip
-            recorder.add_sample(first)
-            synchronizer.on_sample(first)  # no frame is pending yet: nothing to release
-            rig.start_camera()
-            threads = [threading.Thread(target=camera_reader, name="record-camera"),
-                       threading.Thread(target=tracker_reader, args=(tracker,),
-                                        name="record-tracker")]  # fmt: skip
-            for thread in threads:
-                thread.start()
-            last_status = time.monotonic()
-            while True:
+            while end_s is None or time.monotonic() < end_s:
                 try:
-                    kind, item, truth = events.get(timeout=0.5)
+                    kind, item, frame_truth = events.get(timeout=0.5)
                 except queue.Empty:
                     kind = "idle"
                 if kind == "error":
@@ -150,7 +266,7 @@ def record_simulated(
                     ready = synchronizer.on_sample(item)
                 elif kind == "frame":
                     ready = synchronizer.on_frame(item)
-                    truths[item.sequence] = truth
+                    truths[item.sequence] = frame_truth
                 else:
                     ready = []
                 for synced in ready:
@@ -158,14 +274,14 @@ def record_simulated(
                 if status is not None and time.monotonic() - last_status >= status_every_s:
                     last_status = time.monotonic()
                     print(format_status(recorder.status()), file=status, flush=True)
-            for synced in synchronizer.flush():
-                recorder.add_synced(synced, gt=truths.pop(synced.frame.sequence, None))
-        finally:
-            stop.set()
-            for thread in threads:
-                thread.join()
-            tracker.close()
-            truths.clear()
-    if status is not None:
-        print(format_status(recorder.status()), file=status, flush=True)
-    return recorder.close()
+        except KeyboardInterrupt:
+            if not stop_on_interrupt:
+                raise
+        for synced in synchronizer.flush():
+            recorder.add_synced(synced, gt=truths.pop(synced.frame.sequence, None))
+    finally:
+        stop.set()
+        for thread in threads:
+            thread.join()
+        tracker.close()
+        truths.clear()
