@@ -24,7 +24,8 @@ import tomllib
 
 from capture.errors import CaptureError
 from hw.endoscope.v4l2 import LAYOUTS, SUPPORTED_FORMATS, CaptureFormat
-from hw.ndi.tracker import BAUD_CODES, TrackerConfig
+from hw.ndi.protocol import BAUD_CODES
+from hw.ndi.tracker import TrackerConfig
 from sync.synchronizer import Synchronizer
 
 FIRST = "first"

@@ -30,6 +30,9 @@ BX_MAX_BODY: Final = 1 + 255 * 42 + 2
 # TX ~70 per handle).
 TEXT_MAX: Final = 32 * 1024
 COMMAND_MAX: Final = 1024
+# COMM's first parameter: the code of each baud rate the Aurora supports.
+BAUD_CODES: Final = {9600: "0", 14400: "1", 19200: "2", 38400: "3", 57600: "4", 115200: "5",
+                     921600: "6", 230400: "A"}  # fmt: skip
 
 
 def _crc_table() -> tuple[int, ...]:

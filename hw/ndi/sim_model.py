@@ -23,14 +23,13 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from hw.ndi import replies
-from hw.ndi.protocol import Command, encode_binary_reply, encode_text_reply
+from hw.ndi.protocol import BAUD_CODES, Command, encode_binary_reply, encode_text_reply
 from hw.ndi.replies import HandleRecord, HandleState, HandleStatus, PortStatus, TrackingReply
 from hw.sim.motion import Motion, SweepMotion
 
 FRAME_PERIOD_NS = 25_000_000  # Aurora: 40 Hz
 FAST_FRAME_PERIOD_NS = 15_151_515  # TSTART:40, ~66 Hz
-BAUD_CODES = {"0": 9600, "1": 14400, "2": 19200, "3": 38400, "4": 57600, "5": 115200,
-              "6": 921600, "A": 230400}  # fmt: skip
+BAUD_OF_CODE = {code: baud for baud, code in BAUD_CODES.items()}
 FIRST_HANDLE = 0x0A
 
 
@@ -284,7 +283,7 @@ class AuroraModel:
     def _cmd_comm(self, params: str, now_ns: int) -> Response:
         if len(params) != 5:
             return _error(0x07)
-        baud = BAUD_CODES.get(params[0].upper())
+        baud = BAUD_OF_CODE.get(params[0].upper())
         if baud is None or params[1] not in "01" or params[2] not in "012" or params[3] not in "01":
             return _error(0x06)
         self.data_bits = 8 if params[1] == "0" else 7

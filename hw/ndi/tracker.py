@@ -44,6 +44,7 @@ from hw.ndi.errors import (
     NdiUsageError,
 )
 from hw.ndi.protocol import (
+    BAUD_CODES,
     NEED_DATA,
     BinaryReply,
     ErrorReply,
@@ -70,8 +71,6 @@ from hw.ndi.sample import ToolSample
 
 serial.protocol_handler_packages.append("hw.ndi.urlhandlers")
 
-BAUD_CODES = {9600: "0", 14400: "1", 19200: "2", 38400: "3", 57600: "4", 115200: "5",
-              921600: "6", 230400: "A"}  # fmt: skip
 _READ_SLICE_S = 0.05  # pyserial's read time-out, for transports without a file descriptor
 
 

@@ -11,7 +11,6 @@ interpreter lock), so the recording runs in the ``--pace render`` regime of the 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
 
 import numpy as np
 import pytest
@@ -24,6 +23,7 @@ from capture.rig_record import record_simulated, sim_rig_config
 from capture.session import RecorderConfig
 from hw.ndi.sim_process import AuroraProcess
 from hw.sim.motion import SweepMotion
+from hw.sim.render import RenderedStereo, RenderedView
 from hw.sim.rig import SimulatedRig
 from tests.capture.support import image
 
@@ -34,32 +34,23 @@ WARM_UP_FRAMES = 10
 POSE_MAX_DEG = 0.1  # timing error × angular speed
 
 
-@dataclass
-class Eye:
-    bgr: np.ndarray
-    depth_mm: np.ndarray
-    labels: np.ndarray
-
-
-@dataclass
-class Pair:
-    left: Eye
-    right: Eye
-
-
 class SlowTexturedRenderer:
     """384×384 textured frames (the recorder's real size), `RENDER_S` a pair."""
 
     def __init__(self) -> None:
         self.count = 0
 
-    def render(self, T_world_cam: np.ndarray) -> Pair:
+    def render(self, T_world_cam: np.ndarray) -> RenderedStereo:
         time.sleep(RENDER_S)
         self.count += 1
         left = image(self.count)
         depth = np.full(left.shape[:2], 40.0, np.float32)
         labels = np.ones(left.shape[:2], np.uint8)
-        return Pair(Eye(left, depth, labels), Eye(np.roll(left, 3, axis=1), depth, labels))
+        return RenderedStereo(
+            RenderedView(left, depth, labels, T_world_cam),
+            RenderedView(np.roll(left, 3, axis=1), depth, labels, T_world_cam),
+            T_world_cam,
+        )
 
 
 def angle_deg(T_a: np.ndarray, T_b: np.ndarray) -> float:

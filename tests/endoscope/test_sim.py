@@ -3,29 +3,16 @@
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
 
 import numpy as np
 import pytest
 
 from hw.endoscope.sim import DeviceClock, SimulatedEndoscope
 from hw.sim.motion import SweepMotion
+from hw.sim.render import RenderedStereo, RenderedView
 
 PERIOD_NS = 40_000_000
 T0_NS = 2_000_000_000_000
-
-
-@dataclass
-class Eye:
-    bgr: np.ndarray
-    depth_mm: np.ndarray
-    labels: np.ndarray
-
-
-@dataclass
-class Pair:
-    left: Eye
-    right: Eye
 
 
 class PoseStampRenderer:
@@ -40,8 +27,9 @@ class PoseStampRenderer:
         value = np.uint8(round(T_world_cam[0, 3]) % 256)
         depth = np.full((8, 8), abs(T_world_cam[2, 3]), np.float32)
         labels = np.full((8, 8), 1, np.uint8)
-        eye = Eye(np.full((8, 8, 3), value, np.uint8), depth, labels)
-        return Pair(eye, Eye(eye.bgr.copy(), depth, labels * 2))
+        eye = RenderedView(np.full((8, 8, 3), value, np.uint8), depth, labels, T_world_cam)
+        right = RenderedView(eye.bgr.copy(), depth, labels * 2, T_world_cam)
+        return RenderedStereo(eye, right, T_world_cam)
 
 
 def run_fast(n_frames, **kwargs):

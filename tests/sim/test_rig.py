@@ -14,6 +14,7 @@ from scipy.spatial.transform import Rotation
 from hw.ndi.tracker import Tracker
 from hw.sim.motion import SweepMotion
 from hw.sim.phantom import knee_phantom
+from hw.sim.render import RenderedStereo, RenderedView
 from hw.sim.rig import (
     RigConfig,
     SensorMotion,
@@ -38,26 +39,13 @@ def translation_mm(T_a: np.ndarray, T_b: np.ndarray) -> float:
     return float(np.linalg.norm(T_a[:3, 3] - T_b[:3, 3]))
 
 
-@dataclass
-class Eye:
-    bgr: np.ndarray
-    depth_mm: np.ndarray
-    labels: np.ndarray
-
-
-@dataclass
-class Pair:
-    left: Eye
-    right: Eye
-
-
 class TinyRenderer:
     """Instant 8×8 frames, for tests about time rather than pixels."""
 
     def render(self, T_world_cam):
-        eye = Eye(np.zeros((8, 8, 3), np.uint8), np.zeros((8, 8), np.float32),
-                  np.zeros((8, 8), np.uint8))  # fmt: skip
-        return Pair(eye, eye)
+        eye = RenderedView(np.zeros((8, 8, 3), np.uint8), np.zeros((8, 8), np.float32),
+                           np.zeros((8, 8), np.uint8), T_world_cam)  # fmt: skip
+        return RenderedStereo(eye, eye, T_world_cam)
 
 
 @pytest.fixture(scope="module")
