@@ -3,15 +3,19 @@ index of one whose recorder was killed.
 
 `check_session` reads everything and names every problem by file (and line or field): missing
 or unreadable images, checksum mismatches, counts that disagree with the manifest, malformed
-rows, digests of the append-only files. A session that was not closed (state `recording`) or was
-interrupted is not a problem by itself (it is noted): its indexed frames must still all be good.
+rows, digests of the append-only files (gt/poses.tum among them, when the session has one:
+sessions recorded before the true poses were kept have none). A session that was not closed
+(state `recording`) or was interrupted is not a problem by itself (it is noted): its indexed
+frames must still all be good, and gt/poses.tum rows past them (a killed recorder) are noted.
 
 `repair_session` rebuilds what a crash can leave unfinished, from the data on disk: torn last
 lines are cut, complete frames that never got their index row are indexed from the row each
 left PNG carries (in order, up to the first frame that is not complete), missing sync rows and
-checksums are added, poses.tum is rebuilt from sync.csv, temporary files are removed, and the
-manifest is rewritten (interrupted, with the counts found and what was repaired). Repair only
-appends to the index files; it never rewrites a frame.
+checksums are added, poses.tum is rebuilt from sync.csv, gt/poses.tum gets the rows of the
+frames after its last row whose left PNG carries a true pose (and loses rows past the indexed
+frames), temporary files are removed, and the manifest is rewritten (interrupted, with the
+counts found and what was repaired). Repair only appends to the index files (poses.tum and
+gt/poses.tum are replaced atomically); it never rewrites a frame.
 """
 
 from __future__ import annotations
@@ -35,6 +39,12 @@ from hw.endoscope.replay import FrameRecord, read_frames_csv
 
 APPEND_FILES = (layout.FRAMES_CSV, layout.SYNC_CSV, layout.POSES_TUM, layout.TRACKER_CSV,
                 layout.CHECKSUMS_CSV)  # fmt: skip
+OPTIONAL_APPEND_FILES = (layout.GT_POSES_TUM,)  # absent from sessions recorded before it
+
+
+def _append_files(session: Path) -> tuple[str, ...]:
+    """The append-only files of `session`: every required one, and the optional ones it has."""
+    return APPEND_FILES + tuple(n for n in OPTIONAL_APPEND_FILES if (session / n).exists())
 
 
 @dataclass
@@ -128,7 +138,8 @@ def check_session(path: str | Path) -> CheckReport:
     temps = list(session.rglob(".*.tmp"))
     if temps:
         note(f"{session}: {len(temps)} temporary files left by a crash ({temps[0]})")
-    _check_sync(session, records, complete, report)
+    sync_rows = _check_sync(session, records, complete, report)
+    _check_gt_poses(session, manifest, sync_rows, complete, report)
     try:
         tracker = layout.read_tracker_csv(session)
     except SessionFormatError as exc:
@@ -150,7 +161,7 @@ def check_session(path: str | Path) -> CheckReport:
                 problem(f"{session / layout.MANIFEST}: counts.{name} is {said}, found {found}")
         for rel, digest in manifest.files.items():
             _check_digest(session / rel, digest, report)
-        missing = sorted(set(APPEND_FILES) - set(manifest.files))
+        missing = sorted(set(_append_files(session)) - set(manifest.files))
         if missing:
             problem(f"{session / layout.MANIFEST}: no digests for {missing}")
     return report
@@ -169,12 +180,13 @@ def _check_digest(file: Path, digest: FileDigest, report: CheckReport) -> None:
 
 
 def _check_sync(session: Path, records: list[FrameRecord], complete: bool,
-                report: CheckReport) -> None:  # fmt: skip
+                report: CheckReport) -> list[layout.SyncRow] | None:  # fmt: skip
+    """sync.csv against frames.csv and poses.tum; its rows, or None when unreadable."""
     try:
         rows = layout.read_sync_csv(session)
     except SessionFormatError as exc:
         report.problems.append(str(exc))
-        return
+        return None
     frame_ids = [r.index for r in records]
     sync_ids = [r.index for r in rows]
     if sync_ids != frame_ids[: len(sync_ids)]:
@@ -188,6 +200,40 @@ def _check_sync(session: Path, records: list[FrameRecord], complete: bool,
     if tum is not None and tum != ok and (complete or tum > ok):
         report.problems.append(
             f"{session / layout.POSES_TUM}: {tum} poses, sync.csv has {ok} frames with a pose"
+        )
+    return rows
+
+
+def _check_gt_poses(session: Path, manifest: Manifest | None,
+                    sync_rows: list[layout.SyncRow] | None, complete: bool,
+                    report: CheckReport) -> None:  # fmt: skip
+    """gt/poses.tum: well formed, each row at the sync time of a frame, in frame order, as many
+    rows as the manifest says; rows past the indexed frames are a problem once closed."""
+    path = session / layout.GT_POSES_TUM
+    said = (manifest.gt or {}) if manifest is not None else {}
+    if not path.exists():
+        if said.get("poses"):
+            report.problems.append(f"{path}: missing, but {layout.MANIFEST} says gt poses")
+        return
+    if sync_rows is None:
+        return  # sync.csv is unreadable (reported): no frame to match the rows to
+    try:
+        gt = layout.match_gt_poses(session, sync_rows)
+    except SessionFormatError as exc:
+        report.problems.append(str(exc))
+        return
+    if gt.unindexed:
+        message = (f"{path}: {len(gt.unindexed)} rows (from line {gt.unindexed[0].line}) are "
+                   "of no indexed frame")  # fmt: skip
+        if complete:
+            report.problems.append(message)
+        else:
+            report.notes.append(message + " (a killed recorder): `repair` indexes or drops them")
+    expected = said.get("pose_frames")
+    if complete and isinstance(expected, int) and expected != len(gt.rows):
+        report.problems.append(
+            f"{session / layout.MANIFEST}: gt.pose_frames is {expected}, {path} has "
+            f"{len(gt.rows)} rows of indexed frames"
         )
 
 
@@ -225,11 +271,14 @@ class RepairReport:
     sync_rows_added: int = 0
     checksums_added: int = 0
     temp_files_removed: int = 0
+    gt_poses_added: int = 0
+    gt_rows_dropped: int = 0
     stopped_at: str | None = None
 
     def summary(self) -> str:
         return (f"{self.session}: {self.frames_indexed} frames indexed, "
                 f"{self.sync_rows_added} sync rows and {self.checksums_added} checksums added, "
+                f"{self.gt_poses_added} true poses added and {self.gt_rows_dropped} dropped, "
                 f"torn lines cut in {self.torn_lines_removed or 'no file'}, "
                 f"{self.temp_files_removed} temporary files removed"
                 + (f"; stopped at {self.stopped_at}" if self.stopped_at else ""))  # fmt: skip
@@ -274,7 +323,7 @@ def repair_session(path: str | Path, disk: DiskIO | None = None) -> RepairReport
     for tmp in session.rglob(".*.tmp"):
         tmp.unlink()
         report.temp_files_removed += 1
-    for name in APPEND_FILES:
+    for name in _append_files(session):
         if _cut_torn_line(session / name):
             report.torn_lines_removed.append(name)
     try:
@@ -349,8 +398,57 @@ def repair_session(path: str | Path, disk: DiskIO | None = None) -> RepairReport
     report.frames_indexed = len(new_frames)
     report.sync_rows_added = len(missing_sync) + len(new_frames)
     report.checksums_added = len(new_checksums)
+    _repair_gt_poses(session, {m["index"]: m for m in new_frames}, report, disk)
     _rewrite_manifest(session, manifest, report, disk)
     return report
+
+
+def _repair_gt_poses(session: Path, metas: dict[int, dict], report: RepairReport,
+                     disk: DiskIO) -> None:  # fmt: skip
+    """Finish gt/poses.tum (when the session has one): drop rows of no indexed frame, and add
+    the true pose each left PNG carries for the frames after the last row, in order, up to the
+    first frame without one (the recorder writes a frame's row after its sync row, so only
+    the last frames can have lost theirs). `metas`: the PNG rows already read, by index."""
+    path = session / layout.GT_POSES_TUM
+    if not path.exists():
+        return
+    try:
+        sync_rows = layout.read_sync_csv(session)
+        gt = layout.match_gt_poses(session, sync_rows)
+    except SessionFormatError as exc:
+        raise SessionFormatError(f"cannot repair: {exc}") from exc
+    last = max(gt.rows, default=-1)
+    added = []
+    for row in sync_rows:
+        if row.index <= last:
+            continue
+        meta = metas.get(row.index)
+        if meta is None:
+            try:
+                meta = _frame_meta((session / "left" / f"{row.index:06d}.png").read_bytes())
+            except OSError:
+                meta = None
+        pose = None if meta is None else meta.get("gt_pose")
+        if not _is_pose_fields(pose):
+            break
+        added.append(layout.tum_line(row.t_ns, layout.pose_from_fields(pose)))
+    if not added and not gt.unindexed:
+        return
+    kept = "".join(r.text for r in gt.rows.values())  # in frame order, as written
+    text = layout.GT_POSES_TUM_HEADER + "\n" + kept + "".join(added)
+    disk.write_file_atomic(path, text.encode())
+    disk.fsync_dir(path.parent)
+    report.gt_poses_added = len(added)
+    report.gt_rows_dropped = len(gt.unindexed)
+
+
+def _is_pose_fields(value: object) -> bool:
+    """Whether `value` is (tx, ty, tz, qx, qy, qz, qw): 7 finite numbers, a unit quaternion."""
+    if not isinstance(value, list) or len(value) != 7:
+        return False
+    if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value):
+        return False
+    return bool(np.all(np.isfinite(value))) and 0.99 < float(np.linalg.norm(value[3:])) < 1.01
 
 
 def _sync(meta: dict) -> str:
@@ -363,7 +461,7 @@ def _rewrite_manifest(session: Path, manifest: Manifest | None, report: RepairRe
     records = read_frames_csv(session)
     rows = layout.read_sync_csv(session)
     tum = "".join(layout.tum_line(r.t_ns, r.T_world_cam) for r in rows if r.T_world_cam is not None)
-    head = "# T_world_cam at each frame time: t_s tx ty tz qx qy qz qw (mm)\n"
+    head = layout.POSES_TUM_HEADER + "\n"
     disk.write_file_atomic(session / layout.POSES_TUM, (head + tum).encode())
     tracker = layout.read_tracker_csv(session)
     refused: dict[str, int] = {}
@@ -378,7 +476,7 @@ def _rewrite_manifest(session: Path, manifest: Manifest | None, report: RepairRe
                     gt_frames=gt_frames)  # fmt: skip
     base = manifest or Manifest(reason="the manifest was unreadable; rebuilt by repair")
     files = {}
-    for name in APPEND_FILES:
+    for name in _append_files(session):
         data = (session / name).read_bytes()
         files[name] = FileDigest(len(data), _sha(data))
     now = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="milliseconds")
@@ -388,11 +486,18 @@ def _rewrite_manifest(session: Path, manifest: Manifest | None, report: RepairRe
                 "checksums_added": report.checksums_added,
                 "torn_lines_removed": report.torn_lines_removed,
                 "temp_files_removed": report.temp_files_removed,
+                "gt_poses_added": report.gt_poses_added,
+                "gt_rows_dropped": report.gt_rows_dropped,
                 "stopped_at": report.stopped_at}  # fmt: skip
+    gt_poses = 0
+    if (session / layout.GT_POSES_TUM).exists():
+        gt_poses = len(layout.match_gt_poses(session, rows).rows)
     gt = base.gt
-    if gt is None and gt_frames:
-        gt = {"eyes": sorted(p.name for p in (session / "gt").iterdir()),
+    if gt is None and (gt_frames or gt_poses):
+        gt = {"eyes": sorted(p.name for p in (session / "gt").iterdir() if p.is_dir()),
               "depth_units_per_mm": 256}  # fmt: skip
+    if gt is not None and (session / layout.GT_POSES_TUM).exists():
+        gt = {**gt, "poses": gt_poses > 0, "pose_frames": gt_poses}
     write_manifest(session, base.with_(
         state="interrupted", reason=reason, counts=counts, refused_poses=refused, files=files,
         repaired=repaired, gt=gt,

@@ -12,7 +12,9 @@ the pose of the camera at t+1 in the camera frame at t (it maps points from fram
 t), expressed in the rectified left camera the images are in (``motion_frame="cam"``: the raw
 left camera). `euler_xyz` are scipy's ``as_euler("xyz")`` angles (radians) of its rotation;
 `translation_mm` its translation. The "next" frame is `stride` rows later; pairs need a pose at
-both ends.
+both ends. `T_world_cam` is the tracker's (synchronised, hand-eye); for simulated sessions
+`T_world_cam_gt` is the truth (gt/poses.tum), and ``with_gt=True`` samples carry the true
+``T_t_t1_gt``, the same formula on the true poses (None where a frame has no truth).
 
 Splits never pick random frames (neighbours leak): `split_by_session` puts whole sessions on
 one side, `StereoPairDataset.split_by_time` cuts each session into blocks of `block_s` seconds
@@ -49,7 +51,14 @@ def read_image(path: Path, flags: int = cv2.IMREAD_UNCHANGED) -> np.ndarray:
 
 
 class Session:
-    """One recorded session, read strictly: manifest, frame index, synchronised poses."""
+    """One recorded session, read strictly: manifest, frame index, synchronised poses.
+
+    By row (frame) of `frames`: `t_ns` the common-clock time (sync.csv), `T_world_cam`
+    (n, 4, 4) float64 the synchronised raw-left-camera pose (mm; NaN when refused) and
+    `has_pose`; `T_world_cam_gt` the true pose at the frame's exposure (gt/poses.tum; NaN where
+    there is none, as in every session recorded before the truth was kept, or from real
+    devices) and `has_pose_gt` (bool (n,)).
+    """
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
@@ -58,7 +67,8 @@ class Session:
             self.frames: list[FrameRecord] = read_frames_csv(self.path)
         except EndoscopeReplayError as exc:
             raise SessionFormatError(str(exc)) from exc
-        sync = {row.index: row for row in layout.read_sync_csv(self.path)}
+        sync_rows = layout.read_sync_csv(self.path)
+        sync = {row.index: row for row in sync_rows}
         n = len(self.frames)
         self.t_ns = np.array([sync[f.index].t_ns if f.index in sync else f.t_ns
                               for f in self.frames], np.int64)  # fmt: skip
@@ -70,6 +80,13 @@ class Session:
             if row is not None and row.T_world_cam is not None:
                 self.T_world_cam[i] = row.T_world_cam
         self.has_pose = ~np.isnan(self.T_world_cam[:, 0, 0])
+        self.T_world_cam_gt = np.full((n, 4, 4), np.nan)
+        if (self.path / layout.GT_POSES_TUM).exists():
+            truth = layout.read_gt_poses(self.path, sync_rows)
+            for i, f in enumerate(self.frames):
+                if f.index in truth:
+                    self.T_world_cam_gt[i] = truth[f.index]
+        self.has_pose_gt = ~np.isnan(self.T_world_cam_gt[:, 0, 0])
 
     @property
     def name(self) -> str:
@@ -117,7 +134,9 @@ def relative_motion(T_world_a: np.ndarray, T_world_b: np.ndarray,
 
 @dataclass(frozen=True, eq=False)
 class Sample:
-    """One training sample (see the module docstring). Images uint8 BGR (H, W, 3)."""
+    """One training sample (see the module docstring). Images uint8 BGR (H, W, 3). `T_t_t1`
+    (4×4, mm) from the tracker's poses; `T_t_t1_gt` the same motion from the true poses, in the
+    same frame (``motion_frame``), when the dataset is ``with_gt`` and both frames have truth."""
 
     left_t: np.ndarray
     left_t1: np.ndarray
@@ -133,6 +152,7 @@ class Sample:
     index_t: int
     index_t1: int
     t_ns: int
+    T_t_t1_gt: np.ndarray | None = None
 
 
 class FrameCache:
@@ -234,18 +254,20 @@ class StereoPairDataset:
         left_t1, _ = self._rectified(k, b)
         R = rectifier.R1 if self.motion_frame == "rect" else None
         T = relative_motion(session.T_world_cam[a], session.T_world_cam[b], R)
-        depth = labels = None
+        depth = labels = T_gt = None
         if self.with_gt:
             raw_depth, raw_labels = session.gt_depth_mm(a), session.gt_labels(a)
             depth = None if raw_depth is None else rectifier.depth(raw_depth)
             labels = None if raw_labels is None else rectifier.labels(raw_labels)
+            if session.has_pose_gt[a] and session.has_pose_gt[b]:
+                T_gt = relative_motion(session.T_world_cam_gt[a], session.T_world_cam_gt[b], R)
         return Sample(
             left_t=left_t, left_t1=left_t1, right_t=right_t, T_t_t1=T,
             euler_xyz=Rotation.from_matrix(T[:3, :3]).as_euler("xyz"),
             translation_mm=T[:3, 3].copy(), K=rectifier.K, baseline_mm=rectifier.baseline_mm,
             depth_mm=depth, labels=labels, session=session.name,
             index_t=session.frames[a].index, index_t1=session.frames[b].index,
-            t_ns=int(session.t_ns[a]),
+            t_ns=int(session.t_ns[a]), T_t_t1_gt=T_gt,
         )  # fmt: skip
 
     def subset(self, pairs: Sequence[tuple[int, int, int]]) -> StereoPairDataset:
@@ -284,13 +306,40 @@ def split_by_session(sessions: Sequence[str | Path], validation: Sequence[str]
 
 
 # -- exports and summaries ----------------------------------------------------------------------
-def export_tum(session: Session | str | Path, out: str | Path) -> int:
+def export_tum(session: Session | str | Path, out: str | Path, *, gt: bool = False,
+               force: bool = False) -> int:  # fmt: skip
     """T_world_cam of every frame with a pose as a TUM file (t_s tx ty tz qx qy qz qw, mm, at
-    the frames' common-clock times, as `evo` reads it); the number of poses."""
+    the frames' common-clock times, as `evo` reads it); the number of poses. `gt`: the true
+    poses instead (`Session.T_world_cam_gt`, at the same stamps, so that `evo` associates the
+    two files exactly); a `SessionUsageError` when the session has none. `out` is written
+    atomically; an existing file is replaced only with `force`, and never a file of the
+    session."""
     session = session if isinstance(session, Session) else Session(session)
-    rows = np.flatnonzero(session.has_pose)
-    lines = [layout.tum_line(int(session.t_ns[i]), session.T_world_cam[i]) for i in rows]
-    Path(out).write_text("".join(lines), encoding="utf-8")
+    out = Path(out)
+    if out.is_dir():
+        raise SessionUsageError(f"{out}: is a folder")
+    if out.exists() and out.resolve().is_relative_to(session.path.resolve()):
+        raise SessionUsageError(f"{out}: a file of the session {session.path}; never replaced")
+    if out.exists() and not force:
+        raise SessionUsageError(f"{out}: exists; pass --force to replace it")
+    if gt:
+        has, poses = session.has_pose_gt, session.T_world_cam_gt
+    else:
+        has, poses = session.has_pose, session.T_world_cam
+    if gt and not has.any():
+        why = ("has no ground-truth poses" if (session.path / layout.GT_POSES_TUM).exists()
+               else f"has no {layout.GT_POSES_TUM} (not simulated, or recorded before the true "
+               "poses were kept)")  # fmt: skip
+        raise SessionUsageError(f"{session.path}: {why}")
+    rows = np.flatnonzero(has)
+    lines = [layout.tum_line(int(session.t_ns[i]), poses[i]) for i in rows]
+    tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")
+    try:
+        tmp.write_text("".join(lines), encoding="utf-8")
+        os.replace(tmp, out)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
     return len(lines)
 
 

@@ -16,14 +16,27 @@
       checksums.csv     path,bytes,sha256 of every image written (appended before its index row)
       gt/<eye>/depth/NNNNNN.png  (uint16, `depth_units_per_mm` in the manifest; 0 = invalid)
       gt/<eye>/labels/NNNNNN.png (uint8 classes)
+      gt/poses.tum      the true T_world_cam (raw left camera at the frame's true exposure) of
+                        every frame with ground truth, as TUM (t_s tx ty tz qx qy qz qw, mm),
+                        stamped with that frame's sync.csv t_ns — the stamp poses.tum gives it
+                        — and appended in index order (refused frames have one too)
 
 Appending is by whole lines: a crash can tear only the last line of a file, and every reader here
 ignores a last line without its newline (a torn line anywhere else is an error naming the file
 and line).
+
+gt/poses.tum keys: a TUM row carries only a time stamp, so `match_gt_poses` finds each row's
+frame by walking gt/poses.tum and sync.csv together, both in frame-index order: a row belongs to
+the next frame (after the previous row's) whose sync t_ns equals its stamp, read exactly in ns
+(the stamp is written with 9 decimals and parsed as a decimal string, not a float). This needs
+no sidecar and stays right even if two frames shared a sync time. Rows past the last indexed
+frame (a crash between the appends) are left out and reported; an unmatched row followed by
+matched ones is an error.
 """
 
 from __future__ import annotations
 
+import bisect
 import csv
 import io
 import math
@@ -47,6 +60,10 @@ POSES_TUM = "poses.tum"
 TRACKER_CSV = "tracker.csv"
 CHECKSUMS_CSV = "checksums.csv"
 GT_DIR = "gt"
+GT_POSES_TUM = "gt/poses.tum"
+POSES_TUM_HEADER = "# T_world_cam at each frame time: t_s tx ty tz qx qy qz qw (mm)"
+GT_POSES_TUM_HEADER = ("# true T_world_cam (raw left camera at the true exposure) at each frame's "
+                       "sync time: t_s tx ty tz qx qy qz qw (mm)")  # fmt: skip
 EYES = ("left", "right")
 SYNC_COLUMNS = ("index", "t_ns", "reason", "tx_mm", "ty_mm", "tz_mm", "qx", "qy", "qz", "qw")
 CHECKSUM_COLUMNS = ("path", "bytes", "sha256")
@@ -54,8 +71,8 @@ PNG_KEYWORD = b"arthromap-frame"
 
 __all__ = [
     "CALIBRATION_DIR", "CHECKSUMS_CSV", "CHECKSUM_COLUMNS", "EYES", "FRAMES_CSV", "FRAME_COLUMNS",
-    "GT_DIR", "MANIFEST", "POSES_TUM", "SYNC_COLUMNS", "SYNC_CSV", "TRACKER_COLUMNS",
-    "TRACKER_CSV", "image_path",
+    "GT_DIR", "GT_POSES_TUM", "GT_POSES_TUM_HEADER", "MANIFEST", "POSES_TUM", "POSES_TUM_HEADER",
+    "SYNC_COLUMNS", "SYNC_CSV", "TRACKER_COLUMNS", "TRACKER_CSV", "image_path",
 ]  # fmt: skip
 
 
@@ -121,6 +138,16 @@ def tum_line(t_ns: int, T_world_cam: np.ndarray) -> str:
         + " ".join(f"{v:.9g}" for v in values)
         + "\n"
     )
+
+
+def tum_stamp_ns(text: str) -> int:
+    """The integer ns of a TUM time stamp ``S[.FFFFFFFFF]`` (at most 9 decimals), exactly; a
+    `ValueError` for anything else."""
+    whole, _, fraction = text.partition(".")
+    digits = whole + fraction
+    if not whole or not digits.isascii() or not digits.isdigit() or len(fraction) > 9:
+        raise ValueError(f"not a TUM time stamp in s with at most 9 decimals: {text!r}")
+    return int(whole) * 10**9 + int(fraction.ljust(9, "0"))
 
 
 def checksum_line(relpath: str, nbytes: int, sha256: str) -> str:
@@ -211,6 +238,103 @@ def read_sync_csv(session: Path) -> list[SyncRow]:
             raise SessionFormatError(f"{path}: line {line_no}: a refused row carries a pose")
         out.append(SyncRow(index, t_ns, reason, pose))
     return out
+
+
+@dataclass(frozen=True, eq=False)
+class TumRow:
+    """One pose row of a TUM file: its 1-based `line` number, the stamp `t_ns` (exact), the
+    pose `T` (4×4, mm) and the `text` of the line as written (with its newline)."""
+
+    line: int
+    t_ns: int
+    T: np.ndarray
+    text: str
+
+
+def read_tum(path: Path) -> list[TumRow]:
+    """The pose rows of a TUM file, checked: 8 fields, a stamp in s with at most 9 decimals,
+    finite numbers, a unit quaternion. ``#`` lines are comments; a torn last line is dropped."""
+    path = Path(path)
+    try:
+        text = path.read_bytes().decode("utf-8")
+    except FileNotFoundError as exc:
+        raise SessionFormatError(f"{path}: missing") from exc
+    except (OSError, UnicodeDecodeError) as exc:
+        raise SessionFormatError(f"{path}: cannot read: {exc}") from exc
+    lines = text.splitlines(keepends=True)
+    if lines and not lines[-1].endswith("\n"):
+        lines = lines[:-1]
+    out: list[TumRow] = []
+    for line_no, line in enumerate(lines, start=1):
+        if line.startswith("#"):
+            continue
+        fields = line.split()
+        if len(fields) != 8 or "\r" in line or "\0" in line:
+            raise SessionFormatError(
+                f"{path}: line {line_no} is not 't_s tx ty tz qx qy qz qw' ({line[:60]!r})"
+            )
+        try:
+            t_ns = tum_stamp_ns(fields[0])
+        except ValueError as exc:
+            raise SessionFormatError(f"{path}: line {line_no}, field t_s: {exc}") from exc
+        names = ("tx", "ty", "tz", "qx", "qy", "qz", "qw")
+        values = [_float(path, line_no, n, v) for n, v in zip(names, fields[1:], strict=True)]
+        norm = math.sqrt(sum(v * v for v in values[3:]))
+        if not 0.99 < norm < 1.01:
+            raise SessionFormatError(f"{path}: line {line_no}: quaternion norm {norm:.4f} is not 1")
+        out.append(TumRow(line_no, t_ns, pose_from_fields(values), line))
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class GtPoses:
+    """gt/poses.tum matched to the frames of sync.csv (see the module docstring): `rows` by
+    frame index (`TumRow.T` is the true T_world_cam, 4×4 mm); `unindexed` the rows after the
+    last frame with a sync row, left out (a recorder killed between its appends)."""
+
+    rows: dict[int, TumRow]
+    unindexed: tuple[TumRow, ...]
+
+    @property
+    def T_world_cam(self) -> dict[int, np.ndarray]:
+        return {index: row.T for index, row in self.rows.items()}
+
+
+def match_gt_poses(session: Path, sync_rows: list[SyncRow] | None = None) -> GtPoses:
+    """gt/poses.tum of `session`, each row given its frame index; `sync_rows`: sync.csv, if
+    already read. A `SessionFormatError` for a malformed row, or a row that matches no frame
+    while later rows do (out of order, or a stamp that is no frame's)."""
+    path = Path(session) / GT_POSES_TUM
+    rows = read_tum(path)
+    sync = read_sync_csv(Path(session)) if sync_rows is None else sync_rows
+    positions: dict[int, list[int]] = {}
+    for k, sync_row in enumerate(sync):
+        positions.setdefault(sync_row.t_ns, []).append(k)
+    matched: dict[int, TumRow] = {}
+    unmatched: list[TumRow] = []
+    j = 0  # the first sync row the next gt row may belong to
+    for row in rows:
+        candidates = positions.get(row.t_ns, [])
+        at = bisect.bisect_left(candidates, j)
+        if at == len(candidates):
+            unmatched.append(row)
+            continue
+        k = candidates[at]
+        if unmatched:
+            first = unmatched[0]
+            raise SessionFormatError(
+                f"{path}: line {first.line}: stamp {first.t_ns} ns is the sync time of no "
+                f"frame after the previous row's (rows must follow the frames of {SYNC_CSV})"
+            )
+        matched[sync[k].index] = row
+        j = k + 1
+    return GtPoses(matched, tuple(unmatched))
+
+
+def read_gt_poses(session: Path, sync_rows: list[SyncRow] | None = None) -> dict[int, np.ndarray]:
+    """The true T_world_cam (4×4, mm, raw left camera at the true exposure) of every indexed
+    frame that has one in gt/poses.tum, by frame index (`match_gt_poses`)."""
+    return match_gt_poses(session, sync_rows).T_world_cam
 
 
 @dataclass(frozen=True)

@@ -8,12 +8,25 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
+    from collections.abc import Callable
+
     from hw.endoscope.syscalls import Syscalls
+    from hw.sim.rig import RigConfig, SimulatedRig
+
+# ``record --sim``'s motion options: option → the `hw.sim.rig.RigConfig` fields it sets.
+SIM_OPTIONS = {
+    "--motion": ("motion",),
+    "--view": ("view",),
+    "--amplitude": ("amplitude_mm",),
+    "--speed": ("speed_mm_s",),
+    "--tracker-noise": ("position_noise_mm", "rotation_noise_deg"),
+}
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -37,6 +50,25 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="render: every frame, as fast as the renderer can (default); "
                         "realtime: 25 fps on the clock; frames the renderer misses are lost",
                         )  # fmt: skip
+    motion = record.add_argument_group(
+        "simulated motion (--sim)",
+        "The camera's trajectory and the tracker's noise (defaults: hw.sim.rig.RigConfig); the "
+        "effective values are saved in the manifest (devices.simulated_rig).",
+    )
+    motion.add_argument("--motion", metavar="portal|sweep",
+                        help="portal: a slow sweep around the view (~2.5 mm/s at 3 mm, default); "
+                        "sweep: the same path sped up to --speed")  # fmt: skip
+    motion.add_argument("--speed", metavar="MM_S",
+                        help="--motion sweep: its RMS speed, mm/s (default 20)")  # fmt: skip
+    motion.add_argument("--view", metavar="N",
+                        help="which of the knee's suggested views to sweep around (default 0)",
+                        )  # fmt: skip
+    motion.add_argument("--amplitude", metavar="MM",
+                        help="sweep amplitude, mm (default 3; the bound depends on the view)",
+                        )  # fmt: skip
+    motion.add_argument("--tracker-noise", metavar="MM,DEG",
+                        help="Aurora noise, RMS position mm and angle degrees (default 0.5,0.3; "
+                        "0,0: exact)")  # fmt: skip
     record.add_argument("--calib", type=Path, required=True, help="calibration folder to use")
     record.add_argument("--out", type=Path, required=True, help="new session folder")
     record.add_argument("--no-fsync", action="store_true", help="skip fsync (not power-safe)")
@@ -57,6 +89,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     export = dataset.add_parser("export-tum", help="camera poses as a TUM file (for evo)")
     export.add_argument("session", type=Path)
     export.add_argument("out", type=Path)
+    export.add_argument("--gt", action="store_true",
+                        help="the true poses of a simulated session (gt/poses.tum), at the same "
+                        "stamps as the tracker's")  # fmt: skip
+    export.add_argument("--force", action="store_true", help="replace OUT if it exists")
     export.set_defaults(handler=_export_tum)
 
     sim = command_group(subparsers, "sim", "simulated devices")
@@ -66,15 +102,83 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     truth.set_defaults(handler=_truth_calibration)
 
 
-def run_record(args: argparse.Namespace, syscalls: Syscalls | None = None) -> int:
-    """`syscalls`: the kernel the ``--config`` cameras go through (tests pass a `FakeV4L2`)."""
+class OptionError(ValueError):
+    """A command-line value that is not allowed; the message names the option and the value."""
+
+
+def sim_motion_overrides(args: argparse.Namespace) -> dict[str, Any]:
+    """The `RigConfig` fields that ``record --sim``'s motion options set (only those given),
+    checked with `capture.rig_record.check_sim_motion`; an `OptionError` naming the first bad
+    option and its value. Makes nothing and opens nothing."""
+    from capture.rig_record import check_sim_motion
+    from hw.sim.rig import RigConfig
+
+    given = {option: getattr(args, option[2:].replace("-", "_"), None) for option in SIM_OPTIONS}
+    given = {option: raw for option, raw in given.items() if raw is not None}
+    if args.config is not None and given:
+        option = next(iter(given))
+        raise OptionError(f"{option} {given[option]!r}: only with --sim")
+    values: dict[str, Any] = {}
+    for option, raw in given.items():
+        names = SIM_OPTIONS[option]
+        parts = raw.split(",")
+        if len(parts) != len(names):
+            raise OptionError(f"{option} {raw!r}: expected {len(names)} value(s) separated by "
+                              "commas")  # fmt: skip
+        for name, text in zip(names, parts, strict=True):
+            values[name] = _parse(option, raw, text.strip(), name)
+    defaults = RigConfig()
+    settings = {name: values.get(name, getattr(defaults, name))
+                for names in SIM_OPTIONS.values() for name in names}  # fmt: skip
+    settings["speed_mm_s"] = values.get("speed_mm_s")  # the default is checked by RigConfig
+    problems = check_sim_motion(**settings)
+    if problems:
+        name, why = next(iter(problems.items()))
+        option = next(o for o, names in SIM_OPTIONS.items() if name in names)
+        shown = repr(given[option]) if option in given else f"(default {getattr(defaults, name)})"
+        raise OptionError(f"{option} {shown}: {why}")
+    return values
+
+
+def _parse(option: str, raw: str, text: str, name: str) -> Any:
+    """`text` as the `RigConfig` field `name` wants it (motion: a word, view: an integer,
+    others: a finite number)."""
+    if name == "motion":
+        return text
+    kind, what = (int, "an integer") if name == "view" else (float, "a number")
+    try:
+        value = kind(text)
+    except ValueError:
+        raise OptionError(f"{option} {raw!r}: {text!r} is not {what}") from None
+    if not math.isfinite(value):
+        raise OptionError(f"{option} {raw!r}: not a finite number")
+    return value
+
+
+def run_record(
+    args: argparse.Namespace,
+    syscalls: Syscalls | None = None,
+    make_rig: Callable[[RigConfig], SimulatedRig] | None = None,
+) -> int:
+    """`syscalls`: the kernel the ``--config`` cameras go through (tests pass a `FakeV4L2`);
+    `make_rig`: builds the ``--sim`` rig from its config (tests pass a cheaper renderer).
+    Every option is checked before any device or file is touched: a bad value is one line on
+    stderr naming the option and the value, and exit status 2."""
     from capture.errors import CaptureError
     from capture.rig_config import load_rig_config
     from capture.rig_record import record_devices, record_simulated, sim_rig_config
     from capture.session import RecorderConfig
     from hw.endoscope.errors import EndoscopeError
     from hw.ndi.errors import NdiError
+    from hw.sim.rig import SimulatedRig
 
+    try:
+        overrides = sim_motion_overrides(args)
+        if args.seconds is not None and not (math.isfinite(args.seconds) and args.seconds > 0):
+            raise OptionError(f"--seconds {args.seconds!r}: must be a number > 0")
+    except OptionError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     try:
         recorder_config = RecorderConfig(durable=not args.no_fsync)
         if args.config is not None:
@@ -84,10 +188,11 @@ def run_record(args: argparse.Namespace, syscalls: Syscalls | None = None) -> in
         else:
             seconds = 10.0 if args.seconds is None else args.seconds
             rig_config = sim_rig_config(seconds, look=args.look, seed=args.seed,
-                                        realtime=args.pace == "realtime")  # fmt: skip
+                                        realtime=args.pace == "realtime",
+                                        **overrides)  # fmt: skip
             manifest = record_simulated(args.out, args.calib, rig_config=rig_config,
-                                        recorder_config=recorder_config,
-                                        status=sys.stderr)  # fmt: skip
+                                        recorder_config=recorder_config, status=sys.stderr,
+                                        make_rig=make_rig or SimulatedRig)  # fmt: skip
     except (CaptureError, NdiError, EndoscopeError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
@@ -153,8 +258,17 @@ def _repair(args: argparse.Namespace) -> int:
 
 def _export_tum(args: argparse.Namespace) -> int:
     from capture.dataset import export_tum
+    from capture.session_errors import SessionError
 
-    print(f"{args.out}: {export_tum(args.session, args.out)} poses")
+    try:
+        count = export_tum(args.session, args.out, gt=args.gt, force=args.force)
+    except SessionError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    except OSError as exc:
+        print(f"error: {args.out}: cannot write: {exc.strerror or exc}", file=sys.stderr)
+        return 1
+    print(f"{args.out}: {count} {'true' if args.gt else 'tracked'} poses")
     return 0
 
 

@@ -5,7 +5,8 @@ V4L2 cameras as `capture.rig_config` describes them; both run the one loop, `rec
 
 Two forwarder threads (one per device) put arrivals on one queue in arrival order; this thread
 feeds the synchroniser (pure logic, not thread-safe) and the recorder. The camera's ground truth
-(depth, labels) is fetched as each frame arrives and written beside it.
+(depth, labels, and the true camera pose at the frame's exposure) is fetched as each frame
+arrives and written beside it (the pose to gt/poses.tum, at the frame's sync time).
 
 Pacing: ``realtime=True`` runs the camera at 25 fps on the clock (frames the renderer cannot keep
 up with are lost and counted); ``realtime=False`` renders every frame as fast as the renderer
@@ -43,8 +44,46 @@ from hw.endoscope.syscalls import Syscalls
 from hw.endoscope.v4l2 import V4L2StereoSource
 from hw.ndi.errors import NdiTimeoutError, NdiUsageError
 from hw.ndi.tracker import Tracker
-from hw.sim.rig import RigConfig, SimulatedRig
+from hw.sim.rig import MOTIONS, RigConfig, SimulatedRig
 from sync.synchronizer import Synchronizer
+
+# Bounds of `record --sim`'s motion options (`check_sim_motion`): what an arthroscopist does.
+SIM_SPEED_MAX_MM_S = 100.0  # a fast reposition; slow inspection is ~2-10 mm/s
+SIM_TRACKER_NOISE_MAX = (5.0, 5.0)  # mm, deg: ten times the Aurora's 0.5 mm / 0.3°, a bad field
+# The largest `amplitude_mm` per suggested view of the knee (`hw.sim.phantom.KNEE_VIEWPOINTS`)
+# whose portal sweep stays 0.5 mm clear of the tissue, for seeds 0-3 (measured with Open3D's
+# RaycastingScene.compute_distance over 200 s of the sweep, rounded down): beyond it the camera
+# enters the meniscus or a condyle.
+SIM_AMPLITUDE_MAX_MM = (6.0, 7.0, 9.0, 3.5, 6.0, 7.5)
+
+
+def check_sim_motion(
+    motion: str, view: int, amplitude_mm: float, speed_mm_s: float | None,
+    position_noise_mm: float, rotation_noise_deg: float,
+) -> dict[str, str]:  # fmt: skip
+    """What is wrong with these `RigConfig` motion and noise settings for the knee (``record
+    --sim``'s bounds above), by `RigConfig` field; empty when all are good. `speed_mm_s` only
+    with ``motion="sweep"`` (None: the rig's default)."""
+    problems: dict[str, str] = {}
+    if motion not in MOTIONS:
+        problems["motion"] = f"must be one of {', '.join(MOTIONS)}"
+    views = len(SIM_AMPLITUDE_MAX_MM)
+    if not 0 <= view < views:
+        problems["view"] = f"must be one of the knee's suggested views 0..{views - 1}"
+    elif not 0 < amplitude_mm <= SIM_AMPLITUDE_MAX_MM[view]:
+        limit = SIM_AMPLITUDE_MAX_MM[view]
+        problems["amplitude_mm"] = (f"must be > 0 and at most {limit:g} mm at view {view} (a "
+                                    "wider sweep enters the tissue)")  # fmt: skip
+    if speed_mm_s is not None and motion != "sweep":
+        problems["speed_mm_s"] = "only for the sweep motion (portal is a fixed slow sweep)"
+    elif speed_mm_s is not None and not 0 < speed_mm_s <= SIM_SPEED_MAX_MM_S:
+        problems["speed_mm_s"] = f"must be > 0 and at most {SIM_SPEED_MAX_MM_S:g} mm/s"
+    max_mm, max_deg = SIM_TRACKER_NOISE_MAX
+    if not 0 <= position_noise_mm <= max_mm:
+        problems["position_noise_mm"] = f"position noise must be in [0, {max_mm:g}] mm"
+    if not 0 <= rotation_noise_deg <= max_deg:
+        problems["rotation_noise_deg"] = f"rotation noise must be in [0, {max_deg:g}] degrees"
+    return problems
 
 
 def sim_rig_config(

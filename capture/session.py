@@ -11,11 +11,13 @@ Owner's view::
 Writing is off the capture path: `add_frame` only enqueues (a bounded queue, `queue_frames`
 deep); `writer_threads` threads encode PNGs (low compression), write each file under a
 temporary name, fsync and rename it, and then *commit* frames in index order: the checksum rows,
-an fsync of the image folders, then the frames.csv / sync.csv / poses.tum rows. So a row exists
-only for a frame whose files are complete on disk, and a SIGKILL (or, with `durable`, a power
-loss) at any instant leaves every indexed frame readable; a torn last line is ignored by every
-reader. Each left PNG also carries its own row (a tEXt chunk) so that `repair` can index frames
-whose row was never written.
+an fsync of the image folders, then the frames.csv / sync.csv / poses.tum rows and, for frames
+with ground truth, the gt/poses.tum row (last, so that after a SIGKILL a gt row always has its
+frame's sync row; after a power loss the reader leaves out rows past the indexed frames). So a
+row exists only for a frame whose files are complete on disk, and a SIGKILL (or, with
+`durable`, a power loss) at any instant leaves every indexed frame readable; a torn last line
+is ignored by every reader. Each left PNG also carries its own row (a tEXt chunk, with the true
+pose when there is one) so that `repair` can index frames whose row was never written.
 
 Back-pressure is visible (`status().queue_depth`); when the queue stays full for `block_s`
 `add_frame` raises `RecorderBehindError` rather than dropping a frame. A write error, a full
@@ -119,17 +121,33 @@ class RecorderConfig:
 
 @dataclass(frozen=True, eq=False)
 class GroundTruth:
-    """Ground-truth depth (float32 mm, 0 = invalid) and labels (uint8 classes) by eye."""
+    """Ground truth of one frame: depth (float32 mm, 0 = invalid) and labels (uint8 classes) by
+    eye, and `T_world_cam`, the true pose (4×4 float64, mm) of the raw left camera (`cam`, not
+    `rect`) at the frame's true exposure, or None. The recorder writes the pose to
+    gt/poses.tum at the frame's sync time, beside the synchronised pose of poses.tum."""
 
     depth_mm: dict[str, np.ndarray] = field(default_factory=dict)
     labels: dict[str, np.ndarray] = field(default_factory=dict)
+    T_world_cam: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if self.T_world_cam is None:
+            return
+        T = np.asarray(self.T_world_cam, dtype=np.float64)
+        if T.shape != (4, 4) or not np.all(np.isfinite(T)) or not np.allclose(T[3], [0, 0, 0, 1]):
+            raise SessionUsageError(
+                f"GroundTruth.T_world_cam must be a finite 4×4 transform, got {self.T_world_cam!r}"
+            )
+        object.__setattr__(self, "T_world_cam", T)
 
     @classmethod
     def from_frame_truth(cls, truth: Any) -> GroundTruth:
-        """From the simulated endoscope's `FrameTruth`."""
+        """From the simulated endoscope's `FrameTruth` (depth, labels and ``T_world_cam`` at
+        the true exposure ``t_exposure_ns``)."""
         return cls(
             depth_mm={"left": truth.left_depth_mm, "right": truth.right_depth_mm},
             labels={"left": truth.left_labels, "right": truth.right_labels},
+            T_world_cam=truth.T_world_cam,
         )
 
 
@@ -231,6 +249,7 @@ class SessionRecorder:
         self._free: int | None = None
         self._lost_on_failure = 0
         self._tracker_count = 0  # under _tracker_lock (frames' counts are under _commit_lock)
+        self._gt_poses = 0  # rows of gt/poses.tum, under _commit_lock
         self._dirs: list[Path] = []
 
     # -- lifecycle ----------------------------------------------------------------------------
@@ -271,17 +290,20 @@ class SessionRecorder:
             ]
         for folder in self._dirs:
             folder.mkdir(parents=True, exist_ok=False)
+        (path / layout.GT_DIR).mkdir(exist_ok=True)
         calibration = self._copy_calibration()
         heads = {
             layout.FRAMES_CSV: ",".join(layout.FRAME_COLUMNS),
             layout.SYNC_CSV: ",".join(layout.SYNC_COLUMNS),
-            layout.POSES_TUM: "# T_world_cam at each frame time: t_s tx ty tz qx qy qz qw (mm)",
+            layout.POSES_TUM: layout.POSES_TUM_HEADER,
             layout.TRACKER_CSV: ",".join(layout.TRACKER_COLUMNS),
             layout.CHECKSUMS_CSV: ",".join(layout.CHECKSUM_COLUMNS),
+            layout.GT_POSES_TUM: layout.GT_POSES_TUM_HEADER,
         }
         for name, head in heads.items():
             self._fds[name] = self.disk.open_append(path / name)
             self.disk.write_all(self._fds[name], (head + "\n").encode())
+        self.disk.fsync_dir(path / layout.GT_DIR)  # gt/poses.tum's entry (the session's: below)
         now = self.clock()
         self._manifest = Manifest(
             software={"name": "arthromap", "version": __version__,
@@ -506,6 +528,8 @@ class SessionRecorder:
             "sequence": frame.sequence, "dropped_before": frame.dropped_before,
             "sync_t_ns": job.t_ns, "reason": job.reason,
             "pose": None if job.T_world_cam is None else list(layout.pose_fields(job.T_world_cam)),
+            "gt_pose": None if job.gt is None or job.gt.T_world_cam is None
+            else list(layout.pose_fields(job.gt.T_world_cam)),
         }  # fmt: skip
         blobs: list[tuple[str, bytes]] = []
         text = json.dumps(meta, separators=(",", ":"))
@@ -566,7 +590,7 @@ class SessionRecorder:
         self.disk.write_all(self._fds[layout.CHECKSUMS_CSV], checksums.encode())
         for folder in self._dirs:  # the renamed files are durable before their rows
             self.disk.fsync_dir(folder)
-        frames, syncs, tums = [], [], []
+        frames, syncs, tums, gt_tums = [], [], [], []
         counts = self._counts
         poses = dropped = gt_frames = 0
         for job, files in ready:
@@ -579,6 +603,8 @@ class SessionRecorder:
                 poses += 1
             else:
                 self._refused[job.reason] += 1
+            if job.gt is not None and job.gt.T_world_cam is not None:
+                gt_tums.append(layout.tum_line(job.t_ns, job.gt.T_world_cam))  # same stamp
             dropped += f.dropped_before
             gt_frames += any(rel.startswith("gt/") for rel, _, _ in files)
             self._commit_times.append(f.t_ns)
@@ -586,6 +612,9 @@ class SessionRecorder:
         self.disk.write_all(self._fds[layout.SYNC_CSV], "".join(syncs).encode())
         if tums:
             self.disk.write_all(self._fds[layout.POSES_TUM], "".join(tums).encode())
+        if gt_tums:  # last: a gt row always follows its frame's sync row
+            self.disk.write_all(self._fds[layout.GT_POSES_TUM], "".join(gt_tums).encode())
+            self._gt_poses += len(gt_tums)
         self._counts = dataclasses.replace(
             counts, frames=counts.frames + len(ready), poses=counts.poses + poses,
             dropped_frames=counts.dropped_frames + dropped, gt_frames=counts.gt_frames + gt_frames,
@@ -597,9 +626,10 @@ class SessionRecorder:
 
     def _snapshot(self, **changes: Any) -> Manifest:
         gt = None
-        if self._counts.gt_frames:
+        if self._counts.gt_frames or self._gt_poses:
             gt = {"eyes": list(self.config.gt_eyes),
-                  "depth_units_per_mm": self.config.depth_units_per_mm}  # fmt: skip
+                  "depth_units_per_mm": self.config.depth_units_per_mm,
+                  "poses": self._gt_poses > 0, "pose_frames": self._gt_poses}  # fmt: skip
         settings = dict(self._manifest.settings)
         if self._lost_on_failure:
             settings["frames_lost_on_failure"] = self._lost_on_failure
@@ -608,7 +638,7 @@ class SessionRecorder:
 
 
 _APPEND_FILES = (layout.FRAMES_CSV, layout.SYNC_CSV, layout.POSES_TUM, layout.TRACKER_CSV,
-                 layout.CHECKSUMS_CSV)  # fmt: skip
+                 layout.CHECKSUMS_CSV, layout.GT_POSES_TUM)  # fmt: skip
 
 
 def _digest(path: Path) -> FileDigest:

@@ -31,6 +31,16 @@ def T_world_cam(i: int) -> np.ndarray:
     return T
 
 
+def T_world_cam_true(i: int) -> np.ndarray:
+    """The true camera pose of frame i in synthetic sessions: the tracked `T_world_cam(i)` off
+    by a few tenths of a mm and of a degree that change from frame to frame (tracker error)."""
+    error = np.eye(4)
+    error[:3, :3] = Rotation.from_euler("xz", [0.2 * np.cos(i), 0.3 * np.sin(i)],
+                                        degrees=True).as_matrix()  # fmt: skip
+    error[:3, 3] = [0.3 * np.sin(i), -0.2 * np.cos(i), 0.1]
+    return T_world_cam(i) @ error
+
+
 def frame(i: int, size: int = 384) -> StereoFrame:
     left = image(i, size)
     return StereoFrame(left=left, right=np.roll(left, 3, axis=1), t_ns=10**12 + i * PERIOD_NS,
@@ -48,7 +58,9 @@ def sample(j: int) -> ToolSample:
 def record(path, n: int, *, config: RecorderConfig | None = None, refuse_every: int = 7,
            gt: bool = False, size: int = 384, disk=None,
            calib=None) -> SessionRecorder:  # fmt: skip
-    """Record n frames (every `refuse_every`-th without a pose) and 1.6 samples per frame."""
+    """Record n frames (every `refuse_every`-th without a pose) and 1.6 samples per frame;
+    with `gt`, ground-truth depth and labels of the left eye and the true pose
+    `T_world_cam_true(i)` of every frame (refused ones too)."""
     rec = SessionRecorder(path, T_SENSOR_CAM, config=config or RecorderConfig(durable=False),
                           calibration_dir=calib, disk=disk)  # fmt: skip
     rec.open()
@@ -62,7 +74,8 @@ def record(path, n: int, *, config: RecorderConfig | None = None, refuse_every: 
         truth = None
         if gt:
             depth = np.full((size, size), 20.0 + i, np.float32)
-            truth = GroundTruth({"left": depth}, {"left": np.full((size, size), i % 5, np.uint8)})
+            labels = np.full((size, size), i % 5, np.uint8)
+            truth = GroundTruth({"left": depth}, {"left": labels}, T_world_cam_true(i))
         reason = "NO_SAMPLE_AFTER" if refused else "OK"
         t_sync = 10**12 + i * PERIOD_NS - 15_000_000
         rec.add_frame(frame(i, size), t_sync, None if refused else T_ws, reason, truth)

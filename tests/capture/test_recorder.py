@@ -21,7 +21,7 @@ from capture.manifest import read_manifest
 from capture.session import RecorderConfig, format_status
 from capture.session_errors import DiskWriteError, SessionExistsError
 from hw.endoscope.replay import ReplaySource, read_frames_csv
-from tests.capture.support import T_world_cam, calibration, frame, record
+from tests.capture.support import T_world_cam, T_world_cam_true, calibration, frame, record
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -39,6 +39,8 @@ def test_a_closed_session_replays_checks_and_says_complete(tmp_path):
     assert manifest.state == "complete" and manifest.counts.frames == 30
     assert manifest.counts.poses == 30 - 4 and manifest.refused_poses == {"NO_SAMPLE_AFTER": 4}
     assert manifest.counts.dropped_frames == 2 and manifest.counts.gt_frames == 30
+    assert manifest.gt["poses"] is True and manifest.gt["pose_frames"] == 30  # refused too
+    assert layout.GT_POSES_TUM in manifest.files
     assert set(manifest.calibration) == {"stereo.yaml", "handeye.yaml", "time_offset.yaml"}
     assert "queue" in format_status(status) and "disk" in format_status(status)
     frames = replay_all(tmp_path / "s")
@@ -48,6 +50,9 @@ def test_a_closed_session_replays_checks_and_says_complete(tmp_path):
     assert report.ok, report.problems
     rows = layout.read_sync_csv(tmp_path / "s")
     assert np.allclose(rows[2].T_world_cam, T_world_cam(2), atol=1e-6)  # T_ws @ T_sensor_cam
+    truth = layout.read_gt_poses(tmp_path / "s")
+    assert sorted(truth) == list(range(30))
+    assert np.allclose(truth[3], T_world_cam_true(3), atol=1e-6)  # a refused frame has its truth
     assert read_manifest(tmp_path / "s") == manifest
 
 
