@@ -23,6 +23,8 @@ COMMAND_MODULES: tuple[str, ...] = (
     "capture.record_cli",
     "capture.export_cli",
     "capture.cli",
+    "inference.train.cli",
+    "inference.evaluate.cli",
 )
 
 

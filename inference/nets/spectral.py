@@ -39,6 +39,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from inference.errors import InferenceDataError
+
 FORMAT_VERSION = 1
 N_BANDS = 36
 DEFAULT_MIN_LUMINANCE = 0.005
@@ -49,7 +51,7 @@ _SRGB_KNEE = 0.04045
 _MAX_TREE_NODES = 15  # test outcomes and the darkness bit are packed into a uint16
 
 
-class SpectralDataError(ValueError):
+class SpectralDataError(InferenceDataError, ValueError):
     """The spectral maps file is missing or malformed; names the file and the key."""
 
     def __init__(self, path: Path | str, key: str | None, problem: str) -> None:

@@ -1,0 +1,235 @@
+"""`arthromap evaluate`: trained checkpoints scored on recorded simulated sessions against
+their ground truth (true depth, labels and camera poses, never the noisy tracker).
+
+Per session, with a depth+pose checkpoint: depth metrics on every frame (metric, no median
+scaling: `metrics.DepthAccumulator`); the pose net's relative motions over pairs `stride` frames
+apart (the training stride) chained into a trajectory of the rectified left camera, scored by
+ATE after SE(3) alignment over the whole sequence and per chunk of `chunk` frames, and RPE; the
+tracker's own poses scored the same way for scale; the self-supervised losses on the test pairs
+(photometric, translation, angle, as during training). With a segmentation checkpoint:
+per-class IoU, mIoU and the confusion matrix. Writes ``figures.json``, TUM files of the
+estimated, tracked and true trajectories (evo reads them) and PNGs.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from inference.errors import InferenceDataError, InferenceUsageError
+
+CLASS_NAMES = ("background", "cartilage", "meniscus", "ACL", "other")
+BATCH = 8
+
+
+def _rect_poses(session: Any, T_world_cam: np.ndarray, R1: np.ndarray) -> np.ndarray:
+    """``T_world_rect = T_world_cam · T_cam_rect`` for (N, 4, 4) poses (NaN rows stay NaN)."""
+    T_cam_rect = np.eye(4)
+    T_cam_rect[:3, :3] = R1.T
+    return T_world_cam @ T_cam_rect
+
+
+def load_depth_pose(path: Path) -> tuple[dict[str, Any], torch.nn.Module, torch.nn.Module]:
+    from inference.train.checkpoint import load_checkpoint
+    from inference.train.depth_pose import DepthPoseConfig, build_nets
+
+    state = load_checkpoint(path, kind="depth-pose")
+    config = DepthPoseConfig.from_dict({**state["config"], "encoder_weights": None})
+    rect = state["rectified"]
+    depth_net, pose_net = build_nets(
+        config, focal_px=float(rect["K"][0][0]), baseline_mm=float(rect["baseline_mm"])
+    )
+    depth_net.load_state_dict(state["models"]["depth"])
+    pose_net.load_state_dict(state["models"]["pose"])
+    return state, depth_net.eval(), pose_net.eval()
+
+
+def load_seg(path: Path) -> tuple[dict[str, Any], torch.nn.Module]:
+    from inference.train.checkpoint import load_checkpoint
+    from inference.train.seg import build_seg_net
+
+    state = load_checkpoint(path, kind="seg")
+    net = build_seg_net(state["profile"])
+    net.load_state_dict(state["models"]["seg"])
+    return state, net.eval()
+
+
+def _batches(n: int) -> list[range]:
+    return [range(i, min(n, i + BATCH)) for i in range(0, n, BATCH)]
+
+
+def evaluate_session(
+    session_path: Path, out: Path, *, depth_pose: tuple | None, seg: tuple | None, chunk: int
+) -> dict[str, Any]:
+    """Figures of one session (see module); files go to ``out/<session name>/``."""
+    from capture.dataset import Session, StereoPairDataset
+    from inference.evaluate import plots
+    from inference.evaluate.metrics import DepthAccumulator, SegAccumulator
+    from inference.train.data import to_tensor
+
+    session = Session(session_path)
+    if not session.has_pose_gt.any():
+        raise InferenceDataError(
+            f"{session_path}: no true camera poses (gt/poses.tum); "
+            "evaluate needs a simulated session"
+        )
+    folder = out / session.name
+    folder.mkdir(parents=True, exist_ok=False)
+    figures: dict[str, Any] = {"session": str(session_path), "frames": len(session)}
+    frames = StereoPairDataset([session], stride=1, with_gt=True)
+    if len(frames) == 0:
+        raise InferenceDataError(f"{session_path}: no frames with poses")
+    examples: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+    if depth_pose is not None:
+        state, depth_net, pose_net = depth_pose
+        acc = DepthAccumulator()
+        with torch.no_grad():
+            for k, batch in enumerate(_batches(len(frames))):
+                samples = [frames[i] for i in batch]
+                rgb = torch.stack([to_tensor(s.left_t[..., ::-1]) for s in samples])
+                depth = depth_net(rgb)[0][:, 0].numpy()
+                for s, d in zip(samples, depth, strict=True):
+                    if s.depth_mm is not None:
+                        acc.update(d, s.depth_mm)
+                if k % 5 == 0 and len(examples) < 3 and samples[0].depth_mm is not None:
+                    examples.append((samples[0].left_t[..., ::-1], depth[0], samples[0].depth_mm))
+        figures["depth"] = acc.result()
+        if examples:
+            plots.plot_depth_examples(*map(list, zip(*examples, strict=True)), folder / "depth.png")
+        figures["pose"] = _pose_figures(session, pose_net, state, folder, chunk)
+        figures["losses"] = _loss_figures(session, depth_net, pose_net, state)
+    if seg is not None:
+        _, seg_net = seg
+        acc = SegAccumulator(len(CLASS_NAMES))
+        with torch.no_grad():
+            for batch in _batches(len(frames)):
+                samples = [frames[i] for i in batch]
+                rgb = torch.stack([to_tensor(s.left_t[..., ::-1]) for s in samples])
+                labels = seg_net(rgb).argmax(1).numpy().astype(np.uint8)
+                for s, p in zip(samples, labels, strict=True):
+                    if s.labels is not None:
+                        acc.update(p, s.labels)
+        figures["seg"] = acc.result()
+        plots.plot_confusion(
+            np.asarray(figures["seg"]["confusion"]), CLASS_NAMES, folder / "confusion.png"
+        )
+    return figures
+
+
+def _pose_figures(
+    session: Any, pose_net: torch.nn.Module, state: dict[str, Any], folder: Path, chunk: int
+) -> dict[str, Any]:
+    from capture.dataset import StereoPairDataset
+    from inference.evaluate import plots, trajectory
+    from inference.train.data import to_tensor
+
+    stride = int(state["config"]["stride"])
+    ok = session.has_pose_gt
+    rows = [r for r in range(0, len(session), stride) if ok[r]]
+    keep = [rows[0]]
+    for r in rows[1:]:  # a chain stops at the first gap in the truth
+        if r != keep[-1] + stride:
+            break
+        keep.append(r)
+    if len(keep) < 3:
+        raise InferenceDataError(f"{session.path}: too few frames with true poses to chain")
+    pairs = StereoPairDataset(
+        [session], stride=stride, pairs=[(0, a, a + stride) for a in keep[:-1]]
+    )
+    R1 = pairs.rectifier(0).R1
+    X = []
+    with torch.no_grad():
+        images = {}
+        for i in range(len(pairs)):
+            s = pairs[i]
+            images[i] = (to_tensor(s.left_t[..., ::-1]), to_tensor(s.left_t1[..., ::-1]))
+        for batch in _batches(len(pairs)):
+            a = torch.stack([images[i][0] for i in batch])
+            b = torch.stack([images[i][1] for i in batch])
+            X.append(pose_net(a, b)[1].double().numpy())
+    T_gt = _rect_poses(session, session.T_world_cam_gt[keep], R1)
+    T_est = trajectory.chain_relative(np.concatenate(X), T_gt[0])
+    T_tracker = _rect_poses(session, session.T_world_cam[keep], R1)
+    t_ns = session.t_ns[keep]
+    trajectory.write_tum(folder / "estimated.tum", t_ns, T_est)
+    trajectory.write_tum(folder / "truth.tum", t_ns, T_gt)
+    figures: dict[str, Any] = {"stride": stride, "poses": len(keep)}
+    figures["ate"] = trajectory.ate(T_est, T_gt)
+    per_chunk = max(2, chunk // stride)
+    figures["ate_per_chunk"] = trajectory.chunked_ate(
+        T_est, T_gt, per_chunk, min_chunk=min(10, per_chunk)
+    )
+    figures["rpe"] = trajectory.rpe(T_est, T_gt)
+    tracked = ~np.isnan(T_tracker[:, 0, 0])
+    if tracked.sum() >= 3:
+        trajectory.write_tum(folder / "tracker.tum", t_ns[tracked], T_tracker[tracked])
+        figures["tracker_ate"] = trajectory.ate(T_tracker[tracked], T_gt[tracked])
+    t_s = (t_ns - t_ns[0]) / 1e9
+    plots.plot_trajectory_axes(t_s, T_est, T_gt, folder / "trajectory.png")
+    return figures
+
+
+def _loss_figures(
+    session: Any, depth_net: torch.nn.Module, pose_net: torch.nn.Module, state: dict[str, Any]
+) -> dict[str, float]:
+    """The training losses on this session's pairs (stereo sources included, whatever the
+    variant, so that every variant is judged on the same photometric figure)."""
+    from capture.dataset import StereoPairDataset
+    from inference.train.data import DepthPoseData
+    from inference.train.depth_pose import DepthPoseConfig, DepthPoseObjective
+
+    config = DepthPoseConfig.from_dict(
+        {**state["config"], "encoder_weights": None, "stereo": True, "jitter_p": 0.0}
+    )
+    data = DepthPoseData(
+        StereoPairDataset([session], stride=config.stride),
+        pose_filter_s=config.pose_filter_s,
+        stereo=True,
+    )
+    objective = DepthPoseObjective(depth_net, pose_net, config).eval()
+    sums: dict[str, float] = {}
+    with torch.no_grad():
+        for batch in _batches(len(data)):
+            losses = objective(torch.utils.data.default_collate([data[i] for i in batch]), 0)
+            for k, v in losses.items():
+                sums[k] = sums.get(k, 0.0) + float(v) * len(batch)
+    return {k: v / len(data) for k, v in sums.items()}
+
+
+def evaluate(
+    sessions: Sequence[Path],
+    out: Path,
+    *,
+    depth_pose_ckpt: Path | None,
+    seg_ckpt: Path | None,
+    chunk: int = 100,
+    log=sys.stderr,
+) -> dict[str, Any]:
+    """Score the checkpoints on every session; writes ``out/figures.json`` and per-session
+    folders. `out` must be absent or empty."""
+    from inference.train.run import prepare_new, write_json
+
+    if depth_pose_ckpt is None and seg_ckpt is None:
+        raise InferenceUsageError("give --depth-pose CHECKPOINT and/or --seg CHECKPOINT")
+    if chunk < 2:
+        raise InferenceUsageError(f"--chunk must be >= 2 frames, got {chunk}")
+    depth_pose = None if depth_pose_ckpt is None else load_depth_pose(depth_pose_ckpt)
+    seg = None if seg_ckpt is None else load_seg(seg_ckpt)
+    prepare_new(out)
+    result: dict[str, Any] = {
+        "depth_pose_checkpoint": None if depth_pose_ckpt is None else str(depth_pose_ckpt),
+        "seg_checkpoint": None if seg_ckpt is None else str(seg_ckpt),
+        "sessions": [],
+    }
+    for path in sessions:
+        print(f"evaluating {path} ...", file=log, flush=True)
+        result["sessions"].append(
+            evaluate_session(Path(path), out, depth_pose=depth_pose, seg=seg, chunk=chunk)
+        )
+    write_json(out / "figures.json", result)
+    return result

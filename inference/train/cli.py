@@ -1,0 +1,194 @@
+"""`arthromap train depth-pose|seg`: the paper's networks trained on recorded sessions.
+
+Only argparse at module level; torch is imported when a command runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    from arthromap.cli import command_group
+
+    train = command_group(subparsers, "train", "train the depth+pose and segmentation networks")
+    dp = train.add_parser(
+        "depth-pose",
+        help="depth+pose: self-supervised photometric + supervised pose loss",
+        description="Train the depth and pose nets jointly on recorded sessions (printed-phantom "
+        "look, with tracker poses). Runs on the CPU or, under torchrun, on several processes.",
+    )
+    _common(dp)
+    views = dp.add_mutually_exclusive_group()
+    views.add_argument(
+        "--stereo",
+        dest="stereo",
+        action="store_const",
+        const=True,
+        help="warp the right image too (known baseline; default)",
+    )
+    views.add_argument(
+        "--mono",
+        dest="stereo",
+        action="store_const",
+        const=False,
+        help="warp only the next left image",
+    )
+    dp.add_argument(
+        "--self-supervised-only", action="store_true", help="no pose loss (the paper's baseline)"
+    )
+    dp.add_argument("--stride", type=int, help="frames between t and t+1 (3)")
+    dp.add_argument(
+        "--pose-filter-s",
+        type=float,
+        help="Gaussian window (s) of the tracker-pose smoothing for the targets (0.15)",
+    )
+    dp.add_argument(
+        "--encoder-weights",
+        type=Path,
+        metavar="FILE",
+        help="torchvision ResNet state dict for the encoders (paper profile)",
+    )
+    dp.set_defaults(handler=_depth_pose)
+
+    seg = train.add_parser(
+        "seg",
+        help="segmentation: the spectral U-Net with cross-entropy and SGD",
+        description="Train the segmentation net on sessions with ground-truth labels "
+        "(cadaver-like look, in-distribution as in the paper).",
+    )
+    _common(seg)
+    seg.add_argument(
+        "--no-augment",
+        dest="augment",
+        action="store_false",
+        default=None,
+        help="without the 6x augmentation",
+    )
+    seg.add_argument("--momentum", type=float, help="SGD momentum (0.9)")
+    seg.set_defaults(handler=_seg)
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data", nargs="+", type=Path, metavar="SESSION", help="recorded sessions")
+    p.add_argument("--out", type=Path, help="new run folder")
+    p.add_argument(
+        "--resume",
+        type=Path,
+        metavar="RUN_DIR",
+        help="continue the run in this folder (its config; --epochs may extend it)",
+    )
+    p.add_argument("--profile", choices=("realtime", "paper"), help="network sizes (realtime)")
+    p.add_argument("--epochs", type=int)
+    p.add_argument("--batch-size", type=int)
+    p.add_argument("--lr", type=float, help="learning rate")
+    p.add_argument("--seed", type=int, help="data order, initialisation and augmentation (0)")
+    p.add_argument(
+        "--val-sessions",
+        nargs="+",
+        metavar="NAME",
+        help="whole sessions (folder names among --data) for validation; default: "
+        "every 5th block of 4 s of each session",
+    )
+    p.add_argument(
+        "--val-block-s", type=float, help="validation by time: blocks of this many seconds (4)"
+    )
+    p.add_argument("--val-every", type=int, help="every N-th block is validation (5)")
+    p.add_argument("--max-steps", type=int, help="batches per epoch (default: all)")
+    p.add_argument(
+        "--threads",
+        type=int,
+        metavar="N",
+        help="torch intra-op threads (default: torch's; 1 is faster on a busy CPU)",
+    )
+
+
+def _overrides(args: argparse.Namespace, names: tuple[str, ...]) -> dict:
+    out = {}
+    for name in names:
+        value = getattr(args, name, None)
+        if value is not None:
+            out[name] = tuple(value) if isinstance(value, list) else value
+    return out
+
+
+COMMON = (
+    "profile",
+    "epochs",
+    "batch_size",
+    "lr",
+    "seed",
+    "val_sessions",
+    "val_block_s",
+    "val_every",
+    "max_steps",
+)
+
+
+def _run(args: argparse.Namespace, kind: str, config_cls, names: tuple[str, ...], train) -> int:
+    import torch
+
+    from capture.errors import CaptureError
+    from inference.errors import InferenceError
+    from inference.train.checkpoint import load_checkpoint
+    from inference.train.run import CHECKPOINT, prepare_new, session_digest
+
+    if args.threads is not None:
+        if args.threads < 1:
+            print(
+                f"arthromap train {kind}: --threads must be >= 1, got {args.threads}",
+                file=sys.stderr,
+            )
+            return 2
+        torch.set_num_threads(args.threads)
+    try:
+        overrides = _overrides(args, names)
+        if args.resume is not None:
+            if args.out is not None and args.out.resolve() != args.resume.resolve():
+                raise InferenceError(f"--resume continues {args.resume} in place; drop --out")
+            state = load_checkpoint(args.resume / CHECKPOINT, kind=kind)
+            config = dict(state["config"])
+            changed = {k: v for k, v in overrides.items() if k != "epochs" and v != config.get(k)}
+            if changed:
+                raise InferenceError(f"--resume keeps the run's config; cannot change {changed}")
+            config.update(overrides)
+            sessions = args.data or [Path(d["path"]) for d in state["data"]]
+            now = [session_digest(Path(p))["sha256"] for p in sessions]
+            if now != [d["sha256"] for d in state["data"]]:
+                raise InferenceError(
+                    f"the sessions differ from those {args.resume} was trained on "
+                    f"({[d['path'] for d in state['data']]}, see its data.json)"
+                )
+            out, resume = args.resume, state
+        else:
+            if not args.data or args.out is None:
+                raise InferenceError("give --data SESSION... and --out RUN_DIR (or --resume)")
+            config, sessions, out, resume = overrides, args.data, args.out, None
+        config_obj = config_cls.from_dict(config)
+        if resume is None:
+            prepare_new(out)
+        train(config_obj, sessions, out, resume=resume)
+    except (InferenceError, CaptureError) as exc:
+        print(f"arthromap train {kind}: {exc}", file=sys.stderr)
+        return 2
+    print(f"run folder: {out}")
+    return 0
+
+
+def _depth_pose(args: argparse.Namespace) -> int:
+    from inference.train.depth_pose import DepthPoseConfig, train_depth_pose
+
+    if args.self_supervised_only:
+        args.supervised = False
+    if args.encoder_weights is not None:
+        args.encoder_weights = str(args.encoder_weights)
+    names = (*COMMON, "stereo", "supervised", "stride", "pose_filter_s", "encoder_weights")
+    return _run(args, "depth-pose", DepthPoseConfig, names, train_depth_pose)
+
+
+def _seg(args: argparse.Namespace) -> int:
+    from inference.train.seg import SegConfig, train_seg
+
+    return _run(args, "seg", SegConfig, (*COMMON, "augment", "momentum"), train_seg)

@@ -1,0 +1,284 @@
+"""Training data: recorded sessions (through `capture.dataset`) as torch tensors in memory.
+
+Every frame a split needs is read, rectified to 256² and converted to RGB once, and kept as
+uint8 (0.4 MB a stereo frame); epochs then cost no I/O. Images reach the nets as RGB floats in
+[0, 1] (the nets normalise inside their graphs).
+
+Pose targets. The tracker's poses carry Aurora-like noise (~0.5 mm, ~0.3°), while neighbouring
+frames of a slow sweep are 0.1–0.3 mm apart: the raw relative motion between them is mostly
+noise. So the supervised targets come from the trajectory *smoothed in time*
+(`smooth_trajectory`: local quadratic regression over a Gaussian window of `pose_filter_s`
+seconds, on positions and rotations), taken at frame pairs `stride` frames apart, where motion
+dominates what noise is left. The filter
+assumes the camera moves smoothly over that window (a surgeon's hand at 25 fps does); its
+residual error is measured against truth by `target_error` and printed before training.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from scipy.spatial.transform import Rotation
+
+from capture.dataset import Session, StereoPairDataset, relative_motion
+from inference.errors import InferenceDataError, InferenceUsageError
+
+
+def smooth_trajectory(t_ns: np.ndarray, T: np.ndarray, sigma_s: float) -> np.ndarray:
+    """(N, 4, 4) poses smoothed by local quadratic regression in time, weighted by a Gaussian
+    of `sigma_s` seconds (truncated at 3σ): positions, and rotations as rotation vectors
+    relative to the pose being smoothed. A quadratic fit follows a turning or accelerating
+    camera without the lag a plain moving average has (a Gaussian mean of 0.2 s shrinks the
+    motion of a 25 mm/s sweep between frames three apart by a third). Rows that are NaN stay
+    NaN and do not contribute; ``sigma_s = 0`` returns a copy."""
+    out = np.array(T, dtype=np.float64, copy=True)
+    if sigma_s <= 0:
+        return out
+    rows = np.flatnonzero(~np.isnan(T[:, 0, 0]))
+    t = np.asarray(t_ns, np.int64)[rows]
+    reach_ns = round(3 * sigma_s * 1e9)  # integer ns: the window is symmetric to the ns
+    rotations = Rotation.from_matrix(T[rows, :3, :3])
+    positions = T[rows, :3, 3]
+    for j, (i, t_i) in enumerate(zip(rows, t, strict=True)):
+        near = np.flatnonzero(np.abs(t - t_i) <= reach_ns)
+        dt = (t[near] - t_i) / 1e9
+        w = np.exp(-0.5 * (dt / sigma_s) ** 2)
+        design = np.stack([np.ones_like(dt), dt, dt * dt], 1)
+        if len(near) < 3 or np.linalg.matrix_rank(design) < 3:
+            design = design[:, :1]  # too few neighbours for a quadratic: a weighted mean
+        lhs = design.T @ (w[:, None] * design)
+        rotvecs = (rotations[j].inv() * rotations[near]).as_rotvec()
+        values = np.concatenate([positions[near], rotvecs], 1)
+        coefficients = np.linalg.solve(lhs, design.T @ (w[:, None] * values))
+        out[i, :3, 3] = coefficients[0, :3]
+        out[i, :3, :3] = (rotations[j] * Rotation.from_rotvec(coefficients[0, 3:])).as_matrix()
+    return out
+
+
+def pose_vector(T: np.ndarray) -> np.ndarray:
+    """``[α, β, γ, tx, ty, tz]`` (rad, mm) of a 4×4 motion: scipy's ``as_euler("xyz")``."""
+    return np.concatenate([Rotation.from_matrix(T[:3, :3]).as_euler("xyz"), T[:3, 3]])
+
+
+@dataclass(frozen=True)
+class TargetAccuracy:
+    """How far the supervision targets are from the truth (mm, deg RMS over pairs), with the
+    mean true motion per pair for scale; None where a session has no true poses."""
+
+    translation_mm: float
+    rotation_deg: float
+    motion_mm: float
+    pairs: int
+
+
+class FrameStore:
+    """Rectified RGB frames (uint8, 256×256×3) a set of pairs uses: each pair's left frames
+    at t and t+1, and the right frame at t when `eyes` has it."""
+
+    def __init__(self, pairs: StereoPairDataset, eyes: Sequence[str] = ("left", "right")) -> None:
+        self.images: dict[tuple[int, int, str], np.ndarray] = {}
+        for i, (k, a, b) in enumerate(pairs.pairs):
+            if all(key in self.images for key in ((k, a, e) for e in eyes)) and (
+                (k, b, "left") in self.images
+            ):
+                continue
+            sample = pairs[i]
+            self.images[(k, a, "left")] = sample.left_t[..., ::-1].copy()
+            self.images[(k, b, "left")] = sample.left_t1[..., ::-1].copy()
+            if "right" in eyes:
+                self.images[(k, a, "right")] = sample.right_t[..., ::-1].copy()
+
+    def get(self, k: int, row: int, eye: str) -> np.ndarray:
+        return self.images[(k, row, eye)]
+
+
+def to_tensor(image: np.ndarray) -> torch.Tensor:
+    """(H, W, 3) uint8 RGB → (3, H, W) float in [0, 1]."""
+    return torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).float() / 255.0
+
+
+class DepthPoseData(torch.utils.data.Dataset):
+    """Samples ``(left_t, left_t1, right_t, K, baseline_mm, pose, pose_true)`` for depth+pose
+    training; `pose` is the target pose vector from the (smoothed) tracker trajectory and
+    `pose_true` the one from the true poses (NaN when the session has none), both ``X_{t→t+1}``
+    in the rectified left camera."""
+
+    def __init__(self, pairs: StereoPairDataset, *, pose_filter_s: float, stereo: bool) -> None:
+        if len(pairs) == 0:
+            raise InferenceUsageError("no frame pairs with poses at both ends in this split")
+        self.pairs = pairs
+        self.stereo = stereo
+        self.store = FrameStore(pairs, ("left", "right") if stereo else ("left",))
+        smoothed = [smooth_trajectory(s.t_ns, s.T_world_cam, pose_filter_s) for s in pairs.sessions]
+        self.poses = np.zeros((len(pairs), 6), np.float32)
+        self.poses_true = np.full((len(pairs), 6), np.nan, np.float32)
+        self.motion_true = np.full(len(pairs), np.nan)
+        for i, (k, a, b) in enumerate(pairs.pairs):
+            R1 = pairs.rectifier(k).R1
+            self.poses[i] = pose_vector(relative_motion(smoothed[k][a], smoothed[k][b], R1))
+            gt = getattr(pairs.sessions[k], "T_world_cam_gt", None)
+            if gt is not None and not np.isnan(gt[a, 0, 0]) and not np.isnan(gt[b, 0, 0]):
+                T = relative_motion(gt[a], gt[b], R1)
+                self.poses_true[i] = pose_vector(T)
+                self.motion_true[i] = np.linalg.norm(T[:3, 3])
+        rectifier = pairs.rectifier(0)
+        self.K = torch.tensor(rectifier.K, dtype=torch.float32)
+        self.baseline_mm = float(rectifier.baseline_mm)
+        for k in range(len(pairs.sessions)):
+            other = pairs.rectifier(k)
+            if not np.allclose(other.K, rectifier.K, rtol=0.01) or not math.isclose(
+                other.baseline_mm, self.baseline_mm, rel_tol=0.01
+            ):
+                raise InferenceDataError(
+                    f"{pairs.sessions[k].path}: its rectified K/baseline differ by more than 1 % "
+                    f"from {pairs.sessions[0].path}'s; train one rig's sessions together"
+                )
+
+    def __len__(self) -> int:
+        return len(self.pairs)
+
+    def target_error(self) -> TargetAccuracy | None:
+        """The supervision targets against the truth (None without true poses)."""
+        ok = ~np.isnan(self.poses_true[:, 0])
+        if not ok.any():
+            return None
+        dt = self.poses[ok, 3:] - self.poses_true[ok, 3:]
+        dr = [
+            (Rotation.from_euler("xyz", p).inv() * Rotation.from_euler("xyz", q)).magnitude()
+            for p, q in zip(self.poses[ok, :3], self.poses_true[ok, :3], strict=True)
+        ]
+        return TargetAccuracy(
+            float(np.sqrt((dt**2).sum(1).mean())),
+            float(np.degrees(np.sqrt(np.mean(np.square(dr))))),
+            float(np.nanmean(self.motion_true)),
+            int(ok.sum()),
+        )
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        k, a, b = self.pairs.pairs[i]
+        item = {
+            "left_t": to_tensor(self.store.get(k, a, "left")),
+            "left_t1": to_tensor(self.store.get(k, b, "left")),
+            "K": self.K,
+            "baseline_mm": torch.tensor(self.baseline_mm, dtype=torch.float32),
+            "pose": torch.from_numpy(self.poses[i]),
+            "pose_true": torch.from_numpy(self.poses_true[i]),
+            "index": torch.tensor(i),
+        }
+        if self.stereo:
+            item["right_t"] = to_tensor(self.store.get(k, a, "right"))
+        return item
+
+
+class SegData(torch.utils.data.Dataset):
+    """Left frames with their true labels, ``(image (3, H, W) float, labels (H, W) int64)``,
+    expanded `augment` times: variant 0 is the frame itself; variants 1–5 are rotations by
+    90/180/270° and horizontal/vertical flips (the paper's 6×); each variant but the first
+    also gets a brightness factor in [0.8, 1.2] drawn from ``(seed, index)``."""
+
+    VARIANTS = 6
+
+    def __init__(self, pairs: StereoPairDataset, *, augment: bool, seed: int) -> None:
+        if len(pairs) == 0:
+            raise InferenceUsageError("no frames in this split")
+        self.images: list[np.ndarray] = []
+        self.labels: list[np.ndarray] = []
+        for i in range(len(pairs)):
+            sample = pairs[i]
+            if sample.labels is None:
+                k, a, _ = pairs.pairs[i]
+                raise InferenceDataError(
+                    f"{pairs.sessions[k].path}: frame {pairs.sessions[k].frames[a].index} has "
+                    "no ground-truth labels (gt/left/labels); segmentation needs them"
+                )
+            self.images.append(sample.left_t[..., ::-1].copy())
+            self.labels.append(sample.labels.astype(np.int64))
+        self.augment, self.seed = augment, seed
+
+    def __len__(self) -> int:
+        return len(self.images) * (self.VARIANTS if self.augment else 1)
+
+    def __getitem__(self, i: int) -> tuple[torch.Tensor, torch.Tensor]:
+        frame, variant = divmod(i, self.VARIANTS) if self.augment else (i, 0)
+        image = to_tensor(self.images[frame])
+        labels = torch.from_numpy(self.labels[frame])
+        if variant in (1, 2, 3):
+            image, labels = image.rot90(variant, (1, 2)), labels.rot90(variant, (0, 1))
+        elif variant == 4:
+            image, labels = image.flip(2), labels.flip(1)
+        elif variant == 5:
+            image, labels = image.flip(1), labels.flip(0)
+        if variant:
+            g = torch.Generator().manual_seed(self.seed * 1_000_003 + i)
+            image = (image * (0.8 + 0.4 * torch.rand((), generator=g))).clamp(0, 1)
+        return image.contiguous(), labels.contiguous()
+
+
+def sessions_for_training(
+    paths: Sequence[str], *, need_poses: bool, need_labels: bool
+) -> list[Session]:
+    """Open `paths` as sessions, refusing (before any training) one that lacks what the run
+    needs: tracker poses for supervised training, ground-truth labels for segmentation."""
+    from capture.errors import CaptureError
+    from capture.session_errors import SessionError
+
+    sessions = []
+    for path in paths:
+        try:
+            session = Session(path)
+        except (CaptureError, SessionError, OSError) as exc:
+            raise InferenceDataError(f"{path}: cannot open the session ({exc})") from exc
+        if need_poses and session.has_pose.sum() < 2:
+            raise InferenceDataError(
+                f"{path}: {int(session.has_pose.sum())} of {len(session)} frames have a tracker "
+                "pose; supervised training needs poses (record with the tracker on)"
+            )
+        if need_labels and (session.manifest.gt is None or session.gt_labels(0) is None):
+            raise InferenceDataError(
+                f"{path}: no ground-truth labels (gt/); segmentation "
+                "training needs a simulated session"
+            )
+        sessions.append(session)
+    return sessions
+
+
+def split_pairs(
+    sessions: Sequence[Session],
+    val_sessions: Sequence[str],
+    *,
+    stride: int,
+    block_s: float,
+    every: int,
+    with_gt: bool = False,
+) -> tuple[StereoPairDataset, StereoPairDataset]:
+    """(training, validation) pairs: whole sessions named in `val_sessions` for validation, or
+    else every `every`-th block of `block_s` seconds of each session (`capture.dataset`'s
+    splits never mix neighbouring frames). Refuses an empty side."""
+    from capture.dataset import split_by_session
+
+    if val_sessions:
+        train_paths, _ = split_by_session([s.path for s in sessions], val_sessions)
+        names = {p.name for p in train_paths}
+        train = StereoPairDataset(
+            [s for s in sessions if s.path.name in names], stride=stride, with_gt=with_gt
+        )
+        val = StereoPairDataset(
+            [s for s in sessions if s.path.name not in names], stride=stride, with_gt=with_gt
+        )
+    else:
+        train, val = StereoPairDataset(sessions, stride=stride, with_gt=with_gt).split_by_time(
+            block_s, every
+        )
+    for name, split in (("training", train), ("validation", val)):
+        if len(split) == 0:
+            rule = list(val_sessions) or f"every {every}th block of {block_s} s"
+            raise InferenceUsageError(
+                f"the {name} split is empty (sessions {[s.path.name for s in sessions]}, "
+                f"stride {stride}, validation: {rule}); record longer sessions or choose "
+                "--val-sessions"
+            )
+    return train, val

@@ -1,0 +1,240 @@
+"""Depth+pose training, the paper's recipe: ``L_tot = L_self + L_pose`` (see `inference.losses`),
+Adam, batch 18, 30 epochs, colour jitter with p = 0.5; the `stereo` variant warps the right
+image (known baseline) and the next left image, `mono` only the next left image; the
+self-supervised-only baseline drops ``L_pose`` (its pose errors are still logged).
+
+Logged per epoch (train and validation): ``total``, ``photometric``, ``smoothness``,
+``translation`` and ``angle`` (the paper's ``L_Trl``, ``L_Ang`` against the supervision
+targets), ``trans_err_mm`` / ``rot_err_deg`` (RMS against the same targets) and, where the
+sessions keep true poses, ``trans_err_true_mm`` / ``rot_err_true_deg``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from inference.errors import InferenceUsageError
+from inference.losses import self_supervised_loss, supervised_pose_loss
+from inference.losses.warp import stereo_transform
+from inference.nets.depth import DepthNet
+from inference.nets.pose import PoseNet
+from inference.nets.profiles import PROFILES, build_depth_net, build_pose_net
+from inference.train.augment import jitter_batch
+
+KIND = "depth-pose"
+
+
+@dataclass(frozen=True)
+class DepthPoseConfig:
+    """Every setting of a depth+pose run, with its default (the paper's where it gives one).
+
+    `stride`: frames between t and t+1 of a pair; `pose_filter_s`: the Gaussian (s) the tracker
+    trajectory is smoothed with for the pose targets (see `inference.train.data`); validation:
+    every `val_every`-th block of `val_block_s` seconds of each session, or whole sessions
+    named in `val_sessions`; `encoder_weights`: a torchvision ResNet state dict for the depth and
+    pose encoders (``paper`` profile); `max_steps`: batches per epoch (None: all).
+    """
+
+    profile: str = "realtime"
+    stereo: bool = True
+    supervised: bool = True
+    epochs: int = 30
+    batch_size: int = 18
+    lr: float = 1e-4
+    lr_step_epochs: int = 15
+    seed: int = 0
+    stride: int = 3
+    pose_filter_s: float = 0.15
+    jitter_p: float = 0.5
+    val_block_s: float = 4.0
+    val_every: int = 5
+    val_sessions: tuple[str, ...] = ()
+    encoder_weights: str | None = None
+    max_steps: int | None = None
+
+    def __post_init__(self) -> None:
+        def check(name: str, ok: bool, wanted: str) -> None:
+            if not ok:
+                raise InferenceUsageError(
+                    f"--{name.replace('_', '-')} must be {wanted}, got {getattr(self, name)!r}"
+                )
+
+        check("profile", self.profile in PROFILES, f"one of {PROFILES}")
+        check("epochs", self.epochs >= 1, ">= 1")
+        check("batch_size", self.batch_size >= 1, ">= 1")
+        check("lr", self.lr > 0, "> 0")
+        check("lr_step_epochs", self.lr_step_epochs >= 1, ">= 1")
+        check("stride", self.stride >= 1, ">= 1")
+        check("pose_filter_s", self.pose_filter_s >= 0, ">= 0")
+        check("jitter_p", 0 <= self.jitter_p <= 1, "in [0, 1]")
+        check("val_block_s", self.val_block_s > 0, "> 0")
+        check("val_every", self.val_every >= 2, ">= 2")
+        check("max_steps", self.max_steps is None or self.max_steps >= 1, "None or >= 1")
+
+    @property
+    def variant(self) -> str:
+        mode = "stereo" if self.stereo else "mono"
+        return f"self-supervised {mode}" if not self.supervised else f"supervised {mode}"
+
+    @property
+    def metric(self) -> bool:
+        """Whether the depth scale is observable: the stereo baseline or metric poses fix it."""
+        return self.stereo or self.supervised
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()
+        }
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> DepthPoseConfig:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise InferenceUsageError(f"unknown depth-pose config keys {unknown}")
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
+
+
+def _rms_rotation_deg(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    from inference.nets.pose import euler_xyz_to_matrix
+
+    R = euler_xyz_to_matrix(a).transpose(1, 2) @ euler_xyz_to_matrix(b)
+    cos = ((R.diagonal(dim1=1, dim2=2).sum(1) - 1) / 2).clamp(-1, 1)
+    return torch.rad2deg(torch.sqrt((torch.arccos(cos) ** 2).mean()))
+
+
+class DepthPoseObjective(nn.Module):
+    """The two nets and the loss of one step (see module)."""
+
+    def __init__(self, depth_net: DepthNet, pose_net: PoseNet, config: DepthPoseConfig) -> None:
+        super().__init__()
+        self.depth_net, self.pose_net, self.config = depth_net, pose_net, config
+
+    def nets(self) -> dict[str, nn.Module]:
+        return {"depth": self.depth_net, "pose": self.pose_net}
+
+    def forward(self, batch: dict[str, torch.Tensor], epoch: int) -> dict[str, torch.Tensor]:
+        c = self.config
+        left_t, left_t1 = batch["left_t"], batch["left_t1"]
+        net_t, net_t1 = left_t, left_t1
+        if self.training and c.jitter_p > 0:
+            net_t, net_t1 = jitter_batch(
+                [left_t, left_t1], batch["index"], seed=c.seed, epoch=epoch, p=c.jitter_p
+            )
+        _, *sigmas = self.depth_net(net_t)
+        pose, X = self.pose_net(net_t, net_t1)
+        sources, motions = [left_t1], [torch.linalg.inv(X)]
+        if c.stereo:
+            sources.append(batch["right_t"])
+            motions.append(stereo_transform(batch["baseline_mm"]))
+        terms = self_supervised_loss(
+            left_t, sources, motions, sigmas, self.depth_net.depth_from_sigma, batch["K"]
+        )
+        pose_terms = supervised_pose_loss(pose, batch["pose"])
+        total = terms.total + (pose_terms["pose"] if c.supervised else 0.0)
+        out = {
+            "total": total,
+            "photometric": terms.photometric,
+            "smoothness": terms.smoothness,
+            "automask": terms.automask,
+            "translation": pose_terms["translation"],
+            "angle": pose_terms["angle"],
+            "trans_err_mm": (pose[:, 3:] - batch["pose"][:, 3:]).norm(dim=1).pow(2).mean().sqrt(),
+            "rot_err_deg": _rms_rotation_deg(pose[:, :3].detach(), batch["pose"][:, :3]),
+        }
+        true = batch["pose_true"]
+        ok = ~torch.isnan(true[:, 0])
+        if ok.any():
+            p, t = pose[ok].detach(), true[ok]
+            out["trans_err_true_mm"] = (p[:, 3:] - t[:, 3:]).norm(dim=1).pow(2).mean().sqrt()
+            out["rot_err_true_deg"] = _rms_rotation_deg(p[:, :3], t[:, :3])
+        return out
+
+
+def build_nets(
+    config: DepthPoseConfig, *, focal_px: float, baseline_mm: float
+) -> tuple[DepthNet, PoseNet]:
+    """The profile's nets, with the ImageNet encoder weights when the config names a file."""
+    from inference.nets.resnet import ResNetEncoder, load_encoder_weights
+
+    depth_net = build_depth_net(config.profile, focal_px=focal_px, baseline_mm=baseline_mm)
+    pose_net = build_pose_net(config.profile)
+    if config.encoder_weights:
+        for encoder in (depth_net.encoder, pose_net.encoder):
+            if not isinstance(encoder, ResNetEncoder):
+                raise InferenceUsageError(
+                    f"--encoder-weights loads torchvision ResNet weights; the {config.profile} "
+                    "profile's encoders are not ResNets"
+                )
+            load_encoder_weights(encoder, config.encoder_weights)
+    return depth_net, pose_net
+
+
+def train_depth_pose(
+    config: DepthPoseConfig,
+    sessions: Sequence[str | Path],
+    out: Path,
+    *,
+    resume: dict[str, Any] | None = None,
+    log=sys.stderr,
+) -> list[dict[str, Any]]:
+    """Train on `sessions` into the run folder `out` (made ready by the caller, see
+    `inference.train.run`); `resume`: the run's loaded checkpoint. Returns the history."""
+    from inference.train.data import DepthPoseData, sessions_for_training, split_pairs
+    from inference.train.distributed import Distributed
+    from inference.train.loop import start_run
+
+    dist = Distributed.from_env("cpu")
+    torch.manual_seed(config.seed)
+    opened = sessions_for_training([str(s) for s in sessions], need_poses=True, need_labels=False)
+    train_pairs, val_pairs = split_pairs(
+        opened,
+        config.val_sessions,
+        stride=config.stride,
+        block_s=config.val_block_s,
+        every=config.val_every,
+    )
+    train = DepthPoseData(train_pairs, pose_filter_s=config.pose_filter_s, stereo=config.stereo)
+    val = DepthPoseData(val_pairs, pose_filter_s=config.pose_filter_s, stereo=config.stereo)
+    if dist.is_main:
+        error = train.target_error()
+        if error is not None:
+            print(
+                f"pose targets vs truth ({error.pairs} pairs, stride {config.stride}, filter "
+                f"{config.pose_filter_s} s): {error.translation_mm:.3f} mm, "
+                f"{error.rotation_deg:.3f}° RMS; true motion {error.motion_mm:.3f} mm a pair",
+                file=log,
+            )
+        print(
+            f"{config.variant}, profile {config.profile}: {len(train)} training and "
+            f"{len(val)} validation pairs",
+            file=log,
+        )
+    depth_net, pose_net = build_nets(
+        config, focal_px=float(train.K[0, 0]), baseline_mm=train.baseline_mm
+    )
+    objective = DepthPoseObjective(depth_net, pose_net, config)
+    optimizer = torch.optim.Adam(objective.parameters(), lr=config.lr)
+    rectified = {"K": train.K.tolist(), "baseline_mm": train.baseline_mm, "metric": config.metric}
+    return start_run(
+        objective,
+        optimizer,
+        train,
+        val,
+        config=config,
+        kind=KIND,
+        sessions=opened,
+        out=out,
+        dist=dist,
+        resume=resume,
+        header={"rectified": rectified},
+        log=log,
+    )

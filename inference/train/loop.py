@@ -1,0 +1,244 @@
+"""The one training loop both trainers share: epochs over a `DistributedSampler` (one process or
+many), a progress bar with the running losses and rate, validation every epoch, an atomic
+checkpoint and the history/curves after each epoch, exact resume.
+
+The work of a step is the `Objective`'s: ``objective(batch, epoch)`` returns a dict of scalar
+tensors with a ``total`` to minimise (other entries are logged). The objective holds the nets
+(``objective.nets()`` names them for the checkpoint); on several processes it is wrapped in
+DistributedDataParallel. Data order depends only on ``(seed, epoch)`` and every random draw of a
+step on ``(seed, epoch, sample index)``, so a run resumed from a checkpoint takes the same steps
+as one that never stopped.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol
+
+import torch
+from torch import nn
+from torch.utils.data import DataLoader, Dataset, DistributedSampler
+
+from inference.errors import InferenceUsageError
+from inference.train import checkpoint as ckpt
+from inference.train.distributed import Distributed
+from inference.train.run import CHECKPOINT, write_history
+
+
+class Objective(Protocol):
+    def __call__(self, batch: Any, epoch: int) -> dict[str, torch.Tensor]: ...
+
+    def nets(self) -> dict[str, nn.Module]: ...
+
+
+@dataclass(frozen=True)
+class LoopSettings:
+    """`epochs` to reach, `batch_size` per process, `seed`, `max_steps` per epoch (None: the
+    whole split; for short experiments and tests), `kind`/`profile` for the checkpoint."""
+
+    epochs: int
+    batch_size: int
+    seed: int
+    kind: str
+    profile: str
+    max_steps: int | None = None
+
+
+def _mean(rows: list[dict[str, float]]) -> dict[str, float]:
+    keys = {k for row in rows for k in row}
+    return {k: sum(r[k] for r in rows if k in r) / sum(k in r for r in rows) for k in keys}
+
+
+def _scalars(losses: dict[str, torch.Tensor]) -> dict[str, float]:
+    return {k: float(v.detach()) for k, v in losses.items() if torch.isfinite(v.detach())}
+
+
+def _loader(
+    dataset: Dataset,
+    settings: LoopSettings,
+    dist: Distributed,
+    shuffle: bool,
+    collate: Callable | None,
+) -> tuple[DataLoader, DistributedSampler]:
+    sampler = DistributedSampler(
+        dataset,
+        num_replicas=dist.world_size,
+        rank=dist.rank,
+        shuffle=shuffle,
+        seed=settings.seed,
+        drop_last=False,
+    )
+    loader = DataLoader(
+        dataset, batch_size=settings.batch_size, sampler=sampler, num_workers=0, collate_fn=collate
+    )
+    return loader, sampler
+
+
+def run_loop(
+    objective: nn.Module,
+    optimizer: torch.optim.Optimizer,
+    scheduler: torch.optim.lr_scheduler.LRScheduler,
+    train: Dataset,
+    val: Dataset | None,
+    *,
+    settings: LoopSettings,
+    out: Path,
+    dist: Distributed,
+    header: dict[str, Any],
+    resume: dict[str, Any] | None = None,
+    collate: Callable | None = None,
+    log=sys.stderr,
+) -> list[dict[str, Any]]:
+    """Train to ``settings.epochs``; returns the history (one dict per epoch). `header`: the
+    checkpoint's ``config``, ``run_id`` and ``data`` entries. `resume`: a loaded checkpoint."""
+    from tqdm import tqdm
+
+    history: list[dict[str, Any]] = []
+    start, step = 0, 0
+    if resume is not None:
+        for name, net in objective.nets().items():
+            net.load_state_dict(resume["models"][name])
+        optimizer.load_state_dict(resume["optimizer"])
+        scheduler.load_state_dict(resume["scheduler"])
+        torch.set_rng_state(resume["rng"])
+        start, step, history = int(resume["epoch"]), int(resume["step"]), list(resume["history"])
+        if start >= settings.epochs:
+            raise InferenceUsageError(
+                f"the run already has {start} epochs; ask for more with --epochs (> {start})"
+            )
+    model: nn.Module = objective
+    if dist.active:
+        model = nn.parallel.DistributedDataParallel(objective)
+    train_loader, train_sampler = _loader(train, settings, dist, True, collate)
+    val_loader = None if val is None else _loader(val, settings, dist, False, collate)[0]
+    for epoch in range(start, settings.epochs):
+        train_sampler.set_epoch(epoch)
+        objective.train()
+        rows: list[dict[str, float]] = []
+        total = (
+            len(train_loader)
+            if settings.max_steps is None
+            else min(len(train_loader), settings.max_steps)
+        )
+        bar = tqdm(
+            total=total,
+            desc=f"epoch {epoch + 1}/{settings.epochs}",
+            unit="batch",
+            file=log,
+            disable=not dist.is_main,
+            dynamic_ncols=True,
+            leave=True,
+        )
+        t0 = time.perf_counter()
+        for i, batch in enumerate(train_loader):
+            if i >= total:
+                break
+            losses = model(batch, epoch)
+            optimizer.zero_grad(set_to_none=True)
+            losses["total"].backward()
+            optimizer.step()
+            step += 1
+            rows.append(_scalars(losses))
+            bar.set_postfix(
+                {
+                    k: f"{v:.4g}"
+                    for k, v in _mean(rows[-20:]).items()
+                    if k in ("total", "photometric", "translation", "angle", "ce")
+                }
+            )
+            bar.update()
+        bar.close()
+        scheduler.step()
+        train_stats = dist.all_mean(_mean(rows))
+        entry: dict[str, Any] = {
+            "epoch": epoch + 1,
+            "step": step,
+            "train": train_stats,
+            "seconds": time.perf_counter() - t0,
+            "lr": optimizer.param_groups[0]["lr"],
+        }
+        if val_loader is not None:
+            objective.eval()
+            with torch.no_grad():
+                val_rows = [_scalars(objective(batch, epoch)) for batch in val_loader]
+            entry["val"] = dist.all_mean(_mean(val_rows))
+        history.append(entry)
+        if dist.is_main:
+            state = {
+                **header,
+                "kind": settings.kind,
+                "profile": settings.profile,
+                "epoch": epoch + 1,
+                "step": step,
+                "history": history,
+                "models": {n: net.state_dict() for n, net in objective.nets().items()},
+                "optimizer": optimizer.state_dict(),
+                "scheduler": scheduler.state_dict(),
+                "rng": torch.get_rng_state(),
+            }
+            ckpt.save_checkpoint(out / CHECKPOINT, state)
+            write_history(out, history, out.name)
+            summary = ", ".join(f"{k} {v:.4g}" for k, v in sorted(entry.get("val", {}).items()))
+            print(
+                f"epoch {epoch + 1}: {entry['seconds']:.1f} s; val: {summary or '-'}",
+                file=log,
+                flush=True,
+            )
+        dist.barrier()
+    return history
+
+
+def start_run(
+    objective: nn.Module,
+    optimizer: torch.optim.Optimizer,
+    train: Dataset,
+    val: Dataset | None,
+    *,
+    config: Any,
+    kind: str,
+    sessions: list[Any],
+    out: Path,
+    dist: Distributed,
+    resume: dict[str, Any] | None,
+    header: dict[str, Any] | None = None,
+    log=sys.stderr,
+) -> list[dict[str, Any]]:
+    """What both trainers share around `run_loop`: the step-decay schedule (×0.1 every
+    ``config.lr_step_epochs``), the checkpoint header (config, run id, the sessions' digests,
+    and `header`'s extra entries), the run folder's provenance files on a new run (rank 0), and
+    leaving the process group at the end."""
+    from inference.train.run import new_run_id, session_digest, write_provenance
+
+    try:
+        scheduler = torch.optim.lr_scheduler.StepLR(optimizer, config.lr_step_epochs, 0.1)
+        data = [session_digest(s.path) for s in sessions]
+        full_header = {
+            "config": config.as_dict(),
+            "data": data,
+            "run_id": resume["run_id"] if resume else new_run_id(),
+            **(header or {}),
+        }
+        if dist.is_main and resume is None:
+            write_provenance(out, config.as_dict(), data)
+        settings = LoopSettings(
+            config.epochs, config.batch_size, config.seed, kind, config.profile, config.max_steps
+        )
+        return run_loop(
+            objective,
+            optimizer,
+            scheduler,
+            train,
+            val,
+            settings=settings,
+            out=out,
+            dist=dist,
+            header=full_header,
+            resume=resume,
+            log=log,
+        )
+    finally:
+        dist.close()

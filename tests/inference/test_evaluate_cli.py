@@ -1,0 +1,83 @@
+"""`arthromap train seg` and `arthromap evaluate` end to end on small recorded sessions: the
+figures file, the TUM trajectories, the plots, and the refusals."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from arthromap.cli import main
+from inference.evaluate.trajectory import ate, read_tum
+
+TINY = ["--epochs", "1", "--batch-size", "2", "--max-steps", "2"]
+
+
+@pytest.fixture(scope="module")
+def checkpoints(trained_runs):
+    return tuple(run / "checkpoint.pt" for run in trained_runs)
+
+
+@pytest.mark.slow
+def test_evaluate_writes_figures_trajectories_and_plots(checkpoints, cadaver_sessions, tmp_path):
+    dp, seg = checkpoints
+    out = tmp_path / "eval"
+    session = cadaver_sessions[0]
+    args = ["evaluate", "--data", str(session), "--depth-pose", str(dp), "--seg", str(seg),
+            "--out", str(out), "--chunk", "6"]  # fmt: skip
+    assert main(args) == 0
+    figures = json.loads((out / "figures.json").read_text())
+    (s,) = figures["sessions"]
+    assert s["depth"]["pixels"] > 10_000 and 0 < s["depth"]["abs_rel"] < 10
+    assert 0 <= s["seg"]["miou"] <= 1 and len(s["seg"]["confusion"]) == 5
+    pose = s["pose"]
+    assert pose["stride"] == 3 and pose["poses"] >= 3
+    # the figure is what the TUM files say (evo reads the same files)
+    t_est, T_est = read_tum(out / session.name / "estimated.tum")
+    t_gt, T_gt = read_tum(out / session.name / "truth.tum")
+    np.testing.assert_array_equal(t_est, t_gt)
+    assert ate(T_est, T_gt)["rmse_mm"] == pytest.approx(pose["ate"]["rmse_mm"], abs=1e-6)
+    # the tracker, scored the same way, is within its simulated noise of the truth
+    assert pose["tracker_ate"]["rmse_mm"] < 1.0
+    for png in ("depth.png", "confusion.png", "trajectory.png"):
+        assert (out / session.name / png).stat().st_size > 1000
+    assert {"photometric", "trans_err_true_mm"} <= set(s["losses"])
+
+
+@pytest.mark.parametrize("case", ["no-checkpoint", "no-truth", "existing-out", "wrong-kind"])
+def test_evaluate_refuses_bad_input_with_one_line(case, checkpoints, cadaver_sessions, tmp_path,
+                                                  capsys):  # fmt: skip
+    dp, seg = checkpoints
+    out, session = tmp_path / "eval", cadaver_sessions[0]
+    args = ["--depth-pose", str(dp)]
+    if case == "no-checkpoint":
+        args, match = [], "give --depth-pose"
+    elif case == "no-truth":
+        session = tmp_path / "c0"
+        shutil.copytree(cadaver_sessions[0], session)
+        (session / "gt" / "poses.tum").unlink()
+        match = "no true camera poses"
+    elif case == "existing-out":
+        out.mkdir()
+        (out / "mine.txt").write_text("keep")
+        match = "not an empty folder"
+    else:
+        args, match = ["--depth-pose", str(seg)], "a seg checkpoint, not depth-pose"
+    code = main(["evaluate", "--data", str(session), *args, "--out", str(out)])
+    err = capsys.readouterr().err
+    assert code == 2 and match in err, err
+    assert len(err.strip().splitlines()) == 1
+    if case == "existing-out":
+        assert (out / "mine.txt").read_text() == "keep"
+
+
+def test_seg_training_refuses_sessions_without_labels(cadaver_sessions, tmp_path, capsys):
+    copy = tmp_path / "c0"
+    shutil.copytree(cadaver_sessions[0], copy)
+    shutil.rmtree(copy / "gt" / "left" / "labels")
+    code = main(["train", "seg", "--data", str(copy), str(cadaver_sessions[1]), "--out",
+                 str(tmp_path / "run"), "--val-sessions", "c1", *TINY])  # fmt: skip
+    assert code == 2 and "no ground-truth labels" in capsys.readouterr().err
+    assert not (tmp_path / "run" / "checkpoint.pt").exists()

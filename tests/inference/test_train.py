@@ -1,0 +1,198 @@
+"""`arthromap train` on small recorded sessions: losses fall, checkpoints resume bit-exactly,
+the DDP path runs on two CPU processes, and bad input is refused before any training."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from arthromap.cli import main
+from inference.train.checkpoint import load_checkpoint
+from inference.train.data import DepthPoseData, smooth_trajectory
+from inference.train.depth_pose import DepthPoseConfig, DepthPoseObjective, build_nets
+
+TINY = ["--epochs", "1", "--batch-size", "2", "--max-steps", "2", "--val-sessions", "p1"]
+
+
+def train(sessions, out, *extra: str) -> int:
+    return main(
+        ["train", "depth-pose", "--data", *map(str, sessions), "--out", str(out), *TINY, *extra]
+    )
+
+
+def test_smoothing_reduces_tracker_noise_and_keeps_a_straight_line():
+    rng = np.random.default_rng(0)
+    t_ns = np.arange(200) * 40_000_000
+    T = np.tile(np.eye(4), (200, 1, 1))
+    T[:, 0, 3] = np.arange(200) * 0.2  # 5 mm/s along x
+    smooth = smooth_trajectory(t_ns, T, 0.2)
+    np.testing.assert_allclose(smooth[20:-20, :3, 3], T[20:-20, :3, 3], atol=1e-9)
+    noisy = T.copy()
+    noisy[:, :3, 3] += rng.normal(0, 0.3, (200, 3))
+    filtered = smooth_trajectory(t_ns, noisy, 0.2)
+    step_error = lambda P: np.diff(P[20:-20, :3, 3] - T[20:-20, :3, 3], axis=0).std()  # noqa: E731
+    assert step_error(filtered) < 0.1 * step_error(noisy)
+
+
+def test_losses_fall_when_fitting_a_few_pairs(printed_sessions):
+    from capture.dataset import StereoPairDataset
+
+    data = DepthPoseData(
+        StereoPairDataset(printed_sessions[:1], stride=3), pose_filter_s=0.2, stereo=True
+    )
+    config = DepthPoseConfig(jitter_p=0.0)
+    torch.manual_seed(0)
+    depth, pose = build_nets(config, focal_px=float(data.K[0, 0]), baseline_mm=data.baseline_mm)
+    objective = DepthPoseObjective(depth, pose, config)
+    batch = torch.utils.data.default_collate([data[i] for i in range(2)])
+    optimizer = torch.optim.Adam(objective.parameters(), lr=1e-3)
+    history = []
+    for _ in range(10):
+        losses = objective(batch, 0)
+        optimizer.zero_grad()
+        losses["total"].backward()
+        optimizer.step()
+        history.append({k: float(v) for k, v in losses.items()})
+    assert history[-1]["total"] < 0.7 * history[0]["total"]
+    assert history[-1]["translation"] < history[0]["translation"]
+    assert history[-1]["photometric"] < history[0]["photometric"]
+
+
+@pytest.mark.slow
+def test_a_run_writes_its_folder_and_resumes_bit_exactly(printed_sessions, tmp_path):
+    straight, split = tmp_path / "straight", tmp_path / "split"
+    assert train(printed_sessions, straight, "--epochs", "2", "--seed", "3") == 0
+    assert train(printed_sessions, split, "--epochs", "1", "--seed", "3") == 0
+    assert main(["train", "depth-pose", "--resume", str(split), "--epochs", "2"]) == 0
+    a = load_checkpoint(straight / "checkpoint.pt", kind="depth-pose")
+    b = load_checkpoint(split / "checkpoint.pt", kind="depth-pose")
+    assert a["epoch"] == b["epoch"] == 2 and a["step"] == b["step"] == 4
+    for name in ("depth", "pose"):
+        for key, value in a["models"][name].items():
+            assert torch.equal(value, b["models"][name][key]), (name, key)
+    assert [h["train"]["total"] for h in a["history"]] == [
+        h["train"]["total"] for h in b["history"]
+    ]
+    for name in (
+        "command.txt",
+        "config.json",
+        "data.json",
+        "versions.json",
+        "history.json",
+        "loss_curves.png",
+    ):
+        assert (straight / name).stat().st_size > 0, name
+    data = json.loads((straight / "data.json").read_text())
+    assert [d["name"] for d in data] == ["p0", "p1"] and all(len(d["sha256"]) == 64 for d in data)
+    assert json.loads((straight / "config.json").read_text())["seed"] == 3
+    assert "val" in a["history"][-1] and "trans_err_true_mm" in a["history"][-1]["val"]
+    # the run's config is kept on resume
+    assert main(["train", "depth-pose", "--resume", str(split), "--epochs", "3", "--lr", "1"]) == 2
+
+
+@pytest.mark.slow
+def test_two_processes_train_through_ddp_on_gloo(printed_sessions, tmp_path):
+    out = tmp_path / "ddp"
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MASTER_PORT": "29517"}
+    command = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--nproc_per_node",
+        "2",
+        "--master_port",
+        "29517",
+        "-m",
+        "arthromap",
+        "train",
+        "depth-pose",
+        "--data",
+        *map(str, printed_sessions),
+        "--out",
+        str(out),
+        *TINY,
+    ]
+    result = subprocess.run(command, env=env, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr[-3000:]
+    state = load_checkpoint(out / "checkpoint.pt", kind="depth-pose")
+    assert state["epoch"] == 1 and state["step"] == 2  # two steps per process, in lockstep
+    assert len(json.loads((out / "history.json").read_text())) == 1
+    assert result.stdout.count("run folder:") == 2  # both ranks finish; only rank 0 wrote
+    assert sorted(p.name for p in out.iterdir() if p.name.startswith(".")) == []
+
+
+def no_training(capsys) -> str:
+    return capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "case",
+    [
+        "no-poses",
+        "empty-split",
+        "existing-out",
+        "bad-value",
+        "missing-session",
+        "other-kind",
+        "other-profile",
+    ],
+)
+def test_bad_input_is_refused_before_training(
+    case, printed_sessions, trained_runs, tmp_path, capsys
+):
+    out = tmp_path / "run"
+    sessions = list(printed_sessions)
+    extra: list[str] = []
+    if case == "no-poses":
+        copy = tmp_path / "p0"
+        shutil.copytree(printed_sessions[0], copy)
+        (copy / "sync.csv").write_text((copy / "sync.csv").read_text().splitlines()[0] + "\n")
+        sessions, extra = [copy, printed_sessions[1]], []
+        match = "p0: 0 of"
+    elif case == "empty-split":
+        extra, match = ["--val-sessions", "p0", "p1"], "training split is empty"
+    elif case == "existing-out":
+        out.mkdir()
+        (out / "keep.txt").write_text("mine")
+        match = "not an empty folder"
+    elif case == "bad-value":
+        extra, match = ["--stride", "0"], "--stride must be >= 1, got 0"
+    elif case == "missing-session":
+        sessions, match = [tmp_path / "nowhere"], "nowhere: cannot open"
+    else:
+        run, _ = trained_runs
+        if case == "other-kind":
+            args = ["train", "seg", "--resume", str(run)]
+        else:
+            args = ["train", "depth-pose", "--resume", str(run), "--profile", "paper"]
+        assert main(args) == 2
+        err = no_training(capsys)
+        assert (
+            "a depth-pose checkpoint, not seg" if case == "other-kind" else "cannot change"
+        ) in err
+        return
+    code = main(
+        [
+            "train",
+            "depth-pose",
+            "--data",
+            *map(str, sessions),
+            "--out",
+            str(out),
+            *(TINY[:-2] if extra[:1] == ["--val-sessions"] else TINY),
+            *extra,
+        ]
+    )
+    err = no_training(capsys)
+    assert code == 2 and match in err, err
+    assert "epoch 1" not in err
+    assert not (out / "checkpoint.pt").exists()
+    if case == "existing-out":
+        assert (out / "keep.txt").read_text() == "mine"
