@@ -1,6 +1,7 @@
 """The one training loop both trainers share: epochs over a `DistributedSampler` (one process or
 many), a progress bar with the running losses and rate, validation every epoch, an atomic
-checkpoint and the history/curves after each epoch, exact resume.
+checkpoint (``checkpoint.pt``, the latest; ``best.pt``, the lowest validation total) and the
+history/curves after each epoch, exact resume.
 
 The work of a step is the `Objective`'s: ``objective(batch, epoch)`` returns a dict of scalar
 tensors with a ``total`` to minimise (other entries are logged). The objective holds the nets
@@ -26,7 +27,7 @@ from torch.utils.data import DataLoader, Dataset, DistributedSampler
 from inference.errors import InferenceUsageError
 from inference.train import checkpoint as ckpt
 from inference.train.distributed import Distributed
-from inference.train.run import CHECKPOINT, write_history
+from inference.train.run import BEST, CHECKPOINT, write_history
 
 
 class Objective(Protocol):
@@ -55,6 +56,12 @@ def _mean(rows: list[dict[str, float]]) -> dict[str, float]:
 
 def _scalars(losses: dict[str, torch.Tensor]) -> dict[str, float]:
     return {k: float(v.detach()) for k, v in losses.items() if torch.isfinite(v.detach())}
+
+
+def _is_best(history: list[dict[str, Any]]) -> bool:
+    """Whether the last epoch has the lowest validation total so far (no validation: no)."""
+    totals = [h["val"]["total"] for h in history if "total" in h.get("val", {})]
+    return bool(totals) and "total" in history[-1].get("val", {}) and totals[-1] <= min(totals)
 
 
 def _loader(
@@ -181,6 +188,8 @@ def run_loop(
                 "rng": torch.get_rng_state(),
             }
             ckpt.save_checkpoint(out / CHECKPOINT, state)
+            if _is_best(history):
+                ckpt.save_checkpoint(out / BEST, state)
             write_history(out, history, out.name)
             summary = ", ".join(f"{k} {v:.4g}" for k, v in sorted(entry.get("val", {}).items()))
             print(

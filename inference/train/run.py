@@ -3,7 +3,8 @@
 ``command.txt`` (the exact command line), ``config.json`` (the effective config), ``data.json``
 (the sessions, their frame counts and checksums of their index files), ``versions.json``
 (Python, torch, numpy, OpenCV, onnxruntime, the package), ``history.json`` (per-epoch losses),
-``loss_curves.png`` and ``checkpoint.pt`` (the latest epoch, see `checkpoint`). A new run needs
+``loss_curves.png``, ``checkpoint.pt`` (the latest epoch, see `checkpoint`) and ``best.pt``
+(the epoch of the lowest validation total). A new run needs
 an absent or empty folder; ``--resume`` continues the one in it.
 """
 
@@ -23,6 +24,7 @@ from typing import Any
 from inference.errors import InferenceUsageError
 
 CHECKPOINT = "checkpoint.pt"
+BEST = "best.pt"
 HISTORY = "history.json"
 CURVES = "loss_curves.png"
 INDEX_FILES = ("session.json", "frames.csv", "sync.csv", "gt/poses.tum")

@@ -80,6 +80,9 @@ def test_a_run_writes_its_folder_and_resumes_bit_exactly(printed_sessions, tmp_p
     assert [h["train"]["total"] for h in a["history"]] == [
         h["train"]["total"] for h in b["history"]
     ]
+    best = load_checkpoint(straight / "best.pt", kind="depth-pose")
+    totals = [h["val"]["total"] for h in a["history"]]
+    assert best["epoch"] == 1 + totals.index(min(totals))
     for name in (
         "command.txt",
         "config.json",
