@@ -135,7 +135,8 @@ def relative_motion(T_world_a: np.ndarray, T_world_b: np.ndarray,
 @dataclass(frozen=True, eq=False)
 class Sample:
     """One training sample (see the module docstring). Images uint8 BGR (H, W, 3). `T_t_t1`
-    (4×4, mm) from the tracker's poses; `T_t_t1_gt` the same motion from the true poses, in the
+    (4×4, mm) from the tracker's poses (NaN, as `euler_xyz`, for an explicit pair whose frames
+    the tracker did not pose); `T_t_t1_gt` the same motion from the true poses, in the
     same frame (``motion_frame``), when the dataset is ``with_gt`` and both frames have truth."""
 
     left_t: np.ndarray
@@ -263,7 +264,8 @@ class StereoPairDataset:
                 T_gt = relative_motion(session.T_world_cam_gt[a], session.T_world_cam_gt[b], R)
         return Sample(
             left_t=left_t, left_t1=left_t1, right_t=right_t, T_t_t1=T,
-            euler_xyz=Rotation.from_matrix(T[:3, :3]).as_euler("xyz"),
+            euler_xyz=(np.full(3, np.nan) if np.isnan(T).any()
+                       else Rotation.from_matrix(T[:3, :3]).as_euler("xyz")),
             translation_mm=T[:3, 3].copy(), K=rectifier.K, baseline_mm=rectifier.baseline_mm,
             depth_mm=depth, labels=labels, session=session.name,
             index_t=session.frames[a].index, index_t1=session.frames[b].index,

@@ -81,3 +81,15 @@ def test_seg_training_refuses_sessions_without_labels(cadaver_sessions, tmp_path
                  str(tmp_path / "run"), "--val-sessions", "c1", *TINY])  # fmt: skip
     assert code == 2 and "no ground-truth labels" in capsys.readouterr().err
     assert not (tmp_path / "run" / "checkpoint.pt").exists()
+
+
+def test_an_explicit_pair_without_tracker_poses_still_reads(cadaver_sessions):
+    """Evaluation chains the pose net over frames with true poses, posed by the tracker or not
+    (a refused frame is no reason to stop the chain)."""
+    from capture.dataset import Session, StereoPairDataset
+
+    session = Session(cadaver_sessions[0])
+    session.T_world_cam[2] = np.nan  # as a frame the synchroniser refused
+    sample = StereoPairDataset([session], pairs=[(0, 2, 5)], with_gt=True)[0]
+    assert np.isnan(sample.euler_xyz).all() and np.isnan(sample.T_t_t1).any()
+    assert sample.T_t_t1_gt is not None and not np.isnan(sample.T_t_t1_gt).any()
