@@ -11,7 +11,6 @@ sessions keep true poses, ``trans_err_true_mm`` / ``rot_err_true_deg``.
 
 from __future__ import annotations
 
-import dataclasses
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -28,12 +27,13 @@ from inference.nets.depth import DepthNet
 from inference.nets.pose import PoseNet
 from inference.nets.profiles import PROFILES, build_depth_net, build_pose_net
 from inference.train.augment import jitter_batch
+from inference.train.config import DictConfig
 
 KIND = "depth-pose"
 
 
 @dataclass(frozen=True)
-class DepthPoseConfig:
+class DepthPoseConfig(DictConfig):
     """Every setting of a depth+pose run, with its default (the paper's where it gives one).
 
     `stride`: frames between t and t+1 of a pair; `pose_filter_s`: the Gaussian (s) the tracker
@@ -88,19 +88,6 @@ class DepthPoseConfig:
     def metric(self) -> bool:
         """Whether the depth scale is observable: the stereo baseline or metric poses fix it."""
         return self.stereo or self.supervised
-
-    def as_dict(self) -> dict[str, Any]:
-        return {
-            k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()
-        }
-
-    @classmethod
-    def from_dict(cls, values: dict[str, Any]) -> DepthPoseConfig:
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(values) - known)
-        if unknown:
-            raise InferenceUsageError(f"unknown depth-pose config keys {unknown}")
-        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
 
 
 def _rms_rotation_deg(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:

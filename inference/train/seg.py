@@ -7,7 +7,6 @@ Logged per epoch: ``ce`` (= ``total``) and ``accuracy`` (pixel accuracy), train 
 
 from __future__ import annotations
 
-import dataclasses
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -20,12 +19,13 @@ from torch import nn
 
 from inference.errors import InferenceUsageError
 from inference.nets.profiles import PROFILES
+from inference.train.config import DictConfig
 
 KIND = "seg"
 
 
 @dataclass(frozen=True)
-class SegConfig:
+class SegConfig(DictConfig):
     """Every setting of a segmentation run, with its default."""
 
     profile: str = "realtime"
@@ -59,19 +59,6 @@ class SegConfig:
                 raise InferenceUsageError(
                     f"--{name.replace('_', '-')} must be {wanted}, got {getattr(self, name)!r}"
                 )
-
-    def as_dict(self) -> dict[str, Any]:
-        return {
-            k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()
-        }
-
-    @classmethod
-    def from_dict(cls, values: dict[str, Any]) -> SegConfig:
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(values) - known)
-        if unknown:
-            raise InferenceUsageError(f"unknown seg config keys {unknown}")
-        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
 
 
 class SegObjective(nn.Module):
