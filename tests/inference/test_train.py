@@ -41,28 +41,37 @@ def test_smoothing_reduces_tracker_noise_and_keeps_a_straight_line():
     assert step_error(filtered) < 0.1 * step_error(noisy)
 
 
-def test_losses_fall_when_fitting_a_few_pairs(printed_sessions):
-    from capture.dataset import StereoPairDataset
-
-    data = DepthPoseData(
-        StereoPairDataset(printed_sessions[:1], stride=3), pose_filter_s=0.2, stereo=True
-    )
-    config = DepthPoseConfig(jitter_p=0.0)
+def fit(data: DepthPoseData, config: DepthPoseConfig, steps: int) -> list[dict[str, float]]:
+    """`steps` Adam steps on the first two pairs; the losses of each step."""
     torch.manual_seed(0)
     depth, pose = build_nets(config, focal_px=float(data.K[0, 0]), baseline_mm=data.baseline_mm)
     objective = DepthPoseObjective(depth, pose, config)
     batch = torch.utils.data.default_collate([data[i] for i in range(2)])
     optimizer = torch.optim.Adam(objective.parameters(), lr=1e-3)
     history = []
-    for _ in range(10):
+    for _ in range(steps):
         losses = objective(batch, 0)
         optimizer.zero_grad()
         losses["total"].backward()
         optimizer.step()
-        history.append({k: float(v) for k, v in losses.items()})
-    assert history[-1]["total"] < 0.7 * history[0]["total"]
-    assert history[-1]["translation"] < history[0]["translation"]
-    assert history[-1]["photometric"] < history[0]["photometric"]
+        history.append({k: float(v.detach()) for k, v in losses.items()})
+    return history
+
+
+@pytest.mark.parametrize("supervised", [True, False])
+def test_losses_fall_when_fitting_a_few_pairs(printed_sessions, supervised):
+    from capture.dataset import StereoPairDataset
+
+    data = DepthPoseData(
+        StereoPairDataset(printed_sessions[:1], stride=3), pose_filter_s=0.2, stereo=True
+    )
+    history = fit(data, DepthPoseConfig(jitter_p=0.0, supervised=supervised), 10)
+    if supervised:  # the pose terms dominate the total
+        assert history[-1]["total"] < 0.7 * history[0]["total"]
+        assert history[-1]["translation"] < history[0]["translation"]
+    else:  # the total is the photometric + smoothness term alone
+        assert history[-1]["photometric"] < 0.95 * history[0]["photometric"]
+        assert history[-1]["total"] < history[0]["total"]
 
 
 @pytest.mark.slow
