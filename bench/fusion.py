@@ -1,0 +1,147 @@
+"""Benchmark: semantic TSDF fusion against Open3D's plain integration, and the map it makes.
+
+One chunk of `--frames` frames of the simulated knee along the rig's portal sweep (25 fps):
+ground-truth depth and labels ray cast straight into the rectified 256×256 camera of the true
+rig calibration (the images are the class colours: colour costs the same whatever it shows),
+fused at `--voxel-mm` (0.25 mm) with true poses. Prints one JSON line, e.g.::
+
+    {"bench": "fusion", "frames": 100, "voxel_mm": 0.25, "threads": 2, "plain_ms": 61.5,
+     "semantic_ms": 84.0, "ratio": 1.37, "mesh_s": 0.6, "chamfer_mm_gt": 0.018,
+     "label_acc_gt": 0.997, "fscore_gt": {...}, "peak_mb": 900, ...}
+
+- ``plain_ms``: Open3D's own pipeline for one frame — `compute_unique_block_coordinates` and
+  `integrate` (tsdf, weight, colour; the same attribute types as ours) — median over frames;
+- ``semantic_ms``: `SemanticVolume.blocks_for` + `integrate` (the same, plus the class
+  evidence) on the same frames in the same run, interleaved with the plain one frame by frame
+  (which goes first alternates), median; ``ratio`` = semantic_ms / plain_ms;
+- ``mesh_s``: extracting the chunk's labelled mesh (`SemanticVolume.extract_mesh`);
+- ``chamfer_mm_gt``, ``fscore_gt``, ``label_acc_gt``: `inference.fusion.evaluate` scores of
+  that mesh against the phantom, the truth restricted to what the frames saw;
+- ``peak_mb``: the process's peak resident memory (phantom and frames included);
+  ``volume_mb``: the volume's voxel buffers (its bound, `capacity_blocks` × bytes per block);
+- ``load_avg``: the 1-minute load average before and after (read the times with it on a shared
+  machine).
+
+Targets (DESIGN.md §8): ratio ≤ 1.5, chamfer_mm_gt ≤ 0.05, label_acc_gt ≥ 0.97.
+
+Run: ``.venv/bin/python bench/fusion.py [--frames N] [--voxel-mm V] [--threads T]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import sys
+import tempfile
+import time
+from pathlib import Path
+from types import SimpleNamespace
+
+# run as a script, bench/ is sys.path[0], and bench/capture.py would shadow the capture package
+sys.path[0] = str(Path(__file__).resolve().parents[1])
+
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
+import open3d as o3d  # noqa: E402
+
+from capture.calib_files import RemapRectifier, load_calibration, write_rig_truth  # noqa: E402
+from hw.sim.camera import arthroscope_rig  # noqa: E402
+from hw.sim.phantom import knee_phantom  # noqa: E402
+from hw.sim.rig import RigConfig, knee_trajectory  # noqa: E402
+from inference.fusion.evaluate import TruthSurface, score_map, seen_surface  # noqa: E402
+from inference.fusion.render import class_rgb  # noqa: E402
+from inference.fusion.volume import SemanticVolume, VolumeConfig  # noqa: E402
+
+
+def rectified_camera() -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
+    """(K, R1, size) of the true rig's rectified left camera."""
+    truth = SimpleNamespace(stereo=arthroscope_rig(), T_sensor_cam=np.eye(4),
+                            tracker_latency_ns=0, camera_latency_ns=0)  # fmt: skip
+    with tempfile.TemporaryDirectory() as folder:
+        rectifier = RemapRectifier(load_calibration(write_rig_truth(Path(folder) / "c", truth)))
+    return rectifier.K, rectifier.R1, rectifier.size
+
+
+def plain_grid(config: VolumeConfig) -> o3d.t.geometry.VoxelBlockGrid:
+    return o3d.t.geometry.VoxelBlockGrid(
+        ("tsdf", "weight", "color"), (o3d.core.float32, o3d.core.uint16, o3d.core.uint16),
+        ((1), (1), (3)), config.voxel_mm, config.block_resolution, config.capacity_blocks,
+        o3d.core.Device("CPU:0"),
+    )  # fmt: skip
+
+
+def plain_integrate(grid: o3d.t.geometry.VoxelBlockGrid, config: VolumeConfig,
+                    depth: np.ndarray, colour: np.ndarray, K: np.ndarray,
+                    T_world_cam: np.ndarray) -> None:  # fmt: skip
+    depth_image = o3d.t.geometry.Image(o3d.core.Tensor(depth))
+    colour_image = o3d.t.geometry.Image(o3d.core.Tensor(colour.astype(np.float32)))
+    intrinsic = o3d.core.Tensor(K)
+    extrinsic = o3d.core.Tensor(np.linalg.inv(T_world_cam))
+    blocks = grid.compute_unique_block_coordinates(
+        depth_image, intrinsic, extrinsic, 1.0, config.depth_max_mm, config.trunc_voxels
+    )
+    grid.integrate(blocks, depth_image, colour_image, intrinsic, extrinsic, 1.0,
+                   config.depth_max_mm, config.trunc_voxels)  # fmt: skip
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--frames", type=int, default=100)
+    parser.add_argument("--voxel-mm", type=float, default=0.25)
+    parser.add_argument("--threads", type=int, default=2)
+    args = parser.parse_args()
+    o3d.utility.set_max_threads(args.threads)
+    cv2.setNumThreads(args.threads)
+    load_before = os.getloadavg()[0]
+
+    rig_config = RigConfig()
+    phantom = knee_phantom(rig_config.look, rig_config.seed)
+    truth = TruthSurface.from_meshes(phantom.meshes)
+    K, R1, size = rectified_camera()
+    T_cam_rect = np.eye(4)
+    T_cam_rect[:3, :3] = R1.T
+    trajectory = knee_trajectory(phantom, rig_config)
+    poses = np.asarray(trajectory.poses_at(np.arange(args.frames) / 25.0)) @ T_cam_rect
+    frames = []
+    for T in poses:
+        depth, labels = truth.cast(K, size, T)
+        frames.append((depth, labels, class_rgb(labels.reshape(-1)).reshape(*labels.shape, 3)))
+
+    config = VolumeConfig(voxel_mm=args.voxel_mm)
+    plain = plain_grid(config)
+    volume = SemanticVolume(config)
+    seconds: dict[str, list[float]] = {"plain": [], "semantic": []}
+    for i, ((depth, labels, colour), T) in enumerate(zip(frames, poses, strict=True)):
+        for name in ("plain", "semantic") if i % 2 == 0 else ("semantic", "plain"):
+            start = time.perf_counter()
+            if name == "plain":
+                plain_integrate(plain, config, depth, colour, K, T)
+            else:
+                volume.integrate(volume.blocks_for(depth, K, T), depth, colour, K, T,
+                                 labels=labels)  # fmt: skip
+            seconds[name].append(time.perf_counter() - start)
+    start = time.perf_counter()
+    mesh = volume.extract_mesh()
+    mesh_s = time.perf_counter() - start
+    seen = seen_surface(truth, K, [f[0] for f in frames], poses, config.depth_max_mm,
+                        spacing_mm=config.voxel_mm)  # fmt: skip
+    scores = score_map(mesh, truth, seen)
+    plain_ms, semantic_ms = (1e3 * np.median(seconds[k]) for k in ("plain", "semantic"))
+    print(json.dumps({
+        "bench": "fusion", "frames": args.frames, "voxel_mm": args.voxel_mm,
+        "threads": args.threads, "image": list(size),
+        "plain_ms": round(float(plain_ms), 2), "semantic_ms": round(float(semantic_ms), 2),
+        "ratio": round(float(semantic_ms / plain_ms), 3), "mesh_s": round(mesh_s, 3),
+        "chamfer_mm_gt": round(scores.chamfer_mm, 4), "fscore_gt": scores.fscore,
+        "label_acc_gt": round(scores.label_accuracy, 4), "vertices": scores.vertices,
+        "blocks": volume.active_blocks, "capacity_blocks": volume.capacity,
+        "volume_mb": round(volume.memory_bytes / 2**20, 1),
+        "peak_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+        "load_avg": [round(load_before, 2), round(os.getloadavg()[0], 2)],
+    }))  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,99 @@
+"""`arthromap fuse`: recorded sessions → chunked semantic 3D maps (see
+`inference.fusion.offline`).
+
+Only argparse (and the numpy-only source registries, for the choices) when the parser is
+built: the handler imports the work, and Open3D, when it runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    from inference.fusion.sources import DEPTH_SOURCES, POSE_SOURCES
+
+    fuse = subparsers.add_parser(
+        "fuse", help="fuse recorded sessions into chunked semantic 3D maps (PLY, PNG, JSON)",
+        description="Fuse each session's depth, labels and poses into a semantic TSDF, one map "
+        "per chunk of frames: labelled PLY meshes and point clouds, pictures of each map, a "
+        "trajectory figure and the figures (map scores for simulated sessions) as JSON.",
+    )  # fmt: skip
+    fuse.add_argument("sessions", nargs="+", type=Path, metavar="SESSION")
+    fuse.add_argument("--out", type=Path, required=True, help="output folder (new or empty)")
+    fuse.add_argument("--pose", choices=sorted(POSE_SOURCES), default="gt",
+                      help="camera poses: gt (simulated truth) or tracker (recorded); "
+                      "default gt")  # fmt: skip
+    fuse.add_argument("--depth", choices=sorted(DEPTH_SOURCES), default="gt",
+                      help="depth and labels: gt (simulated truth); default gt")  # fmt: skip
+    fuse.add_argument("--chunk", type=int, default=100, metavar="N",
+                      help="frames a chunk (the paper: 70–200); default 100")  # fmt: skip
+    fuse.add_argument("--voxel-mm", type=float, default=0.25, metavar="V",
+                      help="voxel edge in mm (0.25–0.5); default 0.25")  # fmt: skip
+    fuse.add_argument(
+        "--jobs",
+        type=int,
+        default=1,
+        metavar="J",
+        help="sessions fused at once, each in its own process; default 1",
+    )
+    fuse.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        metavar="T",
+        help="Open3D/OpenCV threads per session; default: cores / jobs",
+    )
+    fuse.add_argument(
+        "--colour",
+        choices=("class", "image"),
+        default="class",
+        help="PLY and picture colours: class (paper colours) or image",
+    )
+    fuse.add_argument(
+        "--no-eval", action="store_true", help="do not score simulated sessions against the phantom"
+    )
+    fuse.add_argument("--force", action="store_true",
+                      help="write into a non-empty --out (replaces only earlier maps of the "
+                      "same sessions; never deletes anything else)")  # fmt: skip
+    fuse.set_defaults(handler=run_fuse)
+
+
+def run_fuse(args: argparse.Namespace) -> int:
+    from capture.errors import CaptureError
+    from inference.fusion.chunks import ChunkPolicy
+    from inference.fusion.errors import FusionError
+    from inference.fusion.offline import FuseConfig, fuse_sessions
+    from inference.fusion.volume import VolumeConfig
+
+    threads = args.threads or max(1, (os.cpu_count() or 1) // max(args.jobs, 1))
+    try:
+        config = FuseConfig(pose=args.pose, depth=args.depth,
+                            volume=VolumeConfig(voxel_mm=args.voxel_mm),
+                            policy=ChunkPolicy(max_frames=args.chunk), colour=args.colour,
+                            evaluate=not args.no_eval, threads=threads)  # fmt: skip
+        summary = fuse_sessions(args.sessions, args.out, config, jobs=args.jobs,
+                                force=args.force, progress_to=sys.stderr)  # fmt: skip
+    except (FusionError, CaptureError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    failed = 0
+    for figures in summary["sessions"]:
+        if "error" in figures:
+            failed += 1
+            print(f"error: {figures['error']}", file=sys.stderr)
+            continue
+        skipped = ", ".join(f"{n} {r}" for r, n in figures["skipped"].items() if n) or "none"
+        line = (f"{figures['session']}: {len(figures['chunks'])} chunks, {figures['fused']}/"
+                f"{figures['frames']} frames fused (skipped: {skipped})")  # fmt: skip
+        overall = (figures.get("evaluation") or {}).get("overall")
+        if overall:
+            line += (
+                f"; Chamfer {overall['chamfer_mm']:.3f} mm, F@0.5 mm "
+                f"{overall['fscore']['0.5']:.3f}, labels {overall['label_accuracy']:.3f}"
+            )
+        print(f"{line} → {figures['out']}")
+    return 1 if failed else 0

@@ -1,0 +1,46 @@
+"""A recorded session read for fusion: raw, distorted frames rectified, ground-truth depth and
+labels remapped, poses turned into the rectified camera — fused, they land on the phantom."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from capture.calib_files import RemapRectifier
+from capture.dataset import Session
+from inference.fusion.chunks import ChunkFuser
+from inference.fusion.evaluate import TruthSurface, score_map, seen_surface
+from inference.fusion.offline import rectified_frames
+from inference.fusion.sources import TrueDepth
+from tests.fusion.support import ball_phantom
+
+
+def fuse(frames, pose):
+    """The mesh of `frames` fused with their true depth and labels at `pose(frame)`."""
+    fuser = ChunkFuser()
+    for frame in frames:
+        fuser.add(frame, TrueDepth().predict(frame), pose(frame))
+    return fuser.finish().mesh
+
+
+def test_rectified_truth_fused_in_the_rectified_camera_lands_on_the_phantom(ball_session):
+    session = Session(ball_session)
+    rectifier = RemapRectifier(session.calibration())
+    frames = list(rectified_frames(session, rectifier))
+    assert [f.index for f in frames] == [0, 1, 2, 3]
+    first = frames[0]
+    assert first.left.shape == (256, 256, 3) and first.depth_mm.shape == (256, 256)
+    assert frames[2].T_world_cam is None and frames[2].T_world_cam_true is not None
+    # tracker and true poses agree here (exact tracker), both in the rectified camera
+    np.testing.assert_allclose(first.T_world_cam, first.T_world_cam_true)
+    R1 = np.eye(4)
+    R1[:3, :3] = rectifier.R1
+    np.testing.assert_allclose(first.T_world_cam_true, session.T_world_cam_gt[0] @ R1.T)
+
+    truth = TruthSurface.from_meshes(ball_phantom().meshes)
+    poses = [f.T_world_cam_true for f in frames]
+    seen = seen_surface(truth, rectifier.K, [f.depth_mm for f in frames], poses, 60.0)
+    scores = score_map(fuse(frames, lambda f: f.T_world_cam_true), truth, seen)
+    assert scores.chamfer_mm < 0.05 and scores.label_accuracy > 0.97
+    # the raw camera's pose (the rectifier's rotation, ~0.5°, left out) lands beside it
+    raw = score_map(fuse(frames, lambda f: f.T_world_cam_true @ R1), truth, seen)
+    assert raw.accuracy_mm > 2 * scores.accuracy_mm
