@@ -234,7 +234,6 @@ def tum_pair(tmp_path) -> tuple[Path, Path]:
 
 
 def _evo_pair(gt_path: Path, est_path: Path):
-    pytest.importorskip("evo")
     from evo.core import sync
     from evo.tools import file_interface
 
@@ -289,10 +288,8 @@ def test_rpe_agrees_with_evo_rpe(tum_pair, delta):
 
 
 def _evo_cli(tmp_path: Path, tool: str, *args: str) -> dict[str, float]:
-    pytest.importorskip("evo")
     exe = shutil.which(tool, path=str(Path(sys.executable).parent)) or shutil.which(tool)
-    if exe is None:
-        pytest.skip(f"{tool} not on PATH")
+    assert exe is not None, f"{tool} not found (evo is a dev dependency)"
     env = {**os.environ, "HOME": str(tmp_path)}  # evo writes its settings under ~/.evo
     out = subprocess.run(
         [exe, "tum", *args, "--no_warnings"], capture_output=True, text=True, env=env, timeout=120

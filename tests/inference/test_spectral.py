@@ -3,6 +3,7 @@ against colour-science (a development dependency: these tests skip, visibly, wit
 
 from __future__ import annotations
 
+import importlib
 import importlib.util
 import warnings
 from pathlib import Path
@@ -31,7 +32,7 @@ TOLERANCE = 1e-6  # bands are reflectances in [0, 1]: absolute is relative to fu
 def colour():
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # colour warns that matplotlib is absent
-        return pytest.importorskip("colour")
+        return importlib.import_module("colour")  # a dev dependency: missing is a failure
 
 
 def colour_spectra(colour, rgb: np.ndarray) -> np.ndarray:
