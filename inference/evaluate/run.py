@@ -27,7 +27,7 @@ CLASS_NAMES = ("background", "cartilage", "meniscus", "ACL", "other")
 BATCH = 8
 
 
-def _rect_poses(session: Any, T_world_cam: np.ndarray, R1: np.ndarray) -> np.ndarray:
+def _rect_poses(T_world_cam: np.ndarray, R1: np.ndarray) -> np.ndarray:
     """``T_world_rect = T_world_cam · T_cam_rect`` for (N, 4, 4) poses (NaN rows stay NaN)."""
     T_cam_rect = np.eye(4)
     T_cam_rect[:3, :3] = R1.T
@@ -152,9 +152,9 @@ def _pose_figures(
             a = torch.stack([images[i][0] for i in batch])
             b = torch.stack([images[i][1] for i in batch])
             X.append(pose_net(a, b)[1].double().numpy())
-    T_gt = _rect_poses(session, session.T_world_cam_gt[keep], R1)
+    T_gt = _rect_poses(session.T_world_cam_gt[keep], R1)
     T_est = trajectory.chain_relative(np.concatenate(X), T_gt[0])
-    T_tracker = _rect_poses(session, session.T_world_cam[keep], R1)
+    T_tracker = _rect_poses(session.T_world_cam[keep], R1)
     t_ns = session.t_ns[keep]
     trajectory.write_tum(folder / "estimated.tum", t_ns, T_est)
     trajectory.write_tum(folder / "truth.tum", t_ns, T_gt)

@@ -224,13 +224,12 @@ def sessions_for_training(
     """Open `paths` as sessions, refusing (before any training) one that lacks what the run
     needs: tracker poses for supervised training, ground-truth labels for segmentation."""
     from capture.errors import CaptureError
-    from capture.session_errors import SessionError
 
     sessions = []
     for path in paths:
         try:
             session = Session(path)
-        except (CaptureError, SessionError, OSError) as exc:
+        except (CaptureError, OSError) as exc:  # SessionError is a CaptureError
             raise InferenceDataError(f"{path}: cannot open the session ({exc})") from exc
         if need_poses and session.has_pose.sum() < 2:
             raise InferenceDataError(
