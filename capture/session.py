@@ -26,10 +26,13 @@ next `add_*` call and reported by `status()`, and `close()` marks the manifest i
 the reason. A recording never overwrites: `open()` refuses an existing, non-empty folder.
 
 Lifecycle: created --open()--> recording --close()--> closed (idempotent; safe half-opened).
+A recorder still recording when the interpreter exits is closed then, `interrupted` with the
+reason (its writers are daemon threads, so a forgotten `close()` never hangs the exit).
 """
 
 from __future__ import annotations
 
+import atexit
 import collections
 import contextlib
 import dataclasses
@@ -62,6 +65,7 @@ from hw.endoscope.source import StereoFrame
 from hw.ndi.sample import ToolSample
 
 _JOIN_TIMEOUT_S = 60.0
+_NOT_CLOSED = "the program exited without closing the recorder"
 
 
 @dataclass(frozen=True)
@@ -274,10 +278,15 @@ class SessionRecorder:
             self._close_fds()
             raise
         for i in range(self.config.writer_threads):
-            thread = threading.Thread(target=self._writer, name=f"session-writer-{i}")
+            thread = threading.Thread(target=self._writer, name=f"session-writer-{i}", daemon=True)
             thread.start()
             self._threads.append(thread)
+        atexit.register(self._close_at_exit)
         return self
+
+    def _close_at_exit(self) -> None:
+        with contextlib.suppress(Exception):  # nothing left to report it to
+            self.close(reason=_NOT_CLOSED)
 
     def _create(self) -> None:
         path = self.path
@@ -347,6 +356,7 @@ class SessionRecorder:
         if self._state != "recording":
             return self._manifest
         self._state = "closing"
+        atexit.unregister(self._close_at_exit)
         for _ in self._threads:
             self._queue.put(None)
         for thread in self._threads:

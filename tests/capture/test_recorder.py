@@ -62,6 +62,20 @@ def test_never_overwrites(tmp_path):
         record(tmp_path / "s", 2)
 
 
+def test_a_recorder_never_closed_is_closed_when_the_program_exits(tmp_path):
+    code = (
+        "import sys\nfrom tests.capture.support import record\n"
+        "record(sys.argv[1], 5)\nprint('left without close()')\n"
+    )
+    result = subprocess.run([sys.executable, "-c", code, str(tmp_path / "s")], cwd=ROOT,
+                            capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    manifest = read_manifest(tmp_path / "s")
+    assert manifest.state == "interrupted" and "without closing" in manifest.reason
+    assert manifest.counts.frames == 5  # every frame queued before the exit is written
+    assert check_session(tmp_path / "s").ok
+
+
 class FullDisk(DiskIO):
     """ENOSPC at the `os.write` layer once `budget` bytes are written."""
 

@@ -65,7 +65,9 @@ def test_bad_sessions_and_outputs_are_one_line_errors(ball_session, tmp_path, ca
 
     code, err = fuse(str(tmp_path / "nowhere"), "--out", str(tmp_path / "a"))
     assert code == 1 and err == f"error: {tmp_path / 'nowhere'}: no such session folder"
-    plain = record(tmp_path / "plain", 3, calib=calibration(tmp_path / "calib")).path
+    recorder = record(tmp_path / "plain", 3, calib=calibration(tmp_path / "calib"))
+    recorder.close()
+    plain = recorder.path
     code, err = fuse(str(plain), "--out", str(tmp_path / "b"))
     assert code == 1 and "no ground truth (gt/) for --depth gt" in err and str(plain) in err
     code, err = fuse(str(ball_session), "--out", str(ball_session.parent))
