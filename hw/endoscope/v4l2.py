@@ -556,6 +556,8 @@ class V4L2StereoSource(StereoSource):
         for device in self.devices:
             device.start()
         self._last_frame_s = [now] * len(self.devices)
+        self._pending = [collections.deque() for _ in self.devices]
+        self._last_paired_sequence = None
 
     def _wake_capture(self) -> None:
         if self._wake is not None:
@@ -572,6 +574,9 @@ class V4L2StereoSource(StereoSource):
     def _capture(self, stop: threading.Event) -> StereoFrame | None:
         assert self._wake is not None
         fds = {device.fileno(): i for i, device in enumerate(self.devices)}
+        frame = self._pair()  # frames drained at the last wake-up go out before waiting again
+        if frame is not None:
+            return frame
         while not stop.is_set():
             ready = self.sys.select([*fds, self._wake[0]], min(self.stall_timeout_s, 1.0))
             if self._wake[0] in ready:
@@ -605,6 +610,12 @@ class V4L2StereoSource(StereoSource):
             pending.popleft()
             self.eye_stats[eye].unpaired += 1
 
+    def _gap_since_emitted(self, sequence: int) -> int:
+        """Frames of the (left) device between the last frame emitted and this one: the
+        driver's drops and the frames discarded here (unpaired, or past `_PENDING_MAX`)."""
+        last, self._last_paired_sequence = self._last_paired_sequence, sequence
+        return sequence if last is None else (sequence - last - 1) % _SEQ_MOD
+
     def _pair(self) -> StereoFrame | None:
         if len(self.devices) == 1:
             if not self._pending[0]:
@@ -618,7 +629,7 @@ class V4L2StereoSource(StereoSource):
                 t_ns=raw.t_ns,
                 t_device_ns=raw.t_device_ns,
                 sequence=raw.sequence,
-                dropped_before=raw.dropped_before,
+                dropped_before=self._gap_since_emitted(raw.sequence),
             )
         lefts, rights = self._pending
         assert self.max_skew_ns is not None
@@ -628,9 +639,7 @@ class V4L2StereoSource(StereoSource):
             if abs(skew) <= self.max_skew_ns:
                 lefts.popleft()
                 rights.popleft()
-                last = self._last_paired_sequence
-                self._last_paired_sequence = left.sequence
-                gap = left.sequence if last is None else (left.sequence - last - 1) % _SEQ_MOD
+                gap = self._gap_since_emitted(left.sequence)
                 return StereoFrame(
                     left=self.devices[0].decode(left),
                     right=self.devices[1].decode(right),

@@ -5,6 +5,7 @@ side-by-side MJPG device at 25 fps on the host clock), the real synchroniser and
 
 from __future__ import annotations
 
+import itertools
 import json
 from pathlib import Path
 
@@ -185,8 +186,14 @@ def test_record_config_records_frames_and_samples_and_passes_the_check(recorded)
     session = Session(path)
     manifest = session.manifest
     assert manifest.state == "complete"
+    # The fake camera runs in real time: a loaded machine records fewer of its frames, but
+    # every frame it sent is recorded or counted as dropped (its sequence numbers say so).
     expected = SECONDS * 25
-    assert 0.7 * expected <= manifest.counts.frames <= 1.2 * expected
+    frames = session.frames
+    assert 10 <= manifest.counts.frames <= 1.2 * expected
+    gaps = [b.sequence - a.sequence - 1 for a, b in itertools.pairwise(frames)]
+    assert [f.dropped_before for f in frames[1:]] == gaps
+    assert manifest.counts.dropped_frames == sum(f.dropped_before for f in frames)
     assert manifest.counts.tracker_samples >= SECONDS * 30  # ~40 Hz tracker
     refused = manifest.refused_poses or {}
     assert manifest.counts.poses + sum(refused.values()) == manifest.counts.frames
