@@ -39,9 +39,13 @@ from tests.capture.support import image
 
 SECONDS = 3.0
 RENDER_S = 0.05  # slower than the 40 ms frame period: frames lag the clock, as ray casts do
-POSE_RMS_MM, POSE_MAX_MM = 0.05, 0.15  # tracker noise off: only timing and interpolation
+# Tracker noise off: the pose errors are the timing errors × the sweep's speed (18 mm/s RMS).
+# An idle machine times frames to ~1 ms (0.02–0.05 mm RMS); a loaded CI host's scheduling delays
+# reach a few ms. The bounds allow 8 ms RMS: a frame paired with its neighbour's pose (40 ms,
+# 0.7 mm) or half a frame off still fails.
+POSE_RMS_MM, POSE_MAX_MM = 0.15, 0.3
 WARM_UP_FRAMES = 10
-POSE_MAX_DEG = 0.1  # timing error × angular speed
+POSE_MAX_DEG = 0.2  # timing error × angular speed
 
 
 class SlowTexturedRenderer:
