@@ -194,7 +194,14 @@ def plot_loss_curves(
     ordered = [k for k in _LOSS_ORDER if k in keys] + sorted(keys - set(_LOSS_ORDER))
     columns = min(3, len(ordered))
     n_rows = -(-len(ordered) // columns)
-    fig = _figure(5 * columns, 4 * n_rows)
+    from matplotlib.figure import Figure
+
+    # Fixed margins, not the constrained layout: it doubles the cost of this figure, which a
+    # run redraws every epoch.
+    width_in, height_in = 5 * columns, 4 * n_rows
+    fig = Figure(figsize=(width_in, height_in))
+    fig.subplots_adjust(left=0.8 / width_in, right=1 - 0.2 / width_in, bottom=0.6 / height_in,
+                        top=1 - 1.0 / height_in, wspace=0.3, hspace=0.45)  # fmt: skip
     styles = {"val": "-", "train": "--"}
     colours = [f"C{i % 10}" for i in range(len(runs))]
     units = units or {}
