@@ -25,6 +25,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "capture.cli",
     "inference.train.cli",
     "inference.evaluate.cli",
+    "inference.export.cli",
     "inference.fusion.cli",
 )
 

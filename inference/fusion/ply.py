@@ -21,11 +21,11 @@ the caller asks for (the class colours, or the image colour).
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
 
+from inference.atomic import write_bytes_atomic
 from inference.fusion.errors import FusionFormatError
 from inference.fusion.types import LabelledGeometry
 
@@ -75,14 +75,8 @@ def write_ply(path: str | Path, geometry: LabelledGeometry, rgb: np.ndarray | No
         faces["vertex_indices"] = geometry.triangles
         header += [f"element face {len(faces)}", "property list uchar int vertex_indices"]
     header.append("end_header")
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "wb") as handle:
-        handle.write(("\n".join(header) + "\n").encode("ascii"))
-        handle.write(vertices.tobytes())
-        if faces is not None:
-            handle.write(faces.tobytes())
-    os.replace(tmp, path)
-    return path
+    data = ("\n".join(header) + "\n").encode("ascii") + vertices.tobytes()
+    return write_bytes_atomic(path, data if faces is None else data + faces.tobytes())
 
 
 def read_ply(path: str | Path) -> LabelledGeometry:

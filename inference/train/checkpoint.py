@@ -10,12 +10,13 @@ state), ``history`` (per-epoch losses), ``data`` (the sessions and their checksu
 
 from __future__ import annotations
 
-import os
+import io
 from pathlib import Path
 from typing import Any
 
 import torch
 
+from inference.atomic import write_bytes_atomic
 from inference.errors import InferenceDataError, InferenceUsageError
 
 FORMAT = 1
@@ -44,15 +45,9 @@ def save_checkpoint(path: str | Path, state: dict[str, Any]) -> None:
     missing = [k for k in REQUIRED if k not in state]
     if missing:
         raise InferenceUsageError(f"checkpoint state lacks {missing}")
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "wb") as handle:
-            torch.save(state, handle)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    buffer = io.BytesIO()
+    torch.save(state, buffer)
+    write_bytes_atomic(path, buffer.getvalue())
 
 
 def load_checkpoint(

@@ -1,0 +1,128 @@
+"""The three nets of the per-frame pipeline: one call per processed frame → a `Prediction`.
+
+Direction of the relative pose. The pose net gives ``X_{t→t+1}`` (`capture.dataset`): the pose
+of the camera at t+1 in the camera frame at t, the matrix that maps points of frame t+1 into
+frame t. Fed ``(previous, current)`` it is the pose of the current camera in the previous one,
+which is exactly `Prediction.T_prev_cur` ("maps points of this frame's camera into the previous
+one's"): ``T_prev_cur = X_{prev→cur}``, no inversion, and ``T_world_cur = T_world_prev @
+T_prev_cur``. The net was trained on pairs a fixed number of frames apart
+(`FrameNets.pose_stride_frames`, the model's ``motion.stride_frames``); motions between frames
+closer or further apart than that are outside what it learned.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from inference.errors import InferenceUsageError
+from inference.fusion.types import Prediction
+from inference.runtime.inputs import image_batch, pair_batch
+from inference.runtime.models import OnnxNet, check_rig, load_net
+
+# Depth at or beyond the ends of the model's range is a saturated sigmoid: marked invalid.
+_RANGE_MARGIN = 1e-6
+
+
+class FrameNets:
+    """Depth, segmentation and pose for a stream of rectified left frames.
+
+    The constructor takes checked models and does no I/O; `FrameNets.load` opens the files.
+    Each call of the object takes the next frame (RGB uint8 (256, 256, 3), rectified left
+    camera) and returns its `Prediction`: `depth_mm` float32 (H, W) z-depth in mm, 0 where the
+    model cannot tell (at or beyond the ends of its depth range); `labels` uint8 (H, W); `probs`
+    float32 (5, H, W); `T_prev_cur` float64 4×4 (mm) from the previous frame given, None for
+    the first frame after construction or `reset`; `net_ms` the milliseconds of each net's
+    session run ("depth", "seg", and "pose" from the second frame on).
+
+    Use::
+
+        nets = FrameNets.load("m_depth.onnx", "m_seg.onnx", "m_pose.onnx", threads=2)
+        first, second = nets(left_0), nets(left_1)  # first.T_prev_cur is None
+        T_world_1 = T_world_0 @ second.T_prev_cur  # the camera at frame 1 from frame 0's
+    """
+
+    def __init__(self, depth: OnnxNet, seg: OnnxNet, pose: OnnxNet) -> None:
+        for name, net in (("depth", depth), ("seg", seg), ("pose", pose)):
+            if net.kind != name:
+                raise InferenceUsageError(f"{net.source}: a {net.kind} model given as {name}")
+        self.depth, self.seg, self.pose = depth, seg, pose
+        near, far = depth.info["camera"]["depth_range_mm"]
+        self._valid_mm = (near * (1 + _RANGE_MARGIN), far * (1 - _RANGE_MARGIN))
+        self._previous: np.ndarray | None = None  # the previous frame's (1, 3, H, W) input
+
+    @classmethod
+    def load(
+        cls,
+        depth: str | Path,
+        seg: str | Path,
+        pose: str | Path,
+        *,
+        threads: int | None = None,
+        providers: Sequence[str] | None = None,
+        K: np.ndarray | None = None,
+        baseline_mm: float | None = None,
+    ) -> FrameNets:
+        """The three model files, checked (`inference.runtime.models`); with the rig's
+        rectified `K` (3×3) and `baseline_mm`, the depth model must agree with them within
+        1 % (`check_rig`). `threads`: intra-op threads of each session (they run in turn)."""
+        if (K is None) != (baseline_mm is None):
+            raise InferenceUsageError("give both K and baseline_mm to check the rig, or neither")
+        nets = [
+            load_net(path, kind, threads=threads, providers=providers)
+            for path, kind in ((depth, "depth"), (seg, "seg"), (pose, "pose"))
+        ]
+        if K is not None and baseline_mm is not None:
+            check_rig(nets[0], K, baseline_mm)
+        return cls(*nets)
+
+    @property
+    def providers(self) -> dict[str, str]:
+        """The execution provider that runs each net."""
+        return {n.kind: n.provider for n in (self.depth, self.seg, self.pose)}
+
+    @property
+    def depth_range_mm(self) -> tuple[float, float]:
+        """(nearest, farthest) depth the depth model can give, mm."""
+        near, far = self.depth.info["camera"]["depth_range_mm"]
+        return float(near), float(far)
+
+    @property
+    def pose_stride_frames(self) -> int:
+        """Frames between the two images of the pose net's training pairs."""
+        return int(self.pose.info["motion"]["stride_frames"])
+
+    def reset(self) -> None:
+        """Forget the previous frame: the next call starts a new sequence (no pose)."""
+        self._previous = None
+
+    def __call__(self, left: np.ndarray) -> Prediction:
+        """The `Prediction` of the next frame `left` (RGB uint8 (256, 256, 3)); see class."""
+        image = image_batch(left)
+        net_ms: dict[str, float] = {}
+        depth = self._timed(self.depth, image, net_ms)["depth_mm"][0, 0]
+        seg = self._timed(self.seg, image, net_ms)
+        T_prev_cur = None
+        if self._previous is not None:
+            pair = pair_batch(self._previous, image)
+            T_prev_cur = self._timed(self.pose, pair, net_ms)["T"][0].astype(np.float64)
+        self._previous = image
+        near, far = self._valid_mm
+        valid = (depth > near) & (depth < far)
+        return Prediction(
+            depth_mm=np.where(valid, depth, np.float32(0)),
+            labels=seg["labels"][0],
+            probs=seg["probs"][0],
+            T_prev_cur=T_prev_cur,
+            net_ms=net_ms,
+        )
+
+    @staticmethod
+    def _timed(net: OnnxNet, x: np.ndarray, net_ms: dict[str, float]) -> dict[str, np.ndarray]:
+        start = time.perf_counter_ns()
+        out = net.run(x)
+        net_ms[net.kind] = (time.perf_counter_ns() - start) / 1e6
+        return out
