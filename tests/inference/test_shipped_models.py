@@ -1,0 +1,83 @@
+"""The models shipped in `models/`: they load through the runtime, fit the simulated rig's
+calibration, stay a few MB, say in their metadata the run their card names, and on held-out
+cadaver-like frames (a session none of them was trained on) score close to the figures their
+card reports for the longer held-out sequence."""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from capture.calib_files import RemapRectifier
+from capture.dataset import Session, StereoPairDataset
+from inference.evaluate.metrics import DepthAccumulator, SegAccumulator
+from inference.runtime.frame_nets import FrameNets
+
+MODELS = Path(__file__).resolve().parents[2] / "models"
+NETS = ("depth", "pose", "seg")
+MAX_MB = 5.0
+# Held-out pairs here: 12 of one short session against the card's ~290 of c3; the margins are
+# what a short, different sweep moves the figures by (measured: abs-rel 0.19 against the card's
+# 0.24, pixel accuracy 0.837 against 0.841, translation RMSE 1.68 against 1.41 mm), below what a
+# broken model or input costs (an untrained depth net, σ ≈ 0.5, gives f·B / 40.5 px ≈ 4.6 mm
+# everywhere: abs-rel ≈ 0.8 at 20 mm). The pose bound is loose
+# by nature: assuming no motion errs by the true motion, 15 mm/s × 0.12 s = 1.8 mm a pair here,
+# and the shipped pose net is only a little better than that.
+ABS_REL_MARGIN, ACCURACY_MARGIN, TRANSLATION_MARGIN_MM = 0.12, 0.12, 0.5
+
+
+def card(net: str) -> dict:
+    """The machine-readable figures of a model's card (its ```json block)."""
+    text = (MODELS / f"realtime_{net}.md").read_text(encoding="utf-8")
+    block = re.search(r"```json\n(.*?)\n```", text, re.DOTALL)
+    assert block, f"realtime_{net}.md has no ```json block"
+    return json.loads(block.group(1))
+
+
+@pytest.fixture(scope="module")
+def held_out(cadaver_sessions):
+    """(nets checked against the session's rig, the session's frame pairs 3 apart)."""
+    session = Session(cadaver_sessions[0])
+    rectifier = RemapRectifier(session.calibration())
+    nets = FrameNets.load(*(MODELS / f"realtime_{n}.onnx" for n in ("depth", "seg", "pose")),
+                          threads=1, K=rectifier.K, baseline_mm=rectifier.baseline_mm)  # fmt: skip
+    stride = card("pose")["training"]["stride_frames"]
+    return nets, StereoPairDataset([session], stride=stride, with_gt=True)
+
+
+def test_each_model_is_small_and_comes_from_the_run_its_card_names(held_out):
+    nets, _ = held_out
+    for net in NETS:
+        assert (MODELS / f"realtime_{net}.onnx").stat().st_size < MAX_MB * 2**20, net
+        model = getattr(nets, net)
+        assert model.info.profile == "realtime"
+        assert model.info["training"]["run_id"] == card(net)["training"]["run_id"], net
+        data = {d["name"]: d["sha256"] for d in model.info["training"]["data"]}
+        assert data == card(net)["training"]["data"], net
+
+
+def test_held_out_figures_match_the_cards(held_out):
+    nets, pairs = held_out
+    depth, seg = DepthAccumulator(), SegAccumulator(5, exclude=(0,))
+    translation_errors = []
+    for k in range(len(pairs)):
+        sample = pairs[k]
+        nets.reset()
+        first = nets(np.ascontiguousarray(sample.left_t[..., ::-1]))
+        second = nets(np.ascontiguousarray(sample.left_t1[..., ::-1]))
+        depth.update(first.depth_mm, sample.depth_mm)
+        seg.update(first.labels, sample.labels)
+        error = second.T_prev_cur[:3, 3] - sample.T_t_t1_gt[:3, 3]
+        translation_errors.append(float(np.linalg.norm(error)))
+    depth_card, seg_card = card("depth")["evaluation"], card("seg")["evaluation"]
+    pose_card = card("pose")["evaluation"]
+    assert len(pairs) >= 8
+    assert depth.result()["abs_rel"] <= depth_card["abs_rel"] + ABS_REL_MARGIN
+    assert depth.result()["invalid_pred_fraction"] < 0.05
+    assert seg.result()["pixel_accuracy"] >= seg_card["pixel_accuracy"] - ACCURACY_MARGIN
+    rmse = float(np.sqrt(np.mean(np.square(translation_errors))))
+    assert rmse <= pose_card["rpe_rmse_mm"] + TRANSLATION_MARGIN_MM
