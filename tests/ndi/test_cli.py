@@ -7,6 +7,8 @@ import signal
 import subprocess
 import sys
 
+import pytest
+
 from arthromap.cli import main
 from hw.ndi.tracker import Tracker
 from tests.ndi.support import FAST, collect
@@ -25,7 +27,7 @@ def test_help_is_fast_and_loads_no_heavy_library() -> None:
 
 def test_sim_tracker_prints_its_path_first_and_serves_the_driver() -> None:
     process = subprocess.Popen(
-        [sys.executable, "-m", "arthromap", "sim", "tracker", "--tools", "2"],
+        [sys.executable, "-X", "faulthandler", "-m", "arthromap", "sim", "tracker", "--tools", "2"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     try:
@@ -37,7 +39,12 @@ def test_sim_tracker_prints_its_path_first_and_serves_the_driver() -> None:
         assert all(s.valid for s in samples)
     finally:
         process.send_signal(signal.SIGINT)
-        _, stderr = process.communicate(timeout=10)
+        try:
+            _, stderr = process.communicate(timeout=30)
+        except subprocess.TimeoutExpired:  # once on a loaded host (10 s then): say where it hung
+            process.send_signal(signal.SIGABRT)  # faulthandler prints every thread's stack
+            _, stderr = process.communicate(timeout=10)
+            pytest.fail(f"the simulator did not stop within 30 s of SIGINT:\n{stderr}")
     assert process.returncode == 0
     assert "commands" in stderr
 
