@@ -29,6 +29,9 @@ def test_sim_tracker_prints_its_path_first_and_serves_the_driver() -> None:
     process = subprocess.Popen(
         [sys.executable, "-X", "faulthandler", "-m", "arthromap", "sim", "tracker", "--tools", "2"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        # Ctrl-C as in a terminal, even when this runs in the background (a shell's `&` starts
+        # jobs with SIGINT ignored, and Python then installs no KeyboardInterrupt handler).
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )  # fmt: skip
     try:
         path = process.stdout.readline().strip()
@@ -41,7 +44,7 @@ def test_sim_tracker_prints_its_path_first_and_serves_the_driver() -> None:
         process.send_signal(signal.SIGINT)
         try:
             _, stderr = process.communicate(timeout=30)
-        except subprocess.TimeoutExpired:  # once on a loaded host (10 s then): say where it hung
+        except subprocess.TimeoutExpired:  # say where it hung
             process.send_signal(signal.SIGABRT)  # faulthandler prints every thread's stack
             _, stderr = process.communicate(timeout=10)
             pytest.fail(f"the simulator did not stop within 30 s of SIGINT:\n{stderr}")
