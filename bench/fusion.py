@@ -109,7 +109,7 @@ def main() -> None:
         depth, labels = truth.cast(K, size, T)
         frames.append((depth, labels, class_rgb(labels.reshape(-1)).reshape(*labels.shape, 3)))
 
-    config = VolumeConfig(voxel_mm=args.voxel_mm)
+    config = VolumeConfig(voxel_mm=args.voxel_mm, threads=args.threads)
     plain = plain_grid(config)
     volume = SemanticVolume(config)
     seconds: dict[str, list[float]] = {"plain": [], "semantic": []}

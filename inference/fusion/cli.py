@@ -72,7 +72,7 @@ def run_fuse(args: argparse.Namespace) -> int:
     threads = args.threads or max(1, (os.cpu_count() or 1) // max(args.jobs, 1))
     try:
         config = FuseConfig(pose=args.pose, depth=args.depth,
-                            volume=VolumeConfig(voxel_mm=args.voxel_mm),
+                            volume=VolumeConfig(voxel_mm=args.voxel_mm, threads=threads),
                             policy=ChunkPolicy(max_frames=args.chunk), colour=args.colour,
                             evaluate=not args.no_eval, threads=threads)  # fmt: skip
         summary = fuse_sessions(args.sessions, args.out, config, jobs=args.jobs,

@@ -32,6 +32,8 @@ a pixel, and both look up the nearest pixel.
 
 from __future__ import annotations
 
+import itertools
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Literal
 
@@ -49,6 +51,16 @@ MAX_COUNTED_FRAMES = 65535  # uint16 counts and weights
 _INVALID_DEPTH = np.float32(-1e9)  # far outside any truncation band
 _CORNERS = np.array([(k & 1, (k >> 1) & 1, (k >> 2) & 1) for k in range(8)], np.int64)
 _NEGLIGIBLE_WEIGHT = 1e-3
+_MIN_BLOCKS_A_THREAD = 128  # fewer, and a thread costs more than it saves
+_POOLS: dict[int, ThreadPoolExecutor] = {}
+
+
+def _pool(workers: int) -> ThreadPoolExecutor:
+    """A thread pool of `workers` threads, shared by every volume (numpy and OpenCV release the
+    interpreter lock in the work they are given)."""
+    if workers not in _POOLS:
+        _POOLS[workers] = ThreadPoolExecutor(workers, thread_name_prefix="tsdf-evidence")
+    return _POOLS[workers]
 
 
 @dataclass(frozen=True)
@@ -56,7 +68,9 @@ class VolumeConfig:
     """`voxel_mm` edge of a voxel; truncation `trunc_voxels` voxels; blocks of
     `block_resolution`³ voxels; `capacity_blocks` block slots (the memory bound, see the module
     docstring); depth beyond `depth_max_mm` is ignored; `n_classes` label classes (DESIGN §3:
-    background, cartilage, meniscus, ACL, other)."""
+    background, cartilage, meniscus, ACL, other); the class evidence of a frame is updated by
+    `threads` threads, each on its own share of the frame's blocks (as Open3D's integrate uses
+    its threads: give both the same number)."""
 
     voxel_mm: float = 0.25
     trunc_voxels: float = 4.0
@@ -64,6 +78,7 @@ class VolumeConfig:
     capacity_blocks: int = 8192
     depth_max_mm: float = 60.0
     n_classes: int = 5
+    threads: int = 1
 
     def __post_init__(self) -> None:
         def check(name: str, ok: bool, wanted: str) -> None:
@@ -81,6 +96,7 @@ class VolumeConfig:
         check("capacity_blocks", self.capacity_blocks >= 1, ">= 1")
         check("depth_max_mm", self.depth_max_mm > 0, "> 0")
         check("n_classes", 2 <= self.n_classes <= 255, "in 2..255")
+        check("threads", 1 <= self.threads <= 64, "in 1..64")
 
     @property
     def trunc_mm(self) -> float:
@@ -115,7 +131,7 @@ class SemanticVolume:
         z, y, x = np.meshgrid(np.arange(r), np.arange(r), np.arange(r), indexing="ij")
         self._offsets_mm = np.stack([x.ravel(), y.ravel(), z.ravel()], 1) * c.voxel_mm
         self._voxels = r**3
-        self._work: dict[str, np.ndarray] = {}
+        self._work: dict[tuple[str, int], np.ndarray] = {}
         self.frames = 0
 
     # ----------------------------------------------------------------------------- queries
@@ -195,41 +211,55 @@ class SemanticVolume:
                              _extrinsic(T_world_cam), 1.0, c.depth_max_mm,
                              c.trunc_voxels)  # fmt: skip
         buffer_index, _ = self._grid.hashmap().find(blocks)
-        voxel, selected, u, v = self._voxels_in_band(blocks.numpy(), buffer_index.numpy(),
-                                                     depth_mm, K, T_world_cam)  # fmt: skip
+        keys, index = blocks.numpy(), buffer_index.numpy()
         evidence = self.evidence_view().reshape(-1, c.n_classes)
-        if self.evidence == "counts":
-            assert labels is not None
-            label = cv2.remap(np.ascontiguousarray(labels, np.uint8), u, v, cv2.INTER_NEAREST)
-            evidence.reshape(-1)[voxel * c.n_classes + label.reshape(-1)[selected]] += 1
+        counts = self.evidence == "counts"
+        if counts:
+            source = np.ascontiguousarray(labels, np.uint8)
         else:
-            assert probs is not None
-            pixel = cv2.remap(_pixel_ids(*depth_mm.shape), u, v, cv2.INTER_NEAREST)
-            pixel = pixel.reshape(-1)[selected].astype(np.int64)
-            log_p = np.log(np.maximum(probs.reshape(c.n_classes, -1), LOG_PROB_FLOOR))
-            evidence[voxel] += log_p[:, pixel].T
+            source = np.log(np.maximum(probs.reshape(c.n_classes, -1), LOG_PROB_FLOOR))
 
-    def _buffer(self, name: str, shape: tuple[int, int]) -> np.ndarray:
-        array = self._work.get(name)
+        def vote(part: int, rows: slice) -> None:
+            voxel, selected, u, v = self._voxels_in_band(keys[rows], index[rows], depth_mm, K,
+                                                         T_world_cam, part)  # fmt: skip
+            if counts:
+                label = cv2.remap(source, u, v, cv2.INTER_NEAREST)
+                evidence.reshape(-1)[voxel * c.n_classes + label.reshape(-1)[selected]] += 1
+            else:
+                pixel = cv2.remap(_pixel_ids(*depth_mm.shape), u, v, cv2.INTER_NEAREST)
+                evidence[voxel] += source[:, pixel.reshape(-1)[selected].astype(np.int64)].T
+
+        parts = min(c.threads, len(keys) // _MIN_BLOCKS_A_THREAD) if c.threads > 1 else 1
+        if parts <= 1:
+            vote(0, slice(None))
+            return
+        bounds = np.linspace(0, len(keys), parts + 1).astype(int)
+        rows = [slice(a, b) for a, b in itertools.pairwise(bounds)]
+        list(_pool(parts).map(vote, range(parts), rows))  # disjoint blocks: disjoint voxels
+
+    def _buffer(self, name: str, part: int, shape: tuple[int, int]) -> np.ndarray:
+        array = self._work.get((name, part))
         if array is None or array.shape[0] < shape[0]:
-            array = self._work[name] = np.empty((max(shape[0], 2048), shape[1]), np.float32)
+            array = np.empty((max(shape[0], 2048), shape[1]), np.float32)
+            self._work[(name, part)] = array
         return array[: shape[0]]
 
     def _voxels_in_band(self, keys: np.ndarray, buffer_index: np.ndarray, depth_mm: np.ndarray,
-                        K: np.ndarray, T_world_cam: np.ndarray
+                        K: np.ndarray, T_world_cam: np.ndarray, part: int = 0
                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
         """The voxels of the blocks `keys` whose depth difference to the pixel under them is
         within the band: (their linear index in the grid's buffers, their flat index among the
         blocks' voxels), and the pixel coordinates (u, v) of all the blocks' voxels, (M, r³)
-        float32 maps for `cv2.remap` (valid until the next frame)."""
+        float32 maps for `cv2.remap` (valid until the next frame; `part` names the work
+        buffers, one set per thread)."""
         c = self.config
         P = K @ np.linalg.inv(T_world_cam)[:3]  # world mm → (u z, v z, z)
         corner = (keys * c.block_mm) @ P[:, :3].T + P[:, 3]  # (M, 3)
         offset = (self._offsets_mm @ P[:, :3].T).astype(np.float32)  # (r³, 3)
         corner32 = corner.astype(np.float32)
         shape = (len(keys), self._voxels)
-        z, inv_z = self._buffer("z", shape), self._buffer("inv_z", shape)
-        u, v = self._buffer("u", shape), self._buffer("v", shape)
+        z, inv_z = self._buffer("z", part, shape), self._buffer("inv_z", part, shape)
+        u, v = self._buffer("u", part, shape), self._buffer("v", part, shape)
         np.add(corner32[:, 2:3], offset[:, 2], out=z)
         np.reciprocal(z, out=inv_z)
         np.add(corner32[:, 0:1], offset[:, 0], out=u)

@@ -97,6 +97,24 @@ def test_log_probabilities_let_a_confident_frame_beat_a_hesitant_majority():
     assert np.all(counts.extract_mesh().labels == 2)
 
 
+@pytest.mark.parametrize("evidence", ["counts", "log_probs"])
+def test_threads_share_the_blocks_and_give_the_same_evidence(evidence):
+    truth = plane_truth(np.array([0.0, -1.0, 0.3]), np.zeros(3), label=2)
+    size = (256, 256)
+    rng = np.random.default_rng(0)
+    volumes = [SemanticVolume(VolumeConfig(voxel_mm=0.25, threads=n), evidence) for n in (1, 3)]
+    for i, T in enumerate(around(np.zeros(3), 20.0, 3, spread_deg=20.0)):
+        frame, prediction = view(truth, T, i, K=pinhole_K(size, 100.0), size=size)
+        labels = rng.integers(0, 5, size[::-1]).astype(np.uint8)  # votes differ voxel by voxel
+        prediction = type(prediction)(depth_mm=prediction.depth_mm, labels=labels)
+        probs = rng.dirichlet(np.ones(5), size[::-1]).transpose(2, 0, 1).astype(np.float32)
+        for volume in volumes:
+            fuse(volume, frame, prediction, probs=None if evidence == "counts" else probs)
+    assert volumes[0].active_blocks > 3 * 128  # enough blocks that the three threads share them
+    one, three = (v.evidence_view() for v in volumes)
+    assert one.any() and np.array_equal(one, three)
+
+
 def test_the_capacity_is_a_hard_bound():
     frame, prediction = next(plane_views([1]))
     volume = SemanticVolume(VolumeConfig(voxel_mm=0.5, capacity_blocks=64))
