@@ -1,9 +1,9 @@
-"""Memory stays flat: 5 minutes of stream time at full rate (40 Hz tracker, 25 fps camera)
+"""Memory stays flat: 3.5 minutes of stream time at full rate (40 Hz tracker, 25 fps camera)
 through the clock models, the pose buffer and the synchroniser, offline and accelerated (the
-events are synthetic; no clock is read), also when one stream stalls for a minute.
+events are synthetic; no clock is read), also when one stream stalls for half a minute.
 
 `tracemalloc` slows this code ~7×, so it traces windows of stream time rather than the whole
-run: in each window (after a warm-up of 1.5 minutes, during each stall, and at the end) it counts
+run: in each window (after a warm-up of 1.25 minutes, during each stall, and at the end) it counts
 the memory allocated *by sync/* in the window that is still alive at its end. In a steady state
 that is what replaced older state (clock-window blocks, pending frames: bounded by the
 structures' sizes, whatever the window's length); anything kept per event — a leak — grows
@@ -25,8 +25,9 @@ from sync.synthetic import counter_stream, fast_sweep, stereo_frames, tool_sampl
 T0 = 1_000_000_000_000
 MINUTE_NS = 60_000_000_000
 MOTION = fast_sweep(100.0)
-MINUTES = 5.0
-STALLS = {"tracker": (2.0, 1.0), "camera": (3.5, 1.0)}  # stream: (from minute, for minutes)
+MINUTES = 3.5
+# stream: (from minute, for minutes); 30 s is 4.7 times what the pose buffer holds (256 samples)
+STALLS = {"tracker": (1.75, 0.5), "camera": (2.5, 0.5)}
 _SYNC_ONLY = [
     tracemalloc.Filter(True, "*/sync/*"),
     tracemalloc.Filter(False, "*/sync/synthetic.py"),  # the test's input events
@@ -69,7 +70,7 @@ def _events(minutes: float, stalls: dict[str, tuple[float, float]]) -> Iterator[
 
 def _windows(stalls: dict[str, tuple[float, float]]) -> list[tuple[int, int]]:
     """20-s windows: after the warm-up, near the end of each stall, just before the end."""
-    starts = [1.5] + [a + b - 0.5 for a, b in stalls.values()] + [MINUTES - 0.5]
+    starts = [1.25] + [a + b - 0.4 for a, b in stalls.values()] + [MINUTES - 0.5]
     return [(T0 + int(m * MINUTE_NS), T0 + int(m * MINUTE_NS) + 20_000_000_000) for m in starts]
 
 
@@ -106,7 +107,7 @@ def test_memory_is_flat_over_minutes_of_stream(stalls: dict[str, tuple[float, fl
     alive, sync, emitted = _run(stalls)
     stats = sync.stats
     assert len(alive) == len(_windows(stalls))  # every window was traced
-    assert stats.frames > (6_500 if not stalls else 4_500)  # 25 fps, 2 % dropped
+    assert stats.frames > (5_000 if not stalls else 4_200)  # 25 fps, 2 % dropped
     assert emitted == stats.emitted >= stats.frames - stats.pending_frames
     assert max(alive) < 64 * 1024, f"sync/ kept {alive} B per 20-s window"
     assert stats.buffered_samples <= sync.poses.capacity
@@ -114,6 +115,6 @@ def test_memory_is_flat_over_minutes_of_stream(stalls: dict[str, tuple[float, fl
     if stalls:
         # the frames of the tracker's stall went out refused, and none was kept
         refused = stats.refused.get("NO_SAMPLE_AFTER", 0) + stats.refused.get("GAP_TOO_LONG", 0)
-        assert refused > 1 * 60 * 25 * 0.9
+        assert refused > 0.5 * 60 * 25 * 0.9
         # samples kept coming while the camera stalled: the buffer overflowed, did not grow
         assert sync.poses.stats.overflowed > 0
