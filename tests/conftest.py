@@ -13,6 +13,13 @@ TESTS = Path(__file__).resolve().parent
 # Packages whose conftest builds costly session fixtures (rendered calibration views, recorded
 # sessions, trained runs): their tests run on one worker, so the fixtures are built once.
 SHARED_FIXTURE_PACKAGES = frozenset({"calibration", "export", "fusion", "inference"})
+# Fixtures that record, render or train (seconds to a minute each): a test using one is `slow`,
+# so `make test-fast` runs none of them. Keyed by package: fixture names are local to it.
+SLOW_FIXTURES = {
+    "calibration": frozenset({"session", "outcome", "sim_folder"}),  # 38 rendered board views
+    "inference": frozenset({"printed_sessions", "cadaver_sessions", "trained_runs"}),
+    "sim": frozenset({"run", "knee_frames"}),  # the rig through the real drivers; knee renders
+}
 
 
 def pytest_addoption(parser: pytest.Parser) -> None:
@@ -24,13 +31,17 @@ def pytest_addoption(parser: pytest.Parser) -> None:
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    """One xdist group per test file, or per package for `SHARED_FIXTURE_PACKAGES`."""
-    if not config.pluginmanager.hasplugin("xdist"):
-        return
+    """`slow` on the tests that use a `SLOW_FIXTURES` fixture; one xdist group per test file,
+    or per package for `SHARED_FIXTURE_PACKAGES`."""
+    xdist = config.pluginmanager.hasplugin("xdist")
     for item in items:
         path = Path(str(item.fspath)).resolve().relative_to(TESTS)
-        group = path.parts[0] if path.parts[0] in SHARED_FIXTURE_PACKAGES else path.as_posix()
-        item.add_marker(pytest.mark.xdist_group(group))
+        package = path.parts[0]
+        if SLOW_FIXTURES.get(package, frozenset()) & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.slow)
+        if xdist:
+            group = package if package in SHARED_FIXTURE_PACKAGES else path.as_posix()
+            item.add_marker(pytest.mark.xdist_group(group))
 
 
 def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:

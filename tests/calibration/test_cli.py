@@ -81,6 +81,7 @@ def test_stereo_then_handeye_from_folders(tmp_path, sim_folder, session, capsys)
     assert np.linalg.norm(T_sensor_cam[:3, 3] - session.T_sensor_cam[:3, 3]) <= 0.5
 
 
+@pytest.mark.slow
 def test_stereo_and_handeye_on_the_simulator(tmp_path, capsys):
     args = [
         "calibrate",

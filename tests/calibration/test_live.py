@@ -25,6 +25,8 @@ from hw.endoscope.fake_v4l2 import FakeCamera, FakeFormat, FakeV4L2
 from hw.sim.camera import arthroscope_rig
 from tests.calibration.conftest import CHECKERBOARD
 
+pytestmark = pytest.mark.slow  # each test renders, captures in real time and calibrates
+
 DEVICE = "/dev/video0"
 
 

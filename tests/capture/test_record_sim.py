@@ -37,6 +37,8 @@ from hw.sim.render import RenderedStereo, RenderedView
 from hw.sim.rig import RigConfig, SimulatedRig, rms_speed_mm_s
 from tests.capture.support import image
 
+pytestmark = pytest.mark.slow  # each test records through the simulated rig
+
 SECONDS = 3.0
 RENDER_S = 0.05  # slower than the 40 ms frame period: frames lag the clock, as ray casts do
 # Tracker noise off: the pose errors are the timing errors × the sweep's speed (18 mm/s RMS).

@@ -180,6 +180,7 @@ def recorded(tmp_path_factory):
     return root / "session", rc, rig_file
 
 
+@pytest.mark.slow
 def test_record_config_records_frames_and_samples_and_passes_the_check(recorded):
     path, rc, _ = recorded
     assert rc == 0
@@ -202,6 +203,7 @@ def test_record_config_records_frames_and_samples_and_passes_the_check(recorded)
     assert report.ok, report.problems
 
 
+@pytest.mark.slow
 def test_the_session_keeps_the_effective_rig_config(recorded):
     path, _, rig_file = recorded
     manifest = Session(path).manifest

@@ -84,6 +84,7 @@ def test_tx_mode(make_sim) -> None:
     assert tracker.stats.lost == frame_gaps(samples)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", ["crc", "drop", "split", "concat", "error", "stall"])
 def test_each_fault_is_recovered_and_losses_counted_exactly(make_sim, kind: str) -> None:
     sim = make_sim(tools=4, faults=FaultRates(stall_s=0.5))
@@ -111,6 +112,7 @@ def test_each_fault_is_recovered_and_losses_counted_exactly(make_sim, kind: str)
         assert stats.timeouts >= 3 and stats.lost >= 3 * 4 * 15
 
 
+@pytest.mark.slow
 def test_random_faults_over_a_longer_run(make_sim) -> None:
     sim = make_sim(tools=4, faults=FaultRates(crc=0.03, drop=0.01, split=0.1, concat=0.03,
                                               error=0.01))  # fmt: skip

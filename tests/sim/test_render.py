@@ -186,6 +186,7 @@ def test_printed_look_has_far_more_texture_than_cadaver(knee_frames: dict) -> No
     assert energy["printed"] > 3.5 * energy["cadaver"], energy
 
 
+@pytest.mark.slow
 def test_portal_motion_stays_inside_the_joint(rig: StereoRig) -> None:
     phantom = knee_phantom("cadaver")
     renderer = StereoRenderer(phantom, rig)

@@ -57,6 +57,7 @@ def _write_session(path: Path, offset_ms: float, seconds: float = 12.0, seed: in
     return trk_latency + 1_000_000 - cam_latency
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("offset_ms", "seed"), [(0.0, 0), (80.0, 2)])
 def test_session_offset_from_images(tmp_path: Path, offset_ms: float, seed: int) -> None:
     """12 s of a plane 60 mm away, the camera sweeping at ~30 mm/s, tracker noise ~0.5 mm /
@@ -92,6 +93,7 @@ def test_offset_command_is_registered() -> None:
         build_parser().parse_args(["sync", "offset"])
 
 
+@pytest.mark.slow
 def test_offset_command_on_a_session(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     true_ns = _write_session(tmp_path, 25.0, seconds=5.0)
     args = build_parser().parse_args(["sync", "offset", str(tmp_path)])
