@@ -31,10 +31,10 @@ History = Sequence[Mapping[str, Any]]
 _LOSS_ORDER = ("translation", "angle", "photometric", "total")
 
 
-def _figure(width_in: float, height_in: float) -> Any:
+def _figure(width_in: float, height_in: float, layout: str | None = "constrained") -> Any:
     from matplotlib.figure import Figure
 
-    return Figure(figsize=(width_in, height_in), layout="constrained")
+    return Figure(figsize=(width_in, height_in), layout=layout)
 
 
 def _save(fig: Any, path: str | Path, dpi: int) -> Path:
@@ -194,12 +194,10 @@ def plot_loss_curves(
     ordered = [k for k in _LOSS_ORDER if k in keys] + sorted(keys - set(_LOSS_ORDER))
     columns = min(3, len(ordered))
     n_rows = -(-len(ordered) // columns)
-    from matplotlib.figure import Figure
-
     # Fixed margins, not the constrained layout: it doubles the cost of this figure, which a
     # run redraws every epoch.
     width_in, height_in = 5 * columns, 4 * n_rows
-    fig = Figure(figsize=(width_in, height_in))
+    fig = _figure(width_in, height_in, layout=None)
     fig.subplots_adjust(left=0.8 / width_in, right=1 - 0.2 / width_in, bottom=0.6 / height_in,
                         top=1 - 1.0 / height_in, wspace=0.3, hspace=0.45)  # fmt: skip
     styles = {"val": "-", "train": "--"}
