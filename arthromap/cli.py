@@ -3,14 +3,23 @@
 Each package that owns a command has a `cli` module with `register(subparsers)`. Those modules
 import only argparse at module level; the work (and heavy imports such as torch or open3d) is
 imported by the handler when the subcommand runs, so `arthromap --help` stays fast.
+
+The edge (DESIGN.md, STYLE.md habit 18): `number` makes argparse types that refuse a value out
+of range before any device or file is touched; `main` turns an error of one of the packages'
+hierarchies (`ERROR_ROOTS`), OpenCV's or the system's that a handler let through into one line
+on stderr and exit status 1, and exits quietly when the reader of its output has gone away.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
+import math
+import os
+import signal
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 from arthromap import __version__
@@ -27,6 +36,18 @@ COMMAND_MODULES: tuple[str, ...] = (
     "inference.evaluate.cli",
     "inference.export.cli",
     "inference.fusion.cli",
+    "inference.live.cli",
+)
+
+# The root of each package's errors (module, class): `main` reports them in one line. Looked up
+# in `sys.modules` only: an error of a module that was never imported cannot have been raised.
+ERROR_ROOTS: tuple[tuple[str, str], ...] = (
+    ("hw.ndi.errors", "NdiError"),
+    ("hw.endoscope.errors", "EndoscopeError"),
+    ("hw.sim.errors", "SimError"),
+    ("capture.errors", "CaptureError"),
+    ("inference.errors", "InferenceError"),
+    ("cv2", "error"),
 )
 
 
@@ -40,6 +61,51 @@ def command_group(subparsers: argparse._SubParsersAction, name: str, help: str) 
     group_subparsers = group.add_subparsers(dest=f"{name}_command", metavar="COMMAND")
     group.set_defaults(group_subparsers=group_subparsers, group_parser=group, handler=None)
     return group_subparsers
+
+
+def number(
+    kind: Callable[[str], float], *, above: float | None = None, least: float | None = None,
+    most: float | None = None,
+) -> Callable[[str], Any]:  # fmt: skip
+    """An argparse type: `kind` (int or float) of the text, finite, ``> above``, ``>= least``
+    and ``<= most`` (the bounds given); otherwise argparse's usage error, which names the
+    option, and this message, which names the value and what is allowed."""
+    bounds = [f"{sign} {limit:g}" for sign, limit in ((">", above), (">=", least), ("<=", most))
+              if limit is not None]  # fmt: skip
+    wanted = " ".join(["an integer" if kind is int else "a number", " and ".join(bounds)])
+
+    def parse(text: str) -> Any:
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r}: must be {wanted.strip()}") from None
+        if not math.isfinite(value) or any((
+            above is not None and value <= above, least is not None and value < least,
+            most is not None and value > most,
+        )):  # fmt: skip
+            raise argparse.ArgumentTypeError(f"{text!r}: must be {wanted.strip()}")
+        return value
+
+    return parse
+
+
+def _known_error(error: BaseException) -> bool:
+    """Whether `error` belongs to one of `ERROR_ROOTS` (or is the system's: `OSError`)."""
+    for module, name in ERROR_ROOTS:
+        loaded = sys.modules.get(module)
+        if loaded is not None and isinstance(error, getattr(loaded, name)):
+            return True
+    return isinstance(error, OSError)
+
+
+def _quiet_streams() -> None:
+    """Point stdout and stderr at /dev/null, so that the interpreter's last flush of a pipe
+    nobody reads any more does not raise again on the way out."""
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(OSError, ValueError):
+            os.dup2(devnull, stream.fileno())
+    os.close(devnull)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -66,3 +132,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         return int(handler(args) or 0)
     except KeyboardInterrupt:
         return 130
+    except BrokenPipeError:  # `| head`, or a parent that was killed: nobody reads us any more
+        _quiet_streams()
+        return 128 + signal.SIGPIPE
+    except Exception as error:
+        if not _known_error(error):
+            raise  # a bug: its traceback is what a developer needs
+        print(f"error: {' '.join(str(error).split())}", file=sys.stderr)
+        return 1

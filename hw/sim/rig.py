@@ -43,9 +43,10 @@ the tracker truth in this process. In-process (the default) keeps the `Simulated
 itself at hand, for tests that reach into it.
 
 **Camera start.** `open(camera=False)` powers the tracker up at ``t0`` and leaves the camera
-off; `start_camera()` switches it on later (its first exposure then, the motion's time zero
-still ``t0``), so that a recorder can connect the tracker and see it deliver before the first
-frame is exposed: frames before the tracker's first sample cannot get a pose.
+off; `start_camera()` switches it on later (its first exposure at the next tick of the frame
+grid ``t0 + j·period``, the motion's time zero still ``t0``), so that a recorder can connect
+the tracker and see it deliver before the first frame is exposed: frames before the tracker's
+first sample cannot get a pose.
 
 Ground truth for scoring: `truth` (`RigTruth`: ``T_sensor_cam``, the stereo calibration, the
 latencies and the camera clock), `T_world_cam(t_ns)` at any time, `camera_frame(sequence)` (true
@@ -337,14 +338,31 @@ class SimulatedRig:
         self._state = "open"
         return self
 
-    def start_camera(self) -> SimulatedEndoscope:
-        """Switch the camera on now (first exposure: the clock's reading), after
-        ``open(camera=False)``. Its frames show the trajectory at their exposure time since
-        ``t0_ns``, like the tracker's."""
+    def start_camera(self, first_frame: int | None = None) -> SimulatedEndoscope:
+        """Switch the camera on, after ``open(camera=False)``: its first exposure is the next
+        tick of the frame grid ``t0_ns + j·period`` (the sensor runs from power-up; see
+        `camera_first_frame`), or grid frame `first_frame` (a `RuntimeError` if that time has
+        passed). Its frames show the trajectory at their exposure time since ``t0_ns``, like
+        the tracker's."""
         if self._state != "open" or self.camera is not None:
             state = "camera already started" if self.camera is not None else self._state
             raise RuntimeError(f"SimulatedRig.start_camera() on a rig that is {state}")
-        return self._start_camera(int(self.clock()))
+        period = self.truth.camera_period_ns
+        now_ticks = -(-(int(self.clock()) - self.t0_ns) // period)  # the next grid time, or now
+        if first_frame is not None and first_frame < now_ticks:
+            late_s = (now_ticks - first_frame) * period / 1e9
+            raise RuntimeError(f"SimulatedRig.start_camera(first_frame={first_frame}): that "
+                               f"frame's exposure passed {late_s:.2f} s ago")  # fmt: skip
+        ticks = now_ticks if first_frame is None else first_frame
+        return self._start_camera(self.t0_ns + ticks * period)
+
+    @property
+    def camera_first_frame(self) -> int:
+        """The grid index j of the camera's first exposure (``t0_ns + j·period``): camera
+        sequence k shows the trajectory at ``(j + k)·period`` s (`hw.sim.render_cache`)."""
+        camera = self._opened_camera()
+        assert camera.t0_ns is not None
+        return (camera.t0_ns - self.t0_ns) // self.truth.camera_period_ns
 
     def _start(self) -> None:
         config, truth = self.config, self.truth

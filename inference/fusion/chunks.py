@@ -143,6 +143,15 @@ class ChunkFuser:
             closed.append(self._close("count"))
         return closed
 
+    def open_state(self) -> tuple[int, int, int, int]:
+        """(index of the open chunk, or of the next one; frames fused into it; its volume's
+        blocks in use; their capacity), for a status line. Call it from the fusing thread."""
+        chunk = self._chunk
+        if chunk is None:
+            return self._next_index, 0, 0, 0
+        return (self._next_index, len(chunk.frames), chunk.volume.active_blocks,
+                chunk.volume.capacity)  # fmt: skip
+
     def finish(self) -> ChunkMap | None:
         """Close the open chunk (``end``); None when no frame is waiting."""
         return self._close("end") if self._chunk is not None and self._chunk.frames else None

@@ -39,17 +39,23 @@ import numpy as np
 
 from inference.fusion.chunks import ChunkPolicy
 from inference.fusion.errors import FusionOutputExistsError, FusionUsageError
+from inference.fusion.run_record import (
+    CHUNK_PATTERNS,
+    RunRecord,
+    WrittenChunk,
+    score_chunks,
+    timing_stats,
+    write_chunk,
+)
 from inference.fusion.sources import DEPTH_SOURCES, POSE_SOURCES
-from inference.fusion.types import ChunkMap, LabelledGeometry, RectifiedFrame
+from inference.fusion.types import ChunkMap, RectifiedFrame
 from inference.fusion.volume import VolumeConfig
 
 COLOURS = ("class", "image")
 FIGURES_JSON = "figures.json"
-TRUTH_STRIDE = 4  # the truth samples of the scores: every 4th pixel of the true depth maps
 TRAJECTORY_PNG = "trajectory.png"
 # What a run writes into a session's output folder: the only files --force replaces.
-OUTPUT_PATTERNS = ("chunk_*_mesh.ply", "chunk_*_points.ply", "chunk_*.png", TRAJECTORY_PNG,
-                   FIGURES_JSON)  # fmt: skip
+OUTPUT_PATTERNS = (*CHUNK_PATTERNS, TRAJECTORY_PNG, FIGURES_JSON)
 
 Progress = Callable[[int], None]
 
@@ -162,7 +168,7 @@ def fuse_session(path: str | Path, out_dir: str | Path, config: FuseConfig,
     out_dir.mkdir(parents=True, exist_ok=True)
     depth_source, pose_source = DEPTH_SOURCES[config.depth](), POSE_SOURCES[config.pose]()
     fuser = ChunkFuser(config.volume, config.policy)
-    record = _RunRecord()
+    record = RunRecord()
     for frame in rectified_frames(session, rectifier):
         prediction = depth_source.predict(frame)
         T_world_cam = pose_source.pose(frame, prediction)
@@ -180,8 +186,8 @@ def fuse_session(path: str | Path, out_dir: str | Path, config: FuseConfig,
         "fused": fuser.fused, "skipped": {k: len(v) for k, v in fuser.skipped.items()},
         "config": config.as_dict(),
         "chunks": [c.summary for c in record.chunks],
-        "timing": {"integrate_ms": _stats(fuser.integrate_ms),
-                   "extract_s": _stats(fuser.extract_s)},
+        "timing": {"integrate_ms": timing_stats(fuser.integrate_ms),
+                   "extract_s": timing_stats(fuser.extract_s)},
         "evaluation": None,
     }  # fmt: skip
     if config.evaluate:
@@ -198,139 +204,19 @@ def fuse_session(path: str | Path, out_dir: str | Path, config: FuseConfig,
     return figures
 
 
-@dataclass
-class _WrittenChunk:
-    mesh: LabelledGeometry
-    frames: tuple[int, ...]
-    summary: dict[str, Any]
+def _write_chunk(chunk: ChunkMap, out_dir: Path, config: FuseConfig) -> WrittenChunk:
+    return write_chunk(chunk, out_dir, config.colour, config.view_px, config.volume.n_classes)
 
 
-@dataclass
-class _RunRecord:
-    """Per frame: time, camera centre used (NaN: none), true camera pose (NaN: none) and true
-    depth every `TRUTH_STRIDE`-th pixel (None: none), for the scores; after `resolve`, its
-    status: the chunk index, or the skip reason."""
-
-    t_ns: list[int] = field(default_factory=list)
-    centre: list[np.ndarray] = field(default_factory=list)
-    T_true: list[np.ndarray] = field(default_factory=list)
-    depth_true: list[np.ndarray | None] = field(default_factory=list)
-    index: list[int] = field(default_factory=list)
-    status: list[int | str] = field(default_factory=list)
-    chunks: list[_WrittenChunk] = field(default_factory=list)
-
-    def add(self, frame: RectifiedFrame, T_world_cam: np.ndarray | None) -> None:
-        self.t_ns.append(frame.t_ns)
-        self.index.append(frame.index)
-        self.centre.append(np.full(3, np.nan) if T_world_cam is None
-                           else np.asarray(T_world_cam)[:3, 3])  # fmt: skip
-        self.T_true.append(np.full((4, 4), np.nan) if frame.T_world_cam_true is None
-                           else frame.T_world_cam_true)  # fmt: skip
-        self.depth_true.append(None if frame.depth_mm is None else
-                               frame.depth_mm[::TRUTH_STRIDE, ::TRUTH_STRIDE].copy())  # fmt: skip
-
-    def resolve(self, skipped: dict[str, list[int]]) -> None:
-        status: dict[int, int | str] = {i: r for r, frames in skipped.items() for i in frames}
-        status.update({i: n for n, c in enumerate(self.chunks) for i in c.frames})
-        self.status = [status[i] for i in self.index]
-
-    def t_s(self) -> np.ndarray:
-        t = np.array(self.t_ns, np.int64)
-        return (t - t[0]) / 1e9 if len(t) else np.zeros(0)
-
-    def positions(self) -> np.ndarray:
-        return np.array(self.centre).reshape(-1, 3)
-
-    def true_positions(self) -> np.ndarray | None:
-        T = np.array(self.T_true).reshape(-1, 4, 4)
-        return T[:, :3, 3] if np.isfinite(T[:, 0, 0]).any() else None
-
-    def truth_of(self, frames: Sequence[int]) -> tuple[list[np.ndarray], list[np.ndarray]]:
-        """(true depth maps, true poses) of those of `frames` that have both."""
-        row = {i: k for k, i in enumerate(self.index)}
-        rows = [row[i] for i in frames]
-        rows = [k for k in rows if self.depth_true[k] is not None
-                and np.isfinite(self.T_true[k][0, 0])]  # fmt: skip
-        return [self.depth_true[k] for k in rows], [self.T_true[k] for k in rows]  # type: ignore[misc]
-
-
-def _write_chunk(chunk: ChunkMap, out_dir: Path, config: FuseConfig) -> _WrittenChunk:
-    import cv2
-
-    from inference.fusion.ply import write_ply
-    from inference.fusion.render import class_rgb, render_map
-
-    stem = f"chunk_{chunk.index:03d}"
-    mesh = chunk.mesh
-    rgb = class_rgb(mesh.labels) if config.colour == "class" else None
-    files = [write_ply(out_dir / f"{stem}_mesh.ply", mesh, rgb).name,
-             write_ply(out_dir / f"{stem}_points.ply", chunk.points, rgb).name]  # fmt: skip
-    if len(mesh):
-        size = (config.view_px, config.view_px)
-        title = f"{stem}: {len(chunk.frames)} frames"
-        picture = render_map(mesh, chunk.T_world_cam, size, config.colour, title=title)
-        cv2.imwrite(str(out_dir / f"{stem}.png"), picture[..., ::-1])
-        files.append(f"{stem}.png")
-    summary = {
-        "index": chunk.index, "frames": len(chunk.frames),
-        "first_frame": chunk.frames[0], "last_frame": chunk.frames[-1],
-        "closed_by": chunk.closed_by, "vertices": len(mesh),
-        "triangles": 0 if mesh.triangles is None else len(mesh.triangles),
-        "skipped": {k: len(v) for k, v in chunk.skipped.items()},
-        "labels": np.bincount(mesh.labels, minlength=config.volume.n_classes).tolist(),
-        "files": files,
-    }  # fmt: skip
-    return _WrittenChunk(mesh, chunk.frames, summary)
-
-
-def _evaluate(session: Any, record: _RunRecord, rectifier: Any,
+def _evaluate(session: Any, record: RunRecord, rectifier: Any,
               config: FuseConfig) -> dict[str, Any] | None:  # fmt: skip
-    """Scores per chunk and over all chunks (see `inference.fusion.evaluate`), also stored in
-    each chunk's summary; None (with the reason in the JSON) when they cannot be made."""
-    from inference.fusion.evaluate import score_map, seen_surface
-
+    """Scores per chunk and over all chunks (`inference.fusion.run_record.score_chunks`);
+    None (with the reason in the JSON) when they cannot be made."""
     truth = simulated_truth(session)
     if truth is None:
         return {"skipped": "not a simulated session"}
-    # the intrinsics of the depth maps kept every TRUTH_STRIDE-th pixel
-    K = np.diag([1 / TRUTH_STRIDE, 1 / TRUTH_STRIDE, 1.0]) @ np.asarray(rectifier.K)
-    scored, seen_all, meshes = [], [], []
-    for chunk in record.chunks:
-        depth, poses = record.truth_of(chunk.frames)
-        if not poses or not len(chunk.mesh) or chunk.mesh.triangles is None:
-            continue
-        seen = seen_surface(truth, K, depth, poses, config.volume.depth_max_mm, stride=1,
-                            spacing_mm=config.volume.voxel_mm)  # fmt: skip
-        if not len(seen):
-            continue
-        chunk.summary["scores"] = score_map(chunk.mesh, truth, seen).as_dict()
-        scored.append(chunk.summary["scores"])
-        seen_all.append(seen)
-        meshes.append(chunk.mesh)
-    if not scored:
-        return {"skipped": "no chunk with true poses and a mesh"}
-    overall = score_map(_concatenate(meshes), truth, np.concatenate(seen_all))
-    return {"overall": overall.as_dict(), "chunks_scored": len(scored)}
-
-
-def _concatenate(meshes: Sequence[LabelledGeometry]) -> LabelledGeometry:
-    """One mesh of several (normals dropped), for the overall scores."""
-    offsets = np.cumsum([0] + [len(m) for m in meshes[:-1]])
-    triangles = [m.triangles + o for m, o in zip(meshes, offsets, strict=True)
-                 if m.triangles is not None]  # fmt: skip
-    return LabelledGeometry(
-        np.concatenate([m.vertices for m in meshes]), np.concatenate([m.labels for m in meshes]),
-        np.concatenate([m.colours for m in meshes]),
-        triangles=np.concatenate(triangles).astype(np.int32),
-    )  # fmt: skip
-
-
-def _stats(values: Sequence[float]) -> dict[str, float]:
-    if not len(values):
-        return {"n": 0, "mean": 0.0, "p95": 0.0, "max": 0.0}
-    x = np.asarray(values, np.float64)
-    return {"n": len(x), "mean": float(x.mean()), "p95": float(np.percentile(x, 95)),
-            "max": float(x.max())}  # fmt: skip
+    return score_chunks(record, truth, rectifier.K, config.volume.depth_max_mm,
+                        config.volume.voxel_mm)  # fmt: skip
 
 
 # -- many sessions ------------------------------------------------------------------------------

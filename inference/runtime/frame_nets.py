@@ -105,11 +105,7 @@ class FrameNets:
         net_ms: dict[str, float] = {}
         depth = self._timed(self.depth, image, net_ms)["depth_mm"][0, 0]
         seg = self._timed(self.seg, image, net_ms)
-        T_prev_cur = None
-        if self._previous is not None:
-            pair = pair_batch(self._previous, image)
-            T_prev_cur = self._timed(self.pose, pair, net_ms)["T"][0].astype(np.float64)
-        self._previous = image
+        T_prev_cur = self._motion(image, net_ms)
         near, far = self._valid_mm
         valid = (depth > near) & (depth < far)
         return Prediction(
@@ -119,6 +115,20 @@ class FrameNets:
             T_prev_cur=T_prev_cur,
             net_ms=net_ms,
         )
+
+    def motion(self, left: np.ndarray) -> tuple[np.ndarray | None, dict[str, float]]:
+        """Only the pose net, for a run that takes depth and labels elsewhere: `T_prev_cur`
+        of the next frame `left` (as in `Prediction`; None for the first) and its `net_ms`."""
+        net_ms: dict[str, float] = {}
+        return self._motion(image_batch(left), net_ms), net_ms
+
+    def _motion(self, image: np.ndarray, net_ms: dict[str, float]) -> np.ndarray | None:
+        T_prev_cur = None
+        if self._previous is not None:
+            pair = pair_batch(self._previous, image)
+            T_prev_cur = self._timed(self.pose, pair, net_ms)["T"][0].astype(np.float64)
+        self._previous = image
+        return T_prev_cur
 
     @staticmethod
     def _timed(net: OnnxNet, x: np.ndarray, net_ms: dict[str, float]) -> dict[str, np.ndarray]:

@@ -1,0 +1,161 @@
+"""`arthromap live`: real-time semantic mapping from the rig, or from the simulated one (see
+`inference.live.pipeline`).
+
+Only argparse when the parser is built: the handler imports the work, and onnxruntime and
+Open3D, when it runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from pathlib import Path
+
+
+def _positive_seconds(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"{text!r}: must be a number of seconds > 0")
+    return value
+
+
+def _count(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: must be at least 1")
+    return value
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    live = subparsers.add_parser(
+        "live", help="real-time semantic 3D mapping from the rig (or the simulated one)",
+        description="Devices -> sync -> rectification -> ONNX depth, segmentation and pose -> "
+        "semantic TSDF -> labelled 3D maps, while the camera moves. Writes the chunk maps (PLY) "
+        "as they close and, at the end (also after Ctrl-C), pictures of the maps, the "
+        "trajectory, a timing table and the figures (report.md, figures.json).",
+    )  # fmt: skip
+    source = live.add_mutually_exclusive_group(required=True)
+    source.add_argument(
+        "--sim",
+        action="store_true",
+        help="the simulated rig (its frames rendered ahead once, into a cache)",
+    )
+    source.add_argument(
+        "--config",
+        type=Path,
+        metavar="RIG.toml",
+        help="the real rig of this file (see capture/rigs/example.toml)",
+    )
+    live.add_argument("--seconds", type=_positive_seconds, default=None,
+                      help="--sim: seconds of camera frames (default 10); --config: seconds to "
+                      "run (default: until Ctrl-C)")  # fmt: skip
+    live.add_argument("--models", type=Path, default=None, metavar="DIR",
+                      help="folder with one *_depth.onnx, *_seg.onnx and *_pose.onnx (default: "
+                      "the shipped models/)")  # fmt: skip
+    live.add_argument(
+        "--calib",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="calibration folder (required with --config; --sim default: the "
+        "simulated rig's true calibration, written to OUT/calibration)",
+    )
+    live.add_argument("--out", type=Path, required=True, help="output folder (new or empty)")
+    live.add_argument("--pose", choices=("tracker", "network", "gt"), default="tracker",
+                      help="camera poses: tracker (default), network (chained relative poses) "
+                      "or gt (simulation only)")  # fmt: skip
+    live.add_argument(
+        "--depth",
+        choices=("network", "gt"),
+        default="network",
+        help="depth and labels: network (default) or gt (simulation only)",
+    )
+    live.add_argument(
+        "--chunk", type=_count, default=100, metavar="N", help="frames a chunk map (default 100)"
+    )
+    live.add_argument("--force", action="store_true",
+                      help="write into a non-empty --out (replaces only an earlier live run's "
+                      "maps and report)")  # fmt: skip
+    sim = live.add_argument_group("simulated rig (--sim)")
+    sim.add_argument(
+        "--look",
+        choices=("cadaver", "printed"),
+        default="cadaver",
+        help="the knee's look (default cadaver, the networks' test domain)",
+    )
+    sim.add_argument("--seed", type=int, default=0, help="the knee's seed (default 0)")
+    sim.add_argument("--motion", metavar="portal|sweep", default=None,
+                     help="portal: a slow sweep around the view; sweep: the same path sped up "
+                     "to --speed (default: sweep at 10 mm/s)")  # fmt: skip
+    sim.add_argument("--speed", metavar="MM_S", default=None, help="--motion sweep: mm/s")
+    sim.add_argument("--view", metavar="N", default=None, help="suggested view (default 0)")
+    sim.add_argument("--amplitude", metavar="MM", default=None, help="sweep amplitude, mm")
+    sim.add_argument(
+        "--tracker-noise",
+        metavar="MM,DEG",
+        default=None,
+        help="Aurora noise, RMS position mm and angle degrees (default 0.5,0.3)",
+    )
+    sim.add_argument(
+        "--cache",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="render cache root (default $XDG_CACHE_HOME/arthromap/render)",
+    )
+    live.set_defaults(handler=run_live_command)
+
+
+def run_live_command(args: argparse.Namespace) -> int:
+    import cv2
+
+    from capture.errors import CaptureError
+    from capture.record_cli import OptionError, sim_motion_overrides
+    from hw.endoscope.errors import EndoscopeError
+    from hw.ndi.errors import NdiError
+    from hw.sim.errors import SimError
+    from inference.errors import InferenceError
+    from inference.fusion.chunks import ChunkPolicy
+    from inference.live.pipeline import LiveConfig
+    from inference.live.run import DEFAULT_MODELS, run_live
+
+    try:
+        sim = None
+        if args.sim:
+            from hw.sim.rig import RigConfig
+
+            if args.motion is None and args.speed is None:
+                args.motion, args.speed = "sweep", "10"
+            sim = RigConfig(look=args.look, seed=args.seed, **sim_motion_overrides(args))
+        elif args.cache is not None or args.tracker_noise is not None:
+            raise OptionError("--cache and --tracker-noise: only with --sim")
+        config = LiveConfig(pose=args.pose, depth=args.depth,
+                            seconds=None if args.sim else args.seconds,
+                            policy=ChunkPolicy(max_frames=args.chunk))  # fmt: skip
+        figures = run_live(args.out, config, sim=sim, seconds=args.seconds or 10.0,
+                           rig_file=args.config, calibration_dir=args.calib,
+                           models=args.models or DEFAULT_MODELS, cache_root=args.cache,
+                           force=args.force)  # fmt: skip
+    except (InferenceError, CaptureError, NdiError, EndoscopeError, SimError, OptionError,
+            cv2.error, OSError) as exc:  # fmt: skip
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    s = figures["summary"]
+    line = (f"{args.out}: {s['chunks']} chunk maps; {s['input_fps']:.1f} fps in, "
+            f"{s['processed_fps']:.1f} fps fused, latency p95 {s['latency_ms_p95']:.0f} ms, "
+            f"tracker frames lost {s['tracker_lost']}")  # fmt: skip
+    if "chamfer_mm" in s:
+        line += f"; Chamfer {s['chamfer_mm']:.3f} mm, labels {s['label_acc']:.3f}"
+    print(line)
+    print(f"report: {args.out / 'report.md'}")
+    if figures["state"] == "failed":
+        print(f"error: {figures['error']}", file=sys.stderr)
+        return 1
+    return 0

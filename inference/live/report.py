@@ -1,0 +1,184 @@
+"""The report folder of a live run, written when it ends however it ended.
+
+In the run's output folder, beside the chunk maps the run wrote as it went
+(`inference.fusion.run_record`: ``chunk_NNN_mesh.ply``, ``chunk_NNN_points.ply``)::
+
+    chunk_NNN.png      each map from a few viewpoints, in the class colours
+    trajectory.png     the camera centres used, by chunk, skipped frames by reason, truth beneath
+    report.md          what happened, the headline figures and the per-stage timing table
+    figures.json       every figure of the run (`summary` holds the headline ones)
+
+Headline figures (`summary`): ``input_fps`` (camera frames received per second),
+``processed_fps`` (frames through fusion per second), ``latency_ms_p50`` / ``latency_ms_p95``
+(frame receipt to fused), ``dropped`` by reason (``busy`` at the skip point, ``camera`` lost
+by the device, ``camera_queue`` by its source queue, ``tracker`` frames the tracker measured
+and this process never received), ``tracker_lost``, ``peak_mb`` (peak resident memory),
+``rss_growth_mb`` (resident memory at the end minus after the first quarter of the run), and
+for a simulated run the map's ``chamfer_mm``, ``fscore`` at 0.5 and 1 mm and ``label_acc``.
+"""
+
+from __future__ import annotations
+
+import json
+import resource
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from inference.fusion.run_record import score_chunks, timing_stats, write_picture
+from inference.live.pipeline import LiveConfig, LiveResult
+
+FIGURES_JSON = "figures.json"
+REPORT_MD = "report.md"
+TRAJECTORY_PNG = "trajectory.png"
+REPORT_FILES = (FIGURES_JSON, REPORT_MD, TRAJECTORY_PNG)
+STAGES = ("sync_wait", "rectify", "depth", "seg", "pose", "fusion", "latency")
+
+
+def write_report(result: LiveResult, out: Path, config: LiveConfig, *,
+                 about: dict[str, Any], view_px: int = 320) -> dict[str, Any]:  # fmt: skip
+    """Write the report of `result` into `out` (see the module docstring); its figures.
+    `about`: what ran (devices, models, command) for the record."""
+    from inference.fusion.plots import plot_trajectory
+
+    for chunk in result.chunks:
+        write_picture(chunk, out, "class", view_px)
+    record = result.record
+    c = result.counters
+    if len(record.t_ns):
+        title = (f"live: {len(result.chunks)} chunks, {c['frames_fused']} of "
+                 f"{c['frames_received']} frames fused ({config.pose} poses)")  # fmt: skip
+        plot_trajectory(out / TRAJECTORY_PNG, record.t_s(), record.positions(), record.status,
+                        record.true_positions(), title=title)  # fmt: skip
+    evaluation = None
+    if result.truth_surface is not None:
+        evaluation = score_chunks(record, result.truth_surface, result.K,
+                                  config.volume.depth_max_mm, config.volume.voxel_mm)  # fmt: skip
+    timing = {name: timing_stats(result.timings.get(name, [])) for name in STAGES}
+    summary = _summary(result, timing, evaluation)
+    figures = {
+        "state": result.state, "error": result.error, "summary": summary,
+        "frames": {k: c[k] for k in ("frames_received", "frames_synced", "frames_inferred",
+                                     "frames_fused")},
+        "dropped": dict(c["dropped"]), "refused_by_sync": dict(c["refused_by_sync"]),
+        "fusion_skipped": {k: len(v) for k, v in result.skipped.items()},
+        "seconds": c["seconds"], "timing_ms": timing, "tracker": result.tracker,
+        "tracker_gaps": {"over_100ms": c["tracker_gaps"],
+                         "longest_s": c["longest_tracker_gap_s"],
+                         "lost_at_s": [(t - c.get("first_frame_ns", 0)) / 1e9
+                                       for t in c["tracker_lost_at_ns"]]},
+        "memory": {"peak_mb": summary["peak_mb"], "rss_mb": result.memory_mb},
+        "chunks": [chunk.summary for chunk in result.chunks],
+        "evaluation": evaluation, "drift": _drift(result) if config.pose == "network" else None,
+        "config": _plain(config), "about": about,
+    }  # fmt: skip
+    (out / FIGURES_JSON).write_text(json.dumps(figures, indent=2, default=_json) + "\n",
+                                    encoding="utf-8")  # fmt: skip
+    (out / REPORT_MD).write_text(_markdown(figures, config), encoding="utf-8")
+    return figures
+
+
+def _summary(result: LiveResult, timing: dict[str, dict[str, float]],
+             evaluation: dict[str, Any] | None) -> dict[str, Any]:  # fmt: skip
+    c = result.counters
+    dropped = dict(c["dropped"])
+    # rates over the camera's stream: first frame received to last received / last fused
+    first_s = c.get("first_frame_ns", 0) / 1e9
+    received_s = c.get("last_frame_ns", 0) / 1e9 - first_s
+    done = result.timings.get("done_s", [])
+    fused_s = done[-1] - first_s if done else 0.0
+    memory = [mb for _, mb in result.memory_mb]
+    growth = memory[-1] - memory[len(memory) // 4] if len(memory) >= 4 else 0.0
+    summary: dict[str, Any] = {
+        "state": result.state,
+        "input_fps": (c["frames_received"] - 1) / received_s if received_s > 0 else 0.0,
+        "processed_fps": len(done) / fused_s if fused_s > 0 else 0.0,
+        "latency_ms_p50": timing["latency"]["p50"], "latency_ms_p95": timing["latency"]["p95"],
+        "dropped": dropped, "tracker_lost": dropped.get("tracker", 0),
+        "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "rss_growth_mb": growth,
+        "chunks": len(result.chunks),
+    }  # fmt: skip
+    overall = (evaluation or {}).get("overall")
+    if overall:
+        summary.update(chamfer_mm=overall["chamfer_mm"], fscore=overall["fscore"],
+                       label_acc=overall["label_accuracy"])  # fmt: skip
+    return summary
+
+
+def _drift(result: LiveResult) -> list[dict[str, Any]]:
+    """Per chunk, for chained network poses: the camera-centre error against truth at the
+    chunk's first and last frame and its growth over the chunk (mm), per 100 frames too."""
+    record = result.record
+    row = {index: k for k, index in enumerate(record.index)}
+    drift = []
+    for chunk in result.chunks:
+        rows = [row[i] for i in chunk.frames if np.isfinite(record.T_true[row[i]][0, 0])]
+        if len(rows) < 2:
+            continue
+        errors = [float(np.linalg.norm(record.centre[k] - record.T_true[k][:3, 3])) for k in rows]
+        growth = errors[-1] - errors[0]
+        drift.append({
+            "chunk": chunk.summary["index"], "frames": len(rows), "error_first_mm": errors[0],
+            "error_last_mm": errors[-1], "drift_mm": growth,
+            "drift_mm_per_100_frames": growth * 100 / len(rows),
+        })  # fmt: skip
+    return drift
+
+
+def _markdown(figures: dict[str, Any], config: LiveConfig) -> str:
+    s = figures["summary"]
+    lines = [
+        "# Live run",
+        "",
+        f"State: **{figures['state']}**" + (f" — {figures['error']}" if figures["error"] else ""),
+        "",
+        f"Poses: {config.pose}; depth and labels: {config.depth}; {figures['seconds']:.1f} s.",
+        "",
+        "| figure | value |",
+        "|---|---|",
+        f"| input fps | {s['input_fps']:.2f} |",
+        f"| processed fps | {s['processed_fps']:.2f} |",
+        f"| latency p50 / p95 (ms) | {s['latency_ms_p50']:.0f} / {s['latency_ms_p95']:.0f} |",
+        f"| dropped | {_counts(s['dropped'])} |",
+        f"| tracker frames lost | {s['tracker_lost']} |",
+        f"| refused by sync | {_counts(figures['refused_by_sync'])} |",
+        f"| skipped by fusion | {_counts(figures['fusion_skipped'])} |",
+        f"| peak memory (MB) | {s['peak_mb']:.0f} (growth after the first quarter: "
+        f"{s['rss_growth_mb']:+.0f}) |",
+        f"| chunks | {s['chunks']} |",
+    ]
+    if "chamfer_mm" in s:
+        lines += [f"| map Chamfer (mm) | {s['chamfer_mm']:.3f} |",
+                  f"| F-score @0.5 / 1 mm | {s['fscore'].get('0.5', 0):.3f} / "
+                  f"{s['fscore'].get('1', 0):.3f} |",
+                  f"| label accuracy | {s['label_acc']:.3f} |"]  # fmt: skip
+    lines += ["", "## Time per frame (ms)", "", "| stage | n | mean | p50 | p95 | max |",
+              "|---|---|---|---|---|---|"]  # fmt: skip
+    for name, t in figures["timing_ms"].items():
+        if t["n"]:
+            lines.append(f"| {name} | {t['n']} | {t['mean']:.1f} | {t['p50']:.1f} | "
+                         f"{t['p95']:.1f} | {t['max']:.1f} |")  # fmt: skip
+    lines += ["", "`sync_wait`: frame receipt to its pose being ready; `latency`: frame receipt "
+              "to fused. Files: the chunk maps (`chunk_NNN_mesh.ply`, `_points.ply`, `.png`), "
+              "`trajectory.png`, `figures.json`.", ""]  # fmt: skip
+    return "\n".join(lines)
+
+
+def _counts(counts: dict[str, int]) -> str:
+    return ", ".join(f"{k} {v}" for k, v in sorted(counts.items()) if v) or "none"
+
+
+def _plain(config: LiveConfig) -> dict[str, Any]:
+    import dataclasses
+
+    return dataclasses.asdict(config)
+
+
+def _json(value: Any) -> Any:
+    if isinstance(value, np.integer | np.floating):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    return str(value)

@@ -1,0 +1,154 @@
+"""One live run from start to report (`arthromap live`): the checks that can fail before any
+device is touched (output folder, models), the devices, the pipeline, Ctrl-C, the report.
+
+Ctrl-C while the pipeline runs asks it to finish (`LivePipeline.stop`): the frames past the
+skip point are fused, the last chunk is closed and the report is written; a second Ctrl-C
+interrupts at once. Before the devices start (while the render cache is made, say) Ctrl-C
+interrupts at once too, and nothing is written but the cache's finished frames.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import signal
+import sys
+import threading
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any, TextIO
+
+from inference.fusion.run_record import CHUNK_PATTERNS, write_chunk
+from inference.live.errors import LiveOutputExistsError, LiveUsageError
+from inference.live.pipeline import LiveConfig, LivePipeline
+from inference.live.report import REPORT_FILES, write_report
+
+DEFAULT_MODELS = Path(__file__).resolve().parents[2] / "models"
+NET_KINDS = ("depth", "seg", "pose")
+CALIBRATION_FILES = ("stereo.yaml", "handeye.yaml", "time_offset.yaml")  # of `sim` runs
+COMPUTE_NICE = 5  # the pipeline's nice value: below the kernel's tty work (see yield_to_devices)
+
+
+def run_live(out: str | Path, config: LiveConfig, *, sim: Any = None, seconds: float = 10.0,
+             rig_file: Path | None = None, calibration_dir: Path | None = None,
+             models: Path = DEFAULT_MODELS, cache_root: Path | None = None, force: bool = False,
+             status: TextIO | None = sys.stderr, progress: TextIO | None = sys.stderr,
+             syscalls: Any = None, view_px: int = 320) -> dict[str, Any]:  # fmt: skip
+    """Run the pipeline on the simulated rig `sim` (a `hw.sim.rig.RigConfig`; `seconds` of
+    camera frames) or the real rig of `rig_file` (for ``config.seconds``, None: until Ctrl-C),
+    writing maps and the report into `out`; the report's figures. A run that failed still
+    writes its report; its figures say ``state: failed`` and why."""
+    import cv2
+
+    from capture.calib_files import RemapRectifier
+    from inference.live.devices import rig_devices, simulated_devices
+
+    if (sim is None) == (rig_file is None):
+        raise LiveUsageError("give the simulated rig or a rig file, not both or neither")
+    if rig_file is not None and calibration_dir is None:
+        raise LiveUsageError("--config needs --calib (the rig's calibration folder)")
+    out = Path(out)
+    prepare_output(out, force, calibration_dir)
+    yield_to_devices()
+    nets = load_models(models, config.onnx_threads) if config.needs_nets else None
+    cv2.setNumThreads(config.threads)
+    out.mkdir(parents=True, exist_ok=True)
+    if sim is not None:
+        devices = simulated_devices(sim, seconds, out, calibration_dir=calibration_dir,
+                                    cache_root=cache_root, progress=progress)  # fmt: skip
+    else:
+        assert rig_file is not None and calibration_dir is not None
+        devices = rig_devices(rig_file, calibration_dir, syscalls=syscalls)
+    with devices:
+        rectifier = RemapRectifier(devices.calibration)
+        if nets is not None:
+            from inference.runtime.models import check_rig
+
+            check_rig(nets.depth, rectifier.K, rectifier.baseline_mm)
+        n_classes = config.volume.n_classes
+        pipeline = LivePipeline(
+            devices, config, nets=nets, rectifier=rectifier, status=status,
+            chunk_written=lambda chunk: write_chunk(chunk, out, "class", view_px, n_classes,
+                                                    picture=False),
+        )  # fmt: skip
+        with _stop_on_interrupt(pipeline):
+            result = pipeline.run()
+        about = {"devices": devices.description, "out": str(out),
+                 "models": None if nets is None else {k: str(getattr(nets, k).source)
+                                                      for k in NET_KINDS}}  # fmt: skip
+        return write_report(result, out, config, about=about, view_px=view_px)
+
+
+def yield_to_devices() -> int:
+    """Lower this process's scheduling priority by `COMPUTE_NICE` (threads and processes it
+    starts later inherit it): the networks and fusion then never starve the kernel's serial
+    and USB work (normal-priority kernel threads), through which every tracker poll and reply
+    passes; the tracker driver and a simulated device raise themselves above everything
+    (`hw.ndi.driver_process.raise_priority`). The nice value now."""
+    import os
+
+    return os.nice(COMPUTE_NICE) if os.getpriority(os.PRIO_PROCESS, 0) < COMPUTE_NICE else 0
+
+
+def prepare_output(out: Path, force: bool, calibration_dir: Path | None) -> None:
+    """`out` must be new or empty; with `force`, the files of an earlier live run there (the
+    chunk maps, the report, a simulated run's calibration) are removed — nothing else, and
+    never an input: a `calibration_dir` inside `out` is refused."""
+    if out.exists() and not out.is_dir():
+        raise LiveUsageError(f"--out {out}: exists and is not a folder")
+    if calibration_dir is not None:
+        calib, target = calibration_dir.resolve(), out.resolve()
+        if calib == target or target in calib.parents:
+            raise LiveUsageError(f"--calib {calibration_dir} is inside --out {out}: the run "
+                                 "writes there")  # fmt: skip
+    if not out.is_dir() or not any(out.iterdir()):
+        return
+    if not force:
+        raise LiveOutputExistsError(f"--out {out}: not empty (use --force to replace the maps "
+                                    "and report of an earlier live run there)")  # fmt: skip
+    for pattern in (*CHUNK_PATTERNS, *REPORT_FILES):
+        for stale in out.glob(pattern):
+            stale.unlink()
+    calibration = out / "calibration"
+    if calibration.is_dir():
+        for name in CALIBRATION_FILES:
+            (calibration / name).unlink(missing_ok=True)
+        with contextlib.suppress(OSError):  # left alone if it holds anything else
+            calibration.rmdir()
+
+
+def load_models(folder: Path, threads: int) -> Any:
+    """The depth, seg and pose models of `folder` (one ``*_depth.onnx``, ``*_seg.onnx`` and
+    ``*_pose.onnx`` each), checked (`inference.runtime`)."""
+    from inference.runtime.frame_nets import FrameNets
+
+    if not folder.is_dir():
+        raise LiveUsageError(f"--models {folder}: no such folder")
+    paths = []
+    for kind in NET_KINDS:
+        found = sorted(folder.glob(f"*_{kind}.onnx"))
+        if len(found) != 1:
+            have = ", ".join(p.name for p in found) or "none"
+            raise LiveUsageError(f"--models {folder}: needs exactly one *_{kind}.onnx, found "
+                                 f"{have}")  # fmt: skip
+        paths.append(found[0])
+    return FrameNets.load(*paths, threads=threads)
+
+
+@contextlib.contextmanager
+def _stop_on_interrupt(pipeline: LivePipeline) -> Iterator[None]:
+    """The first Ctrl-C asks `pipeline` to finish; the next interrupts as usual."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def on_interrupt(signum: int, frame: object) -> None:
+        signal.signal(signal.SIGINT, previous)
+        print("\nstopping: finishing the frames under way, then the report (Ctrl-C again to "
+              "abort)", file=sys.stderr, flush=True)  # fmt: skip
+        pipeline.stop()
+
+    previous = signal.signal(signal.SIGINT, on_interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
