@@ -12,12 +12,13 @@ import pytest
 TESTS = Path(__file__).resolve().parent
 # Packages whose conftest builds costly session fixtures (rendered calibration views, recorded
 # sessions, trained runs): their tests run on one worker, so the fixtures are built once.
-SHARED_FIXTURE_PACKAGES = frozenset({"calibration", "export", "fusion", "inference"})
+SHARED_FIXTURE_PACKAGES = frozenset({"calibration", "export", "fusion", "inference", "live"})
 # Fixtures that record, render or train (seconds to a minute each): a test using one is `slow`,
 # so `make test-fast` runs none of them. Keyed by package: fixture names are local to it.
 SLOW_FIXTURES = {
     "calibration": frozenset({"session", "outcome", "sim_folder"}),  # 38 rendered board views
     "inference": frozenset({"printed_sessions", "cadaver_sessions", "trained_runs"}),
+    "live": frozenset({"live_cache"}),  # 100 rendered knee frames
     "sim": frozenset({"run", "knee_frames"}),  # the rig through the real drivers; knee renders
 }
 

@@ -8,29 +8,10 @@ Open3D, when it runs.
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 from pathlib import Path
 
-
-def _positive_seconds(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds") from None
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"{text!r}: must be a number of seconds > 0")
-    return value
-
-
-def _count(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"{text!r}: must be at least 1")
-    return value
+from arthromap.cli import number
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -53,7 +34,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         metavar="RIG.toml",
         help="the real rig of this file (see capture/rigs/example.toml)",
     )
-    live.add_argument("--seconds", type=_positive_seconds, default=None,
+    live.add_argument("--seconds", type=number(float, above=0), default=None,
                       help="--sim: seconds of camera frames (default 10); --config: seconds to "
                       "run (default: until Ctrl-C)")  # fmt: skip
     live.add_argument("--models", type=Path, default=None, metavar="DIR",
@@ -78,7 +59,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="depth and labels: network (default) or gt (simulation only)",
     )
     live.add_argument(
-        "--chunk", type=_count, default=100, metavar="N", help="frames a chunk map (default 100)"
+        "--chunk",
+        type=number(int, least=1),
+        default=100,
+        metavar="N",
+        help="frames a chunk map (default 100)",
     )
     live.add_argument("--force", action="store_true",
                       help="write into a non-empty --out (replaces only an earlier live run's "
@@ -134,8 +119,11 @@ def run_live_command(args: argparse.Namespace) -> int:
             if args.motion is None and args.speed is None:
                 args.motion, args.speed = "sweep", "10"
             sim = RigConfig(look=args.look, seed=args.seed, **sim_motion_overrides(args))
-        elif args.cache is not None or args.tracker_noise is not None:
-            raise OptionError("--cache and --tracker-noise: only with --sim")
+        else:
+            options = ("cache", "tracker_noise", "motion", "speed", "view", "amplitude")
+            given = [o for o in options if getattr(args, o) is not None]
+            if given:
+                raise OptionError(f"--{given[0].replace('_', '-')}: only with --sim")
         config = LiveConfig(pose=args.pose, depth=args.depth,
                             seconds=None if args.sim else args.seconds,
                             policy=ChunkPolicy(max_frames=args.chunk))  # fmt: skip

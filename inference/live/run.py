@@ -32,15 +32,18 @@ def run_live(out: str | Path, config: LiveConfig, *, sim: Any = None, seconds: f
              rig_file: Path | None = None, calibration_dir: Path | None = None,
              models: Path = DEFAULT_MODELS, cache_root: Path | None = None, force: bool = False,
              status: TextIO | None = sys.stderr, progress: TextIO | None = sys.stderr,
-             syscalls: Any = None, view_px: int = 320) -> dict[str, Any]:  # fmt: skip
+             syscalls: Any = None, start_margin_s: float | None = None,
+             view_px: int = 320) -> dict[str, Any]:  # fmt: skip
     """Run the pipeline on the simulated rig `sim` (a `hw.sim.rig.RigConfig`; `seconds` of
     camera frames) or the real rig of `rig_file` (for ``config.seconds``, None: until Ctrl-C),
     writing maps and the report into `out`; the report's figures. A run that failed still
-    writes its report; its figures say ``state: failed`` and why."""
+    writes its report; its figures say ``state: failed`` and why. `start_margin_s`: when the
+    simulated camera starts after the tracker's power-up (default
+    `inference.live.devices.START_MARGIN_S`)."""
     import cv2
 
     from capture.calib_files import RemapRectifier
-    from inference.live.devices import rig_devices, simulated_devices
+    from inference.live.devices import START_MARGIN_S, rig_devices, simulated_devices
 
     if (sim is None) == (rig_file is None):
         raise LiveUsageError("give the simulated rig or a rig file, not both or neither")
@@ -54,7 +57,8 @@ def run_live(out: str | Path, config: LiveConfig, *, sim: Any = None, seconds: f
     out.mkdir(parents=True, exist_ok=True)
     if sim is not None:
         devices = simulated_devices(sim, seconds, out, calibration_dir=calibration_dir,
-                                    cache_root=cache_root, progress=progress)  # fmt: skip
+                                    cache_root=cache_root, progress=progress,
+                                    start_margin_s=start_margin_s or START_MARGIN_S)  # fmt: skip
     else:
         assert rig_file is not None and calibration_dir is not None
         devices = rig_devices(rig_file, calibration_dir, syscalls=syscalls)

@@ -1,0 +1,23 @@
+"""The live tests' shared render cache: the simulated camera's frames of `SIM` (the default
+`arthromap live --sim` rig), rendered once per test session."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from hw.sim.render_cache import RenderCache
+from hw.sim.rig import RigConfig
+from inference.live.devices import START_MARGIN_S
+
+SIM = RigConfig(look="cadaver", motion="sweep", speed_mm_s=10.0)
+LONGEST_S = 4.0  # the longest simulated run of the tests
+
+
+@pytest.fixture(scope="session")
+def live_cache(tmp_path_factory):
+    root = tmp_path_factory.mktemp("render-cache")
+    first = math.ceil(START_MARGIN_S * SIM.fps)
+    RenderCache.ensure(SIM, first, round(LONGEST_S * SIM.fps), root, progress=None).close()
+    return root

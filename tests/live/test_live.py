@@ -1,0 +1,249 @@
+"""`arthromap live` end to end on real components: the simulated Aurora through the real driver
+(in its own process), the simulated camera from its render cache or the real V4L2 source on a
+fake kernel, the real synchroniser, onnxruntime with the shipped models, Open3D fusion; scored
+against the simulator's truth."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from capture.calib_files import write_rig_truth
+from hw.endoscope.fake_v4l2 import FakeCamera, FakeFormat, FakeV4L2
+from hw.ndi.sim import SimulatedAurora
+from hw.sim.rig import SimulatedRig
+from inference.fusion.ply import read_ply
+from inference.live.errors import LiveOutputExistsError, LiveUsageError
+from inference.live.pipeline import LiveConfig
+from inference.live.run import load_models, run_live
+from inference.runtime.frame_nets import FrameNets
+from tests.capture.support import image
+from tests.live.conftest import SIM
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def accounting_holds(figures: dict) -> None:
+    """Every frame received is accounted for: synchronised; then inferred or skipped (busy)
+    at the one skip point; then fused or skipped by fusion, by reason."""
+    frames, dropped = figures["frames"], figures["dropped"]
+    assert frames["frames_synced"] == frames["frames_received"]
+    assert frames["frames_inferred"] + dropped.get("busy", 0) == frames["frames_synced"]
+    skipped = sum(figures["fusion_skipped"].values())
+    assert frames["frames_fused"] + skipped == frames["frames_inferred"]
+
+
+@pytest.mark.slow
+def test_true_depth_labels_and_poses_make_a_map_within_the_quality_bar(live_cache, tmp_path):
+    out = tmp_path / "run"
+    figures = run_live(out, LiveConfig(pose="gt", depth="gt"), sim=SIM, seconds=2.0,
+                       cache_root=live_cache, status=None, progress=None)  # fmt: skip
+    s = figures["summary"]
+    assert figures["state"] == "complete", figures["error"]
+    assert s["chamfer_mm"] <= 0.05 and s["label_acc"] >= 0.97, s
+    accounting_holds(figures)
+    received = figures["frames"]["frames_received"]
+    # 2 s at 25 fps; the simulated camera's own random drops (1 %) are counted, not lost
+    assert received + figures["dropped"].get("camera", 0) == 50
+    assert figures["frames"]["frames_fused"] == received  # nothing was too slow for 25 fps
+    for chunk in figures["chunks"]:
+        mesh = read_ply(out / chunk["files"][0])
+        assert len(mesh) == chunk["vertices"] > 1000
+        assert (out / f"chunk_{chunk['index']:03d}.png").stat().st_size > 1000
+    for name in ("report.md", "trajectory.png", "figures.json", "calibration/stereo.yaml"):
+        assert (out / name).is_file(), name
+    assert "| map Chamfer (mm) |" in (out / "report.md").read_text(encoding="utf-8")
+
+
+class SlowNets:
+    """The shipped networks, with `delay_s` more per frame: a pipeline slower than the camera."""
+
+    def __init__(self, nets: FrameNets, delay_s: float) -> None:
+        self.nets, self.delay_s = nets, delay_s
+
+    def __call__(self, left):
+        time.sleep(self.delay_s)
+        return self.nets(left)
+
+    def __getattr__(self, name):
+        return getattr(self.nets, name)
+
+
+@pytest.mark.slow
+def test_a_pipeline_slower_than_the_camera_skips_at_one_point_and_counts_it(
+    live_cache, tmp_path, monkeypatch
+):
+    slow = SlowNets(load_models(ROOT / "models", threads=1), delay_s=0.12)
+    monkeypatch.setattr("inference.live.run.load_models", lambda folder, threads: slow)
+    figures = run_live(tmp_path / "run", LiveConfig(), sim=SIM, seconds=2.0,
+                       cache_root=live_cache, status=None, progress=None)  # fmt: skip
+    assert figures["state"] == "complete", figures["error"]
+    accounting_holds(figures)
+    frames = figures["frames"]
+    # ≥ 120 ms a frame against 40 ms between frames: at most a third get through
+    assert frames["frames_inferred"] <= 0.4 * frames["frames_synced"]
+    assert figures["dropped"]["busy"] >= 0.6 * frames["frames_synced"]
+    assert figures["dropped"].get("camera_queue", 0) == 0  # nothing lost before the skip point
+    # what was skipped was the older frame: the latency stays within one slot and one stage
+    assert figures["timing_ms"]["latency"]["p50"] < 1000
+
+
+@pytest.mark.slow
+def test_ctrl_c_stops_cleanly_and_still_writes_the_report(live_cache, tmp_path):
+    out = tmp_path / "run"
+    command = [
+        sys.executable,
+        "-m",
+        "arthromap",
+        "live",
+        "--sim",
+        "--seconds",
+        "4",
+        "--pose",
+        "gt",
+        "--depth",
+        "gt",
+        "--cache",
+        str(live_cache),
+        "--out",
+        str(out),
+    ]
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    process = subprocess.Popen(
+        command,
+        stderr=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+        env=env,
+        cwd=ROOT,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
+    try:
+        assert process.stderr is not None
+        for line in process.stderr:  # the first status line: the camera is running
+            if line.startswith("live ") and " in " in line and "in  0.0" not in line:
+                break
+        process.send_signal(signal.SIGINT)
+        stdout, stderr = process.communicate(timeout=60)
+    finally:
+        process.kill()
+    assert process.returncode == 0, stderr
+    figures = json.loads((out / "figures.json").read_text(encoding="utf-8"))
+    assert figures["state"] == "stopped"
+    assert 0 < figures["frames"]["frames_fused"] < 4 * 25
+    accounting_holds(figures)
+    assert figures["chunks"] and (out / figures["chunks"][0]["files"][0]).is_file()
+    assert "report:" in stdout and "stopping" in stderr
+
+
+def sbs_frame(n: int, width: int, height: int):
+    import numpy as np
+
+    left = image(n, height)
+    return np.concatenate([left, np.roll(left, 3, axis=1)], axis=1)[:, :width]
+
+
+def real_rig_run(tmp_path: Path, camera: FakeCamera) -> dict:
+    """`live --config` on the real drivers: the Aurora simulator's pty and a fake V4L2 kernel
+    with a side-by-side MJPG camera."""
+    calibration = write_rig_truth(tmp_path / "calib", SimulatedRig().truth)
+    kernel = FakeV4L2([camera], realtime=True)
+    with SimulatedAurora() as aurora:
+        rig_file = tmp_path / "rig.toml"
+        rig_file.write_text(
+            f'[tracker]\nport = "{aurora.path}"\n\n[camera]\n'
+            f'devices = ["{camera.path}"]\nsize = [768, 384]\n',
+            encoding="utf-8",
+        )
+        config = LiveConfig(seconds=20.0, stall_s=1.0)
+        return run_live(tmp_path / "run", config, rig_file=rig_file, calibration_dir=calibration,
+                        syscalls=kernel, status=None, progress=None)  # fmt: skip
+
+
+@pytest.mark.slow
+def test_a_stalled_camera_is_reported_and_the_run_ends(tmp_path):
+    camera = FakeCamera(
+        "/dev/video0",
+        formats=(FakeFormat("MJPG", ((768, 384),), (25,)),),
+        frame_source=sbs_frame,
+        lost_frames=frozenset(range(20, 100_000)),
+    )
+    started = time.monotonic()
+    figures = real_rig_run(tmp_path, camera)
+    assert time.monotonic() - started < 15  # 20 frames, a 1 s stall bound: not the 20 s asked
+    assert figures["state"] == "failed"
+    assert figures["error"] == "the camera delivered no frame for 1.0 s (stalled or unplugged)"
+    assert figures["frames"]["frames_received"] == 20
+    accounting_holds(figures)
+    assert (tmp_path / "run" / "report.md").is_file()
+
+
+@pytest.mark.slow
+def test_an_unplugged_camera_is_reported_with_the_drivers_error(tmp_path):
+    camera = FakeCamera(
+        "/dev/video0",
+        formats=(FakeFormat("MJPG", ((768, 384),), (25,)),),
+        frame_source=sbs_frame,
+        disconnect_after=15,
+    )
+    figures = real_rig_run(tmp_path, camera)
+    assert figures["state"] == "failed"
+    assert "/dev/video0" in figures["error"] and "Disconnect" in figures["error"]
+    assert figures["frames"]["frames_received"] == 15
+    accounting_holds(figures)
+
+
+def test_the_output_folder_is_checked_before_any_device(tmp_path):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "notes.txt").write_text("mine", encoding="utf-8")
+    (out / "chunk_000_mesh.ply").write_text("old", encoding="utf-8")
+    sim = dataclasses.replace(SIM, look="printed")  # a cache would be rendered: it must not be
+    with pytest.raises(LiveOutputExistsError, match="not empty"):
+        run_live(out, LiveConfig(), sim=sim, cache_root=tmp_path / "cache", status=None)
+    with pytest.raises(LiveUsageError, match=r"--calib .* is inside --out"):
+        run_live(out, LiveConfig(), sim=sim, calibration_dir=out / "calibration", force=True,
+                 cache_root=tmp_path / "cache", status=None)  # fmt: skip
+    with pytest.raises(LiveUsageError, match=r"needs exactly one \*_depth.onnx, found none"):
+        run_live(out, LiveConfig(), sim=sim, models=tmp_path, force=True,
+                 cache_root=tmp_path / "cache", status=None)  # fmt: skip
+    assert not (tmp_path / "cache").exists()
+    # --force removed an earlier run's map, never the user's file
+    assert (out / "notes.txt").read_text(encoding="utf-8") == "mine"
+    assert not (out / "chunk_000_mesh.ply").exists()
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--sim", "--seconds", "0"], "--seconds: '0': must be a number > 0"),
+        (["--sim", "--seconds", "nan"], "--seconds: 'nan': must be a number > 0"),
+        (["--sim", "--chunk", "0"], "--chunk: '0': must be an integer >= 1"),
+        (["--sim", "--pose", "imu"], "--pose: invalid choice: 'imu'"),
+    ],
+)
+def test_bad_values_are_refused_before_anything_runs(argv, message, tmp_path, capsys):
+    from arthromap.cli import main
+
+    with pytest.raises(SystemExit) as exit_:
+        main(["live", *argv, "--out", str(tmp_path / "out")])
+    assert exit_.value.code == 2 and message in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("option", [["--cache", "c"], ["--tracker-noise", "0,0"]])
+def test_simulator_options_without_sim_are_refused_in_one_line(option, tmp_path, capsys):
+    from arthromap.cli import main
+
+    argv = ["live", "--config", "rig.toml", *option, "--out", str(tmp_path / "out")]
+    assert main(argv) == 1
+    assert f"{option[0]}" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
