@@ -23,11 +23,21 @@ Back-pressure is visible (`status().queue_depth`); when the queue stays full for
 `add_frame` raises `RecorderBehindError` rather than dropping a frame. A write error, a full
 disk (or less than `min_free_bytes` left) stops the recording: the error is kept, raised by the
 next `add_*` call and reported by `status()`, and `close()` marks the manifest interrupted with
-the reason. A recording never overwrites: `open()` refuses an existing, non-empty folder.
+the reason; every frame `add_frame` accepted is then either indexed or counted in the
+manifest's `settings.frames_lost_on_failure`. tracker.csv is fsynced (with `durable`) at least
+every `sync_interval_s` by `add_sample` itself, so that a camera stall does not hold back its
+durability. A recording never overwrites: `open()` checks its inputs (the calibration folder)
+and refuses an existing, non-empty folder before it creates anything.
 
-Lifecycle: created --open()--> recording --close()--> closed (idempotent; safe half-opened).
-A recorder still recording when the interpreter exits is closed then, `interrupted` with the
-reason (its writers are daemon threads, so a forgotten `close()` never hangs the exit).
+Lifecycle: created --open()--> recording --close()--> closing --> closed. `close()` ends in
+`closed` whatever happens on the way: a fault it can work around (a file it cannot read back
+for its digest, a failed fsync) makes the manifest `interrupted` with the reason; one it cannot
+(the final manifest cannot be written, a writer thread stuck past `close_timeout_s`) is raised,
+and raised again by every later `close()`, which never returns a stale manifest. A stuck
+writer is named in the error and in the (interrupted) manifest, and the session's files are
+not closed under it: the last writer to finish closes them. A recorder still recording when
+the interpreter exits is closed then, `interrupted` with the reason (its writers are daemon
+threads, so a forgotten `close()` never hangs the exit).
 """
 
 from __future__ import annotations
@@ -60,11 +70,11 @@ from capture.session_errors import (
     RecorderBehindError,
     SessionExistsError,
     SessionUsageError,
+    WriterStuckError,
 )
 from hw.endoscope.source import StereoFrame
 from hw.ndi.sample import ToolSample
 
-_JOIN_TIMEOUT_S = 60.0
 _NOT_CLOSED = "the program exited without closing the recorder"
 
 
@@ -77,7 +87,9 @@ class RecorderConfig:
     `png_compression` 0-9 (1: fast, ~2× smaller than raw). `durable`: fsync files and folders
     (power-loss safety); index files are fsynced every `sync_interval_s`, the manifest rewritten
     every `manifest_interval_s`. The recording stops when less than `min_free_bytes` are free.
-    Ground truth is kept for `gt_eyes`, depth as uint16 PNG in 1/`depth_units_per_mm` mm.
+    Ground truth is kept for `gt_eyes`, depth as uint16 PNG in 1/`depth_units_per_mm` mm (a
+    depth beyond that range is written as 0, invalid). `close()` waits up to `close_timeout_s`
+    for the writers to finish the queued frames before it reports them stuck.
     """
 
     writer_threads: int = 2
@@ -90,6 +102,7 @@ class RecorderConfig:
     min_free_bytes: int = 64 * 1024 * 1024
     gt_eyes: tuple[str, ...] = ("left",)
     depth_units_per_mm: int = 256
+    close_timeout_s: float = 60.0
 
     def __post_init__(self) -> None:
         checks = {
@@ -102,6 +115,7 @@ class RecorderConfig:
             "min_free_bytes": self.min_free_bytes >= 0,
             "gt_eyes": set(self.gt_eyes) <= set(layout.EYES),
             "depth_units_per_mm": 1 <= self.depth_units_per_mm <= 1000,
+            "close_timeout_s": self.close_timeout_s > 0,
         }
         for name, ok in checks.items():
             if not ok:
@@ -251,8 +265,12 @@ class SessionRecorder:
         self._last_manifest_ns = 0
         self._last_free_ns = 0
         self._free: int | None = None
-        self._lost_on_failure = 0
         self._tracker_count = 0  # under _tracker_lock (frames' counts are under _commit_lock)
+        self._last_tracker_sync_ns = 0  # under _tracker_lock
+        self._writers_lock = threading.Lock()
+        self._writers_live: set[str] = set()  # writers not yet finished, under _writers_lock
+        self._fds_orphaned = False  # close() left the fds to the last writer (_writers_lock)
+        self._close_error: BaseException | None = None  # what a failed close() raised
         self._gt_poses = 0  # rows of gt/poses.tum, under _commit_lock
         self._dirs: list[Path] = []
 
@@ -260,6 +278,8 @@ class SessionRecorder:
     def open(self) -> SessionRecorder:
         if self._state != "created":
             raise SessionUsageError(f"{self.path}: open() on a recorder that is {self._state}")
+        if self.calibration_dir is not None and not self.calibration_dir.is_dir():
+            raise SessionUsageError(f"{self.calibration_dir}: calibration folder not found")
         if self.path.exists() and (not self.path.is_dir() or any(self.path.iterdir())):
             raise SessionExistsError(
                 f"{self.path}: exists and is not empty; a recording never overwrites a session"
@@ -277,10 +297,13 @@ class SessionRecorder:
             self._state = "closed"
             self._close_fds()
             raise
-        for i in range(self.config.writer_threads):
-            thread = threading.Thread(target=self._writer, name=f"session-writer-{i}", daemon=True)
+        self._threads = [
+            threading.Thread(target=self._writer, name=f"session-writer-{i}", daemon=True)
+            for i in range(self.config.writer_threads)
+        ]
+        self._writers_live = {thread.name for thread in self._threads}
+        for thread in self._threads:
             thread.start()
-            self._threads.append(thread)
         atexit.register(self._close_at_exit)
         return self
 
@@ -328,7 +351,7 @@ class SessionRecorder:
                    "color": "bgr8"},
             gt=None,
         )  # fmt: skip
-        self._last_manifest_ns = self._last_sync_ns = now
+        self._last_manifest_ns = self._last_sync_ns = self._last_tracker_sync_ns = now
         write_manifest(path, self._manifest, self.disk)
 
     def _copy_calibration(self) -> dict[str, FileDigest]:
@@ -337,8 +360,6 @@ class SessionRecorder:
         target.mkdir()
         if self.calibration_dir is None:
             return digests
-        if not self.calibration_dir.is_dir():
-            raise SessionUsageError(f"{self.calibration_dir}: calibration folder not found")
         for source in sorted(self.calibration_dir.rglob("*")):
             if not source.is_file() or source.is_symlink():
                 continue
@@ -352,45 +373,101 @@ class SessionRecorder:
 
     def close(self, reason: str | None = None) -> Manifest:
         """Finish: wait for the writers, fsync, and write the final manifest — `complete`, or
-        `interrupted` with `reason` (or the failure's message). Idempotent."""
+        `interrupted` with `reason` (or the failure's message) — and return it. Idempotent: a
+        later call returns the same manifest, or raises again what the first one raised (a
+        `DiskWriteError` when the final manifest could not be written, a `WriterStuckError`
+        naming a writer thread that did not finish within `close_timeout_s`)."""
+        if self._state == "closed" and self._close_error is not None:
+            raise self._close_error
+        if self._state == "closing":
+            raise SessionUsageError(f"{self.path}: close() while another close() is running")
         if self._state != "recording":
             return self._manifest
         self._state = "closing"
         atexit.unregister(self._close_at_exit)
-        for _ in self._threads:
-            self._queue.put(None)
-        for thread in self._threads:
-            thread.join(_JOIN_TIMEOUT_S)
-        state, why = "complete", reason
-        if self._failure is not None:
-            state, why = "interrupted", str(self._failure)
-        elif reason is not None:
-            state = "interrupted"
-        files: dict[str, FileDigest] = {}
         try:
-            for _name, fd in self._fds.items():
-                self.disk.fsync(fd)
-            self.disk.fsync_dir(self.path)
-        except OSError as exc:
-            state, why = "interrupted", why or f"fsync failed: {exc}"
-        self._close_fds()
-        if state == "complete":
-            files = {name: _digest(self.path / name) for name in _APPEND_FILES}
-        manifest = self._snapshot(state=state, reason=why, stopped_utc=_utc_now(),
-                                  t_stop_ns=self.clock(), files=files)  # fmt: skip
+            self._manifest = self._finish(reason)
+        except BaseException as exc:
+            self._close_error = exc
+            raise
+        finally:
+            self._state = "closed"
+        return self._manifest
+
+    def _finish(self, reason: str | None) -> Manifest:
+        stuck = self._stop_writers()
+        errors = [str(error) for error in (self._failure, stuck) if error is not None]
+        if errors:
+            state, why = "interrupted", "; ".join(dict.fromkeys(errors))
+        else:
+            state, why = ("complete" if reason is None else "interrupted"), reason
+        files: dict[str, FileDigest] = {}
+        if stuck is None:  # the files are ours alone now
+            try:
+                for fd in self._fds.values():
+                    self.disk.fsync(fd)
+                self.disk.fsync_dir(self.path)
+            except OSError as exc:
+                state, why = "interrupted", why or f"fsync failed: {exc}"
+            self._close_fds()
+            if state == "complete":
+                try:
+                    files = {name: _digest(self.path / name) for name in _APPEND_FILES}
+                except OSError as exc:
+                    state, why = "interrupted", f"the files' digests could not be taken: {exc}"
+        # a stuck writer may hold the lock, stuck in a system call: then counts are not moving
+        locked = self._commit_lock.acquire(timeout=self.config.close_timeout_s)
+        try:
+            manifest = self._snapshot(state=state, reason=why, stopped_utc=_utc_now(),
+                                      t_stop_ns=self.clock(), files=files)  # fmt: skip
+        finally:
+            if locked:
+                self._commit_lock.release()
         try:
             with self._manifest_lock:
                 write_manifest(self.path, manifest, self.disk)
         except OSError as exc:
-            self._state = "closed"
             raise DiskWriteError(
                 f"{self.path}: the final manifest could not be written ({exc}); the frames are "
                 "kept: run `arthromap dataset repair` on it",
                 exc.errno,
             ) from exc
-        self._manifest = manifest
-        self._state = "closed"
+        if stuck is not None:
+            self._manifest = manifest
+            raise stuck
         return manifest
+
+    def _stop_writers(self) -> WriterStuckError | None:
+        """Send the writers the stop token (they finish the queued frames first) and wait for
+        them up to `close_timeout_s`; the error naming those still running, or None. A stuck
+        writer stops the recording (what it or the others write later is never indexed) and
+        is left the session's files to close when it ends."""
+        timeout_s = self.config.close_timeout_s
+        deadline = time.monotonic() + timeout_s
+        try:
+            self._queue.put(None, timeout=timeout_s)
+            token_sent = True
+        except queue.Full:  # no writer took a frame for close_timeout_s
+            token_sent = False
+        for thread in self._threads:
+            thread.join(max(0.0, deadline - time.monotonic()))
+        with self._writers_lock:
+            live = sorted(self._writers_live)
+            self._fds_orphaned = bool(live)
+        if not live:
+            return None
+        error = WriterStuckError(
+            f"{self.path}: writer thread {', '.join(live)} did not finish within {timeout_s:g} "
+            "s of close() (a hung disk?); the session is interrupted, its files stay open until "
+            "that thread ends, and the frames not yet indexed are lost"
+        )
+        self._fail(error)
+        if not token_sent:  # make room for the token: the queued frames are lost anyway
+            with contextlib.suppress(queue.Empty):
+                while True:
+                    self._queue.get_nowait()
+            self._queue.put_nowait(None)
+        return error
 
     def _close_fds(self) -> None:
         fds, self._fds = self._fds, {}
@@ -420,18 +497,25 @@ class SessionRecorder:
             raise SessionUsageError(f"{self.path}: the recorder is {self._state}")
 
     def add_sample(self, sample: ToolSample) -> None:
-        """Append one raw tracker sample to tracker.csv (a line write: microseconds)."""
+        """Append one raw tracker sample to tracker.csv (a line write: microseconds). With
+        `durable`, tracker.csv is also fsynced here once every `sync_interval_s` (of `clock`),
+        so that its samples become durable even while no frame commits (a camera stall)."""
         self._check_recording()
         line = layout.tracker_line(sample).encode()
         with self._tracker_lock:
+            fd = self._fds[layout.TRACKER_CSV]
             try:
-                self.disk.write_all(self._fds[layout.TRACKER_CSV], line)
+                self.disk.write_all(fd, line)
+                self._tracker_count += 1
+                self._sample_times.append(sample.t_ns)
+                now = self.clock()
+                if now - self._last_tracker_sync_ns >= self.config.sync_interval_s * 1e9:
+                    self._last_tracker_sync_ns = now
+                    self.disk.fsync(fd)
             except OSError as exc:
                 message = f"{self.path / layout.TRACKER_CSV}: write failed: {exc}"
                 self._fail(DiskWriteError(message, exc.errno))
                 raise self._failure from exc  # type: ignore[misc]
-            self._tracker_count += 1
-            self._sample_times.append(sample.t_ns)
 
     def add_frame(
         self,
@@ -442,8 +526,12 @@ class SessionRecorder:
         gt: GroundTruth | None = None,
     ) -> int:
         """Queue one frame with its synchronised sensor pose at common-clock time `t_ns`
-        (None: the frame's receipt time) or None with the refusal `reason`; its index."""
+        (None: the frame's receipt time) or None with the refusal `reason`; its index. The
+        arrays are checked here (`SessionUsageError` naming the field, its shape and dtype):
+        uint8 BGR eyes (H, W, 3) of one shape, a finite 4×4 pose, and ground truth (H, W) of
+        the frame's size, depth floating-point mm and labels uint8."""
         self._check_recording()
+        _check_arrays(frame, T_world_sensor, gt)
         reason_name = getattr(reason, "name", str(reason))
         if T_world_sensor is None and reason_name == "OK":
             raise SessionUsageError("add_frame: no pose, but reason is OK")
@@ -477,7 +565,8 @@ class SessionRecorder:
             counts = self._counts_now()
             times = list(self._commit_times)
             refused = sum(self._refused.values())
-        samples = list(self._sample_times)
+        with self._tracker_lock:
+            samples = list(self._sample_times)
         start = self._manifest.t_start_ns or now
         return RecorderStatus(
             elapsed_s=(now - start) / 1e9,
@@ -509,20 +598,31 @@ class SessionRecorder:
             self._failure = error
 
     def _writer(self) -> None:
-        while True:
-            job = self._queue.get()
-            if job is None:
-                return
-            if self._failure is not None:
-                self._lost_on_failure += 1
-                continue
-            try:
-                files = self._write_files(job)
-                self._commit(job, files)
-            except OSError as exc:
-                self._fail(DiskWriteError(f"{self.path}: frame {job.index}: {exc}", exc.errno))
-            except BaseException as exc:  # a bug: stop the recording, surface it to the owner
-                self._fail(exc)
+        """Write and commit queued frames until the stop token; after a failure, frames are
+        only taken off the queue (close() counts them as lost: accepted minus indexed)."""
+        try:
+            while (job := self._queue.get()) is not None:
+                if self._failure is not None:
+                    continue
+                try:
+                    self._commit(job, self._write_files(job))
+                except OSError as exc:
+                    message = f"{self.path}: frame {job.index}: {exc}"
+                    self._fail(DiskWriteError(message, exc.errno))
+                except BaseException as exc:  # a bug: stop the recording, surface it to the owner
+                    self._fail(exc)
+        finally:
+            self._writer_done()
+
+    def _writer_done(self) -> None:
+        with self._writers_lock:
+            self._writers_live.discard(threading.current_thread().name)
+            last = not self._writers_live
+            close_fds = last and self._fds_orphaned
+        if not last:
+            self._queue.put(None)  # one stop token goes round: the next writer stops too
+        if close_fds:  # close() found this writer stuck and left the files to it
+            self._close_fds()
 
     def _encode(self, image: np.ndarray) -> bytes:
         ok, buffer = cv2.imencode(".png", image, [cv2.IMWRITE_PNG_COMPRESSION,
@@ -552,7 +652,7 @@ class SessionRecorder:
             for eye in self.config.gt_eyes:
                 depth = job.gt.depth_mm.get(eye)
                 if depth is not None:
-                    units = np.clip(np.nan_to_num(depth) * scale + 0.5, 0, 65535).astype(np.uint16)
+                    units = _depth_units(depth, scale)
                     blobs.append((f"gt/{eye}/depth/{job.index:06d}.png", self._encode(units)))
                 labels = job.gt.labels.get(eye)
                 if labels is not None:
@@ -641,14 +741,66 @@ class SessionRecorder:
                   "depth_units_per_mm": self.config.depth_units_per_mm,
                   "poses": self._gt_poses > 0, "pose_frames": self._gt_poses}  # fmt: skip
         settings = dict(self._manifest.settings)
-        if self._lost_on_failure:
-            settings["frames_lost_on_failure"] = self._lost_on_failure
+        lost = self._next_index - self._counts.frames  # accepted by add_frame, never indexed
+        if self._failure is not None and lost:
+            settings["frames_lost_on_failure"] = lost
         return self._manifest.with_(counts=self._counts_now(), refused_poses=dict(self._refused),
                                     gt=gt, settings=settings, **changes)  # fmt: skip
 
 
 _APPEND_FILES = (layout.FRAMES_CSV, layout.SYNC_CSV, layout.POSES_TUM, layout.TRACKER_CSV,
                  layout.CHECKSUMS_CSV, layout.GT_POSES_TUM)  # fmt: skip
+
+
+def _described(array: np.ndarray) -> str:
+    return f"{array.shape} {array.dtype}"
+
+
+def _check_arrays(frame: StereoFrame, T_world_sensor: np.ndarray | None,
+                  gt: GroundTruth | None) -> None:  # fmt: skip
+    """`add_frame`'s boundary: a `SessionUsageError` naming the field, its shape and dtype."""
+    left, right = np.asarray(frame.left), np.asarray(frame.right)
+    if left.dtype != np.uint8 or left.ndim != 3 or left.shape[2] != 3:
+        raise SessionUsageError(
+            f"add_frame: frame.left must be a uint8 BGR image (H, W, 3), got {_described(left)}"
+        )
+    if right.dtype != np.uint8 or right.shape != left.shape:
+        raise SessionUsageError(f"add_frame: frame.right must match frame.left, {left.shape} "
+                                f"uint8, got {_described(right)}")  # fmt: skip
+    if T_world_sensor is not None:
+        T = np.asarray(T_world_sensor)
+        if (T.shape != (4, 4) or not np.issubdtype(T.dtype, np.number)
+                or not np.all(np.isfinite(T)) or not np.allclose(T[3], [0, 0, 0, 1])):  # fmt: skip
+            raise SessionUsageError(
+                f"add_frame: T_world_sensor must be a finite 4×4 transform, got "
+                f"{_described(T)}" + (f" {T.tolist()}" if T.shape == (4, 4) else "")
+            )
+    if gt is None:
+        return
+    size = left.shape[:2]
+    for name, maps in (("depth_mm", gt.depth_mm), ("labels", gt.labels)):
+        for eye, array in maps.items():
+            where = f"gt.{name}[{eye!r}]"
+            if eye not in layout.EYES:
+                raise SessionUsageError(f"add_frame: {where}: no such eye (eyes: {layout.EYES})")
+            values = np.asarray(array)
+            if name == "depth_mm":
+                kind, ok = "float mm", np.issubdtype(values.dtype, np.floating)
+            else:
+                kind, ok = "uint8", values.dtype == np.uint8
+            if values.shape != size or not ok:
+                raise SessionUsageError(
+                    f"add_frame: {where} must be {kind} (H, W) at the frame's size {size}, "
+                    f"got {_described(values)}"
+                )
+
+
+def _depth_units(depth_mm: np.ndarray, units_per_mm: int) -> np.ndarray:
+    """Depth (mm) as uint16 PNG values in 1/`units_per_mm` mm, rounded; 0 (invalid) where the
+    depth is not finite, negative, or beyond the uint16 range — never saturated to 65535."""
+    scaled = np.asarray(depth_mm, np.float64) * units_per_mm + 0.5
+    valid = np.isfinite(scaled) & (scaled >= 0) & (scaled < 65536)
+    return np.where(valid, scaled, 0).astype(np.uint16)
 
 
 def _digest(path: Path) -> FileDigest:

@@ -3,7 +3,8 @@
 Two kinds, as elsewhere: the *data* is bad (`SessionFormatError`: a manifest, index or image
 that does not parse, naming the file, line and field) or the *disk* failed us
 (`DiskWriteError`, also an `OSError` with the errno; `RecorderBehindError` when the writers
-cannot keep up). Misuse of the API is a `SessionUsageError` (also a `ValueError`); refusing to
+cannot keep up; `WriterStuckError`, also a `TimeoutError`, when a writer does not finish at
+close). Misuse of the API is a `SessionUsageError` (also a `ValueError`); refusing to
 overwrite a session is a `SessionExistsError` (also a `FileExistsError`).
 """
 
@@ -40,3 +41,9 @@ class DiskWriteError(SessionError, OSError):
 class RecorderBehindError(SessionError):
     """The writers could not keep up: the frame queue stayed full past the allowed wait.
     Nothing was dropped silently: this frame was refused, and the owner must stop or slow."""
+
+
+class WriterStuckError(SessionError, TimeoutError):
+    """A writer thread did not finish within `RecorderConfig.close_timeout_s` of `close()` (a
+    hung disk, or a bug): the message names the thread. The session is marked interrupted, and
+    its files stay open until that thread ends, never closed under it."""

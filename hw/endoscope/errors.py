@@ -2,10 +2,11 @@
 field and the offending value.
 
 As in `hw.ndi.errors`, two kinds of trouble: the *device* (or a recording) misbehaved
-(`EndoscopeDeviceError`, `EndoscopeFormatError`, `EndoscopeFrameError`, `EndoscopeReplayError`,
-`EndoscopeTimeoutError`), or the *caller* misused the API (`EndoscopeUsageError`). Members also
-subclass the matching builtin, so a timeout is a `TimeoutError`, a vanished device a
-`ConnectionError` and the end of a recording an `EOFError`.
+(`EndoscopeDeviceError`, `EndoscopeFormatError`, `EndoscopeFrameError` and its
+`EndoscopeCorruptFrameError`, `EndoscopeReplayError`, `EndoscopeTimeoutError`), or the *caller*
+misused the API (`EndoscopeUsageError`). Members also subclass the matching builtin, so a
+timeout is a `TimeoutError`, a vanished device a `ConnectionError` and the end of a recording
+an `EOFError`.
 """
 
 from __future__ import annotations
@@ -39,6 +40,11 @@ class EndoscopeFormatError(EndoscopeError, ValueError):
 
 class EndoscopeFrameError(EndoscopeError, ValueError):
     """A buffer whose content does not decode as the negotiated format (short, corrupt)."""
+
+
+class EndoscopeCorruptFrameError(EndoscopeFrameError):
+    """A payload that does not decode at all (an empty or corrupt MJPG buffer): one bad frame,
+    which a stream counts and skips rather than ending."""
 
 
 class EndoscopeReplayError(EndoscopeError, ValueError):

@@ -15,8 +15,10 @@ STREAMON / STREAMOFF; select on devices and pipes. Each sensor frame advances th
 sequence counter whether or not a buffer was free to take it, so a slow application sees
 sequence gaps, as on real hardware. Timestamps are CLOCK_MONOTONIC with microsecond resolution
 (a `struct timeval`). Faults: frames lost before the driver (sequence gap), buffers flagged
-V4L2_BUF_FLAG_ERROR, corrupt payloads, and the device vanishing (ENODEV) after N frames or on
-`unplug()`.
+V4L2_BUF_FLAG_ERROR, corrupt or empty payloads, a DQBUF failing once with a given errno (the
+buffer stays with the driver, as the kernel keeps it), munmap failing (`munmap_errno`), and the
+device vanishing (ENODEV) after N frames or on `unplug()`. `open_fds()` is the fake's descriptor
+table, for leak checks (the fake's counterpart of /proc/self/fd).
 
 Pacing: `realtime=False` produces the next frame as soon as the application waits for one (a
 virtual clock starting at `t0_ns`), `realtime=True` at the frame rate on the host's monotonic
@@ -30,8 +32,8 @@ import fnmatch
 import struct
 import threading
 import time
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
 from typing import Any
 
 import cv2
@@ -132,8 +134,11 @@ class FakeCamera:
     `frame_source(n, width, height)` → BGR image; `timestamp_offset_ns` shifts this device's
     exposure times (two eyes that are not genlocked), `timestamp_jitter_ns` adds seeded
     Gaussian noise; `lost_frames` never reach the driver; `error_frames` come back with
-    V4L2_BUF_FLAG_ERROR; `corrupt_frames` carry a payload that does not decode;
-    `disconnect_after` makes the device vanish after that many frames.
+    V4L2_BUF_FLAG_ERROR; `corrupt_frames` carry a payload that does not decode (MJPG: zeros,
+    YUYV: half the bytes); `empty_frames` come back with no bytes used; `dqbuf_errors` maps a
+    frame to an errno that the DQBUF which would return it fails with, once (the buffer stays
+    done, and the next DQBUF returns it); `disconnect_after` makes the device vanish after that
+    many frames.
     """
 
     path: str
@@ -148,6 +153,8 @@ class FakeCamera:
     lost_frames: frozenset[int] = frozenset()
     error_frames: frozenset[int] = frozenset()
     corrupt_frames: frozenset[int] = frozenset()
+    empty_frames: frozenset[int] = frozenset()
+    dqbuf_errors: Mapping[int, int] = field(default_factory=dict)
     disconnect_after: int | None = None
     capture_capable: bool = True
     seed: int = 0
@@ -180,6 +187,7 @@ class _DeviceState:
         self.frame_n = 0  # next sensor frame
         self.produced = 0  # sensor frames since STREAMON
         self.stream_host_ns = 0
+        self.dqbuf_failed: set[int] = set()  # frames of `dqbuf_errors` whose DQBUF has failed
         self.rng = np.random.default_rng(camera.seed)
 
     # -- format helpers -------------------------------------------------------------------------
@@ -203,6 +211,7 @@ class FakeV4L2:
         self._fds: dict[int, Any] = {}  # fd → _DeviceState | ("pipe-r"/"pipe-w", bytearray)
         self._next_fd = _FIRST_FD
         self.calls: list[str] = []  # names of the ioctls run, in order (for diagnostics)
+        self.munmap_errno: int | None = None  # set: every munmap fails with it
 
     # -- test controls ----------------------------------------------------------------------------
     def unplug(self, path: str) -> None:
@@ -212,6 +221,11 @@ class FakeV4L2:
 
     def device(self, path: str) -> _DeviceState:
         return self._devices[path]
+
+    def open_fds(self) -> list[int]:
+        """The descriptors open now (devices and pipe ends), sorted."""
+        with self._cond:
+            return sorted(self._fds)
 
     # -- Syscalls ---------------------------------------------------------------------------------
     def glob(self, pattern: str) -> list[str]:
@@ -267,6 +281,8 @@ class FakeV4L2:
             raise _oserror(errno.EINVAL, f"mmap(offset={offset}, length={length})")
 
     def munmap(self, mapping: memoryview) -> None:
+        if self.munmap_errno is not None:
+            raise _oserror(self.munmap_errno, "munmap")
         mapping.release()
 
     def select(self, fds: Sequence[int], timeout_s: float | None) -> list[int]:
@@ -369,7 +385,7 @@ class FakeV4L2:
         if n in cam.lost_frames or not queued:
             return  # lost before the driver, or no buffer free: the sequence moves on anyway
         buf = queued[0]
-        payload = self._encode(dev, n)
+        payload = b"" if n in cam.empty_frames else self._encode(dev, n)
         buf.memory[: len(payload)] = payload
         buf.bytesused = len(payload)
         buf.sequence = n & 0xFFFFFFFF
@@ -539,6 +555,10 @@ class FakeV4L2:
         if not done:
             raise _oserror(errno.EAGAIN, "VIDIOC_DQBUF")
         b = min(done, key=lambda b: b.sequence)
+        code = dev.camera.dqbuf_errors.get(b.sequence)
+        if code is not None and b.sequence not in dev.dqbuf_failed:
+            dev.dqbuf_failed.add(b.sequence)
+            raise _oserror(code, "VIDIOC_DQBUF")
         b.state = "dequeued"
         self._fill_buffer(b, buf)
 

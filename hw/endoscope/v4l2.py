@@ -21,7 +21,21 @@ out, QBUF back at once, so the driver never runs out of buffers because of a slo
 `StereoSource` queue absorbs that, dropping the oldest). Timestamps: `t_device_ns` is the buffer
 timestamp (CLOCK_MONOTONIC on UVC, start of exposure where the flags say SOE; the same clock as
 `time.monotonic_ns()`), `t_ns` the host time at dequeue. Drops are the gaps in the 32-bit
-sequence counter (wrap-around handled), plus buffers the driver flags as erroneous.
+sequence counter (wrap-around handled), plus buffers the driver flags as erroneous
+(V4L2_BUF_FLAG_ERROR: uvcvideo's transient transfer errors), counted apart, once each.
+
+Errors: ENODEV and ENXIO mean the device is gone (`EndoscopeDisconnectedError`). EIO is *not*
+a disconnect: uvcvideo reports a transient transfer error by flagging the buffer (counted and
+skipped above), and an EIO from DQBUF means videobuf2 has put the queue in its error state
+(`vb2_queue_error`), which lasts until STREAMOFF — every further DQBUF fails and `select`
+reports an error at once, so counting it and going on would only spin. It is raised as an
+`EndoscopeDeviceError` (errno EIO) that ends the stream; closing and reopening the device
+recovers it. A payload that does not decode at all (an empty or corrupt MJPG buffer: the
+driver cannot check compressed data) is one bad frame: the source counts it
+(`EyeStats.corrupt_frames`), skips it and goes on, and the next frame's `dropped_before` covers
+it. A payload that decodes to the wrong size, or a YUYV buffer shorter than its format (which
+uvcvideo would have flagged as an error), means the format is not what was negotiated: an
+`EndoscopeFrameError` that ends the stream.
 
 Two devices are read by one thread selecting on both; frames are paired when their timestamps
 differ by at most `max_skew_ns` (default: half a frame period); a frame whose partner cannot
@@ -44,6 +58,7 @@ import numpy as np
 
 from hw.endoscope import v4l2_abi as abi
 from hw.endoscope.errors import (
+    EndoscopeCorruptFrameError,
     EndoscopeDeviceError,
     EndoscopeDisconnectedError,
     EndoscopeFormatError,
@@ -57,7 +72,7 @@ from hw.endoscope.syscalls import LinuxSyscalls, Syscalls, errno_name
 SUPPORTED_FORMATS = ("MJPG", "YUYV")
 LAYOUTS = ("side-by-side", "top-bottom")
 _SEQ_MOD = 1 << 32
-_GONE = (errno.ENODEV, errno.ENXIO, errno.EIO)
+_GONE = (errno.ENODEV, errno.ENXIO)  # not EIO: see the module docstring
 
 
 @dataclass(frozen=True)
@@ -102,7 +117,8 @@ class RawFrame:
     t_ns: int  # host time at dequeue
     t_device_ns: int  # v4l2_buffer.timestamp
     sequence: int  # v4l2_buffer.sequence
-    dropped_before: int  # sequence gap since the previous good frame of this device
+    dropped_before: int  # buffers missed since the previous good frame of this device:
+    # sequence gaps plus error buffers, so that sequence - previous.sequence - 1 == dropped_before
     flags: int
 
 
@@ -118,16 +134,21 @@ class DeviceInfo:
     formats: dict[str, list[tuple[int, int, tuple[float, ...]]]] = field(default_factory=dict)
 
 
+def _ioctl_error(path: str, request: int, exc: OSError) -> EndoscopeDeviceError:
+    """Our error for a failed ioctl, naming the device, the request and the errno; a
+    disconnect for ENODEV/ENXIO."""
+    name = abi.REQUEST_NAMES.get(request, hex(request))
+    message = f"{name} failed: {errno_name(exc.errno)} ({exc.strerror or exc})"
+    kind = EndoscopeDisconnectedError if exc.errno in _GONE else EndoscopeDeviceError
+    return kind(path, message, exc.errno)
+
+
 def _ioctl(sys: Syscalls, path: str, fd: int, request: int, arg: object) -> None:
     """One ioctl, with failures turned into our errors naming the device and the request."""
     try:
         sys.ioctl(fd, request, arg)  # type: ignore[arg-type]
     except OSError as exc:
-        name = abi.REQUEST_NAMES.get(request, hex(request))
-        message = f"{name} failed: {errno_name(exc.errno)} ({exc.strerror or exc})"
-        if exc.errno in _GONE:
-            raise EndoscopeDisconnectedError(path, message, exc.errno) from exc
-        raise EndoscopeDeviceError(path, message, exc.errno) from exc
+        raise _ioctl_error(path, request, exc) from exc
 
 
 def _text(raw: bytes) -> str:
@@ -158,12 +179,13 @@ class V4L2Device:
         self.format: NegotiatedFormat | None = None
         self.timestamp_flags = 0
         self.frames = 0
-        self.dropped = 0  # sequence gaps
-        self.error_buffers = 0
+        self.dropped = 0  # sequence gaps: frames the driver never delivered
+        self.error_buffers = 0  # buffers delivered with V4L2_BUF_FLAG_ERROR (not in `dropped`)
         self._fd: int | None = None
         self._maps: list[object] = []
         self._streaming = False
-        self._last_sequence: int | None = None
+        self._last_sequence: int | None = None  # of the last buffer, good or flagged
+        self._missed = 0  # buffers missed since the last good frame (its `dropped_before`)
 
     # -- lifecycle ----------------------------------------------------------------------------
     def fileno(self) -> int:
@@ -172,6 +194,8 @@ class V4L2Device:
         return self._fd
 
     def open(self) -> V4L2Device:
+        """Open, check the capabilities, negotiate `requested` and map the buffers; on failure
+        everything is released. Refused on a device that is open already."""
         self.open_for_query()
         try:
             self._check_capabilities()
@@ -183,6 +207,8 @@ class V4L2Device:
         return self
 
     def start(self) -> None:
+        """Queue every buffer and stream (the driver's sequence counter starts at 0)."""
+        self._last_sequence, self._missed = None, 0
         for index in range(len(self._maps)):
             self._queue(index)
         _ioctl(self.sys, self.path, self.fileno(), abi.VIDIOC_STREAMON,
@@ -190,24 +216,37 @@ class V4L2Device:
         self._streaming = True
 
     def close(self) -> None:
+        """Stop streaming, unmap and free the buffers and close the device; idempotent. Every
+        step is tried and the fd is closed whatever fails; a failed munmap is raised after."""
         fd, self._fd = self._fd, None
         if fd is None:
             return
-        if self._streaming:
-            self._streaming = False
-            with contextlib.suppress(OSError):  # gone already: nothing to stop
-                self.sys.ioctl(fd, abi.VIDIOC_STREAMOFF, ctypes.c_int(abi.BUF_TYPE_VIDEO_CAPTURE))
-        for mapping in self._maps:
-            self.sys.munmap(mapping)
-        self._maps = []
+        maps, self._maps = self._maps, []
+        streaming, self._streaming = self._streaming, False
+        unmap_failure: tuple[int, OSError] | None = None
         try:
+            if streaming:
+                with contextlib.suppress(OSError):  # gone already: nothing to stop
+                    self.sys.ioctl(
+                        fd, abi.VIDIOC_STREAMOFF, ctypes.c_int(abi.BUF_TYPE_VIDEO_CAPTURE)
+                    )
+            for index, mapping in enumerate(maps):
+                try:
+                    self.sys.munmap(mapping)
+                except OSError as exc:
+                    unmap_failure = unmap_failure or (index, exc)
             request = abi.v4l2_requestbuffers(
                 count=0, type=abi.BUF_TYPE_VIDEO_CAPTURE, memory=abi.MEMORY_MMAP
             )
-            self.sys.ioctl(fd, abi.VIDIOC_REQBUFS, request)
-        except OSError:
-            pass
-        self.sys.close(fd)
+            with contextlib.suppress(OSError):  # gone, or still mapped: freed with the fd
+                self.sys.ioctl(fd, abi.VIDIOC_REQBUFS, request)
+        finally:
+            self.sys.close(fd)
+        if unmap_failure is not None:
+            index, exc = unmap_failure
+            raise EndoscopeDeviceError(
+                self.path, f"munmap of buffer {index} failed: {exc}", exc.errno
+            ) from exc
 
     def __enter__(self) -> V4L2Device:
         return self.open()
@@ -239,7 +278,7 @@ class V4L2Device:
             except OSError as exc:
                 if exc.errno == errno.EINVAL:
                     break
-                _ioctl(self.sys, self.path, self.fileno(), abi.VIDIOC_ENUM_FMT, desc)
+                raise _ioctl_error(self.path, abi.VIDIOC_ENUM_FMT, exc) from exc
             out.append(abi.fourcc_str(desc.pixelformat))
         return out
 
@@ -323,32 +362,37 @@ class V4L2Device:
 
     def dequeue(self) -> RawFrame | None:
         """The next good frame, or None when no buffer is ready (EAGAIN) or the one ready was
-        flagged as erroneous by the driver (counted, and its sequence left as a gap)."""
+        flagged as erroneous by the driver (counted in `error_buffers`, and in the next good
+        frame's `dropped_before`). A failed DQBUF is raised as it came (see the module
+        docstring for which errnos are a disconnect)."""
         buf = self._new_buffer()
         try:
             self.sys.ioctl(self.fileno(), abi.VIDIOC_DQBUF, buf)
         except BlockingIOError:
             return None
-        except OSError:
-            _ioctl(self.sys, self.path, self.fileno(), abi.VIDIOC_DQBUF, buf)  # raises ours
+        except OSError as exc:
+            raise _ioctl_error(self.path, abi.VIDIOC_DQBUF, exc) from exc
         t_ns = time.monotonic_ns()
         if buf.index >= len(self._maps) or buf.bytesused > buf.length:
             raise EndoscopeDeviceError(
                 self.path, f"DQBUF returned buffer {buf.index} with {buf.bytesused} bytes used"
             )
-        data = bytes(memoryview(self._maps[buf.index])[: buf.bytesused])
+        failed = buf.flags & abi.BUF_FLAG_ERROR
+        data = b"" if failed else bytes(memoryview(self._maps[buf.index])[: buf.bytesused])
         self._queue(buf.index)
         self.timestamp_flags = buf.flags & (
             abi.BUF_FLAG_TIMESTAMP_MASK | abi.BUF_FLAG_TSTAMP_SRC_MASK
         )
-        if buf.flags & abi.BUF_FLAG_ERROR:
-            self.error_buffers += 1
-            return None
         gap = self._gap(buf.sequence)
-        self.frames += 1
         self.dropped += gap
+        if failed:
+            self.error_buffers += 1
+            self._missed += gap + 1
+            return None
+        missed, self._missed = self._missed + gap, 0
+        self.frames += 1
         t_device_ns = buf.timestamp.tv_sec * 1_000_000_000 + buf.timestamp.tv_usec * 1000
-        return RawFrame(data, t_ns, t_device_ns, buf.sequence, gap, buf.flags)
+        return RawFrame(data, t_ns, t_device_ns, buf.sequence, missed, buf.flags)
 
     def _gap(self, sequence: int) -> int:
         last, self._last_sequence = self._last_sequence, sequence
@@ -367,14 +411,20 @@ class V4L2Device:
 
     # -- decoding -----------------------------------------------------------------------------
     def decode(self, frame: RawFrame) -> np.ndarray:
-        """The frame as uint8 BGR (H, W, 3)."""
+        """The frame as uint8 BGR (H, W, 3). An MJPG payload that does not decode (empty,
+        corrupt) is an `EndoscopeCorruptFrameError`; one of the wrong size or a short YUYV
+        buffer an `EndoscopeFrameError`."""
         fmt = self.format
         assert fmt is not None
         where = f"{self.path}: frame sequence {frame.sequence}"
         if fmt.pixel_format == "MJPG":
-            image = cv2.imdecode(np.frombuffer(frame.data, np.uint8), cv2.IMREAD_COLOR)
+            corrupt = f"{where}: {len(frame.data)} bytes do not decode as MJPG"
+            try:
+                image = cv2.imdecode(np.frombuffer(frame.data, np.uint8), cv2.IMREAD_COLOR)
+            except cv2.error as exc:  # an empty buffer fails OpenCV's assertion
+                raise EndoscopeCorruptFrameError(corrupt) from exc
             if image is None:
-                raise EndoscopeFrameError(f"{where}: {len(frame.data)} bytes do not decode as MJPG")
+                raise EndoscopeCorruptFrameError(corrupt)
             if image.shape[:2] != (fmt.height, fmt.width):
                 raise EndoscopeFrameError(
                     f"{where}: MJPG decodes to {image.shape[1]}x{image.shape[0]}, "
@@ -396,7 +446,10 @@ class V4L2Device:
 
     # -- description --------------------------------------------------------------------------
     def open_for_query(self) -> V4L2Device:
-        """Open the device node only (no negotiation, no buffers): enough for `describe`."""
+        """Open the device node only (no negotiation, no buffers): enough for `describe`. On a
+        device that is open already it is an `EndoscopeUsageError` (close it first)."""
+        if self._fd is not None:
+            raise EndoscopeUsageError(f"{self.path}: open() on a device that is already open")
         try:
             self._fd = self.sys.open(self.path)
         except OSError as exc:
@@ -474,12 +527,16 @@ def list_devices(
 
 @dataclass
 class EyeStats:
-    """Per-device counters of a stereo source."""
+    """Per-device counters of a stereo source: `frames` dequeued good; `sequence_gaps` frames
+    the driver never delivered; `error_buffers` delivered flagged as erroneous; `unpaired`
+    good frames discarded for want of a partner (the other eye's frame missing or corrupt);
+    `corrupt_frames` good buffers whose payload did not decode (skipped)."""
 
     frames: int = 0
     sequence_gaps: int = 0
     error_buffers: int = 0
     unpaired: int = 0
+    corrupt_frames: int = 0
 
 
 class V4L2StereoSource(StereoSource):
@@ -564,12 +621,12 @@ class V4L2StereoSource(StereoSource):
             self.sys.write(self._wake[1], b"x")
 
     def _close(self) -> None:
-        for device in self.devices:
-            device.close()
         wake, self._wake = self._wake, None
-        if wake is not None:
-            for fd in wake:
-                self.sys.close(fd)
+        with contextlib.ExitStack() as closing:  # every close runs, whichever raises
+            for device in self.devices:
+                closing.callback(device.close)
+            for fd in wake or ():
+                closing.callback(self.sys.close, fd)
 
     def _capture(self, stop: threading.Event) -> StereoFrame | None:
         assert self._wake is not None
@@ -616,21 +673,22 @@ class V4L2StereoSource(StereoSource):
         last, self._last_paired_sequence = self._last_paired_sequence, sequence
         return sequence if last is None else (sequence - last - 1) % _SEQ_MOD
 
+    def _decode(self, eye: int, raw: RawFrame) -> np.ndarray | None:
+        """The eye's image, or None for a payload that does not decode (counted)."""
+        try:
+            return self.devices[eye].decode(raw)
+        except EndoscopeCorruptFrameError:
+            self.eye_stats[eye].corrupt_frames += 1
+            return None
+
     def _pair(self) -> StereoFrame | None:
         if len(self.devices) == 1:
-            if not self._pending[0]:
-                return None
-            raw = self._pending[0].popleft()
-            image = self.devices[0].decode(raw)
-            left, right = split_packed(image, self.layout)
-            return StereoFrame(
-                left=np.ascontiguousarray(left),
-                right=np.ascontiguousarray(right),
-                t_ns=raw.t_ns,
-                t_device_ns=raw.t_device_ns,
-                sequence=raw.sequence,
-                dropped_before=self._gap_since_emitted(raw.sequence),
-            )
+            while self._pending[0]:
+                raw = self._pending[0].popleft()
+                image = self._decode(0, raw)
+                if image is not None:
+                    return self._single(raw, image)
+            return None
         lefts, rights = self._pending
         assert self.max_skew_ns is not None
         while lefts and rights:
@@ -639,10 +697,16 @@ class V4L2StereoSource(StereoSource):
             if abs(skew) <= self.max_skew_ns:
                 lefts.popleft()
                 rights.popleft()
+                images = (self._decode(0, left), self._decode(1, right))
+                if images[0] is None or images[1] is None:
+                    for eye, image in enumerate(images):
+                        if image is not None:  # the intact partner of a corrupt frame
+                            self.eye_stats[eye].unpaired += 1
+                    continue
                 gap = self._gap_since_emitted(left.sequence)
                 return StereoFrame(
-                    left=self.devices[0].decode(left),
-                    right=self.devices[1].decode(right),
+                    left=images[0],
+                    right=images[1],
                     t_ns=max(left.t_ns, right.t_ns),
                     t_device_ns=left.t_device_ns,
                     sequence=left.sequence,
@@ -653,3 +717,15 @@ class V4L2StereoSource(StereoSource):
             self._pending[eye].popleft()
             self.eye_stats[eye].unpaired += 1
         return None
+
+    def _single(self, raw: RawFrame, image: np.ndarray) -> StereoFrame:
+        """The frame of a single stereo device, split into its eyes by `layout`."""
+        left, right = split_packed(image, self.layout)
+        return StereoFrame(
+            left=np.ascontiguousarray(left),
+            right=np.ascontiguousarray(right),
+            t_ns=raw.t_ns,
+            t_device_ns=raw.t_device_ns,
+            sequence=raw.sequence,
+            dropped_before=self._gap_since_emitted(raw.sequence),
+        )

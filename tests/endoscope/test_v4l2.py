@@ -171,8 +171,9 @@ def test_top_bottom_layout_splits_rows():
     ) as source:
         frame = source.read(5)
     assert frame.left.shape == frame.right.shape == (384, 384, 3)
-    assert abs(int(np.median(frame.left)) - grey_level(0)) <= 2
-    assert abs(int(np.median(frame.right)) - (255 - grey_level(0))) <= 2
+    n = frame.sequence  # 0, unless a busy machine let the queue drop the first frames
+    assert abs(int(np.median(frame.left)) - grey_level(n)) <= 2
+    assert abs(int(np.median(frame.right)) - (255 - grey_level(n))) <= 2
 
 
 def test_sequence_gaps_are_counted_exactly_as_drops():
@@ -190,7 +191,7 @@ def test_sequence_gaps_are_counted_exactly_as_drops():
     assert stats.dropped_by_device == 7
     assert stats.dropped_by_consumer == 0
     assert eye.error_buffers == 1
-    assert eye.sequence_gaps == 7 - 1 + 1  # the error buffer's own slot reappears as a gap
+    assert eye.sequence_gaps == 7 - 1  # the error buffer is counted once, in error_buffers
 
 
 def test_device_that_disappears_mid_stream_keeps_what_was_captured():
