@@ -3,10 +3,12 @@ PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
+# The exact versions the suite and the benches were run with (torch is pinned below).
+CONSTRAINTS := constraints.txt
 
-.PHONY: demo test test-fast lint bench clean
+.PHONY: demo test test-fast lint bench clean constraints
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml $(CONSTRAINTS)
 	@ldconfig -p | grep -q libusb-1.0 || { \
 	  echo "installing libusb-1.0-0 (open3d needs it)"; \
 	  apt-get update -qq && apt-get install -y -qq libusb-1.0-0; }
@@ -14,11 +16,19 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q --upgrade pip
 	# The CPU build of torch first, from local disk, so nothing pulls a CUDA build.
 	$(PY) -m pip install -q torch==2.13.0
-	$(PY) -m pip install -q -e '.[train,dev]'
+	$(PY) -m pip install -q -c $(CONSTRAINTS) -e '.[train,dev]'
 	touch $(STAMP)
 
+# After changing the dependencies: record the versions now installed.
+constraints: $(STAMP)
+	{ echo "# The versions the suite and the benches were run with: make constraints"; \
+	  $(PY) -m pip freeze --exclude-editable | grep -v '^torch=='; } > $(CONSTRAINTS).tmp
+	mv $(CONSTRAINTS).tmp $(CONSTRAINTS)
+
+# The main job on the simulated rig: 10 s of the knee through the shipped models into 3D maps
+# (the camera's frames are rendered once, into a cache, the first time).
 demo: $(STAMP)
-	$(VENV)/bin/arthromap tracker --sim --tools 4 --seconds 5 --print-every 1
+	$(VENV)/bin/arthromap live --sim --seconds 10 --out build/demo --force
 
 # Two workers (pytest-xdist), the tests grouped so that costly fixtures are built once
 # (tests/conftest.py).

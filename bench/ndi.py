@@ -4,8 +4,10 @@ Prints progress on stderr and one JSON line on stdout at the end:
   polls_per_s      BX polls per second with no rate limit
   parse_us         µs to frame and decode one 4-tool BX reply (reader + decoder)
   wire_us_115200   the same reply's time on the wire at 115200 baud, for scale
-  frames_at_40hz   frames per tool delivered in a --seconds run at the Aurora's rate
+  frames_at_40hz   frames per tool delivered in a --seconds run at the Aurora's rate, by the
+                   driver in its own process as `arthromap live` runs it
   lost_at_40hz     frames lost in that run (must be 0)
+  cpu_pct_at_40hz  that driver process's CPU time over wall time, % of one core
   polls_per_s_tx   the same with TX (text) polls
   ndicapi_tx_polls_per_s, ndicapi_bx   the C library ndicapi (pip: ndicapi) polling the same
                    simulator, if installed: its TX rate, and whether its BX survives 4 tools
@@ -16,6 +18,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -23,6 +26,7 @@ import time
 import timeit
 from collections.abc import Iterator
 
+from hw.ndi.driver_process import TrackerProcess, raise_priority
 from hw.ndi.protocol import ReplyReader, encode_binary_reply
 from hw.ndi.replies import TrackingReply, decode_bx, encode_bx
 from hw.ndi.sim import SimulatedAurora
@@ -54,19 +58,32 @@ def polls_per_second(path: str, seconds: float, mode: str = "bx") -> float:
         return (tracker.stats.polls - start_polls) / (time.monotonic() - start)
 
 
-def run_at_40hz(path: str, seconds: float) -> tuple[int, int]:
-    with Tracker(path) as tracker:
+def run_at_40hz(path: str, seconds: float) -> tuple[int, int, float]:
+    """The driver as the live pipeline runs it (`TrackerProcess`: its own process, raised in
+    priority where allowed) for `seconds`: frames per tool, frames lost, and the driver
+    process's CPU time over wall time (%), the simulator excluded."""
+    with TrackerProcess(path) as tracker:
+        assert tracker.pid is not None
         frames: dict[int, int] = {}
-        next_report = time.monotonic() + 10
-        for sample in tracker.samples(seconds):
-            frames[sample.handle] = frames.get(sample.handle, 0) + 1
-            if time.monotonic() > next_report:
+        start, cpu_start = time.monotonic(), process_cpu_s(tracker.pid)
+        next_report = start + 10
+        while (now := time.monotonic()) < start + seconds:
+            sample = tracker.get(timeout=0.1)
+            if sample is not None:
+                frames[sample.handle] = frames.get(sample.handle, 0) + 1
+            if now > next_report:
                 next_report += 10
-                print(
-                    f"  {min(frames.values())} frames per tool, lost {tracker.stats.lost}",
-                    file=sys.stderr,
-                )
-        return min(frames.values()), tracker.stats.lost
+                print(f"  {min(frames.values())} frames per tool, lost {tracker.stats.lost}",
+                      file=sys.stderr)  # fmt: skip
+        cpu_pct = 100 * (process_cpu_s(tracker.pid) - cpu_start) / (time.monotonic() - start)
+    return min(frames.values()), tracker.stats.lost, cpu_pct
+
+
+def process_cpu_s(pid: int) -> float:
+    """User + system CPU seconds of process `pid` so far (Linux /proc/PID/stat)."""
+    with open(f"/proc/{pid}/stat", encoding="ascii") as stat:
+        fields = stat.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def ndicapi_polls_per_second(path: str, seconds: float) -> tuple[float, str] | None:
@@ -114,7 +131,10 @@ def simulator_process(tools: int) -> Iterator[str]:
     )  # fmt: skip
     try:
         assert process.stdout is not None
-        yield process.stdout.readline().strip()
+        path = process.stdout.readline().strip()
+        # a device runs on its own firmware, never starved by the host: as `arthromap live`
+        print(f"simulator priority: {raise_priority(process.pid)}", file=sys.stderr)
+        yield path
     finally:
         process.send_signal(signal.SIGINT)
         process.wait(10)
@@ -140,7 +160,7 @@ def main() -> None:
                 file=sys.stderr,
             )
         print(f"{args.seconds:.0f} s at 40 Hz ...", file=sys.stderr)
-        frames, lost = run_at_40hz(sim, args.seconds)
+        frames, lost, cpu_pct = run_at_40hz(sim, args.seconds)
     print(
         json.dumps(
             {
@@ -149,6 +169,7 @@ def main() -> None:
                 "wire_us_115200": round(wire_us),
                 "frames_at_40hz": frames,
                 "lost_at_40hz": lost,
+                "cpu_pct_at_40hz": round(cpu_pct, 2),
                 "seconds_at_40hz": args.seconds,
                 "polls_per_s_tx": round(polls_tx, 1),
                 "ndicapi_tx_polls_per_s": None if peer is None else round(peer[0], 1),

@@ -11,8 +11,9 @@ with ``jitter ~ N(0, jitter_ns²)`` (seeded). The host receives it ``latency_ns`
 actual host-clock time of delivery when `realtime=True`, where the source sleeps until each
 frame is due. Sequence numbers count every sensor frame; frames listed in `drop_sequences` or
 drawn with `drop_probability` (seeded) are lost before delivery and leave a gap, as on a USB
-camera; in real time a renderer too slow for the frame rate loses frames the same way
-(`overruns`).
+camera; in real time a frame is delivered late while the driver's `buffers` can hold it (up to
+that many frame periods late, as a V4L2 driver keeps frames for a slow reader) and lost beyond
+that, as when a renderer is too slow for the frame rate (`overruns`).
 
 Ground truth for every delivered frame (`FrameTruth`: pose, exposure time, device time, depth and
 labels of both eyes) is kept for the last `truth_history` frames and looked up with
@@ -121,6 +122,7 @@ class SimulatedEndoscope(StereoSource):
         epoch_ns: int | None = None,
         truth_history: int = 64,
         queue_size: int = 4,
+        buffers: int = 1,
         host_clock: Callable[[], int] = time.monotonic_ns,
     ) -> None:
         super().__init__(queue_size=queue_size, name="sim-endoscope")
@@ -130,6 +132,8 @@ class SimulatedEndoscope(StereoSource):
             raise EndoscopeUsageError(f"drop_probability must be in [0, 1), got {drop_probability}")
         if latency_ns < 0:
             raise EndoscopeUsageError(f"latency_ns must be >= 0, got {latency_ns}")
+        if buffers < 1:
+            raise EndoscopeUsageError(f"buffers must be at least 1, got {buffers}")
         if truth_history < queue_size:
             raise EndoscopeUsageError(
                 f"truth_history ({truth_history}) must cover the queue ({queue_size})"
@@ -148,6 +152,7 @@ class SimulatedEndoscope(StereoSource):
         self.t0_ns = t0_ns
         self.epoch_ns = epoch_ns
         self.host_clock = host_clock
+        self.buffers = int(buffers)
         self.overruns = 0
         jitter_seed, drop_seed = np.random.SeedSequence(seed).spawn(2)
         self._jitter_rng = np.random.default_rng(jitter_seed)
@@ -225,7 +230,7 @@ class SimulatedEndoscope(StereoSource):
             if self.realtime and not dropped:
                 due_ns = self.t0_ns + k * self.period_ns + self.latency_ns
                 late_ns = self.host_clock() - due_ns
-                if late_ns > self.period_ns:  # the renderer fell behind: the sensor moved on
+                if late_ns > self.buffers * self.period_ns:  # no buffer left: it moved on
                     self.overruns += 1
                     dropped = True
                 elif late_ns < 0 and stop.wait(-late_ns / 1e9):

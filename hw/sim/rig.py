@@ -96,7 +96,9 @@ class RigConfig:
     Camera: `fps`; its clock `camera_offset_ns` / `camera_drift_ppm` / `camera_jitter_ns` (see
     `DeviceClock`); `camera_latency_ns` from exposure to host receipt; random drops with
     `drop_probability` and forced ones at `drop_sequences`; `realtime` pacing or as fast as
-    possible; `n_frames` sensor frames (None: endless); the source's `camera_queue_size`; ground
+    possible; `camera_buffers`, how many frame periods late a frame may still be delivered in
+    real time (the driver's buffers; see `SimulatedEndoscope`); `n_frames` sensor frames (None:
+    endless); the source's `camera_queue_size`; ground
     truth (depth, labels) kept for `truth_history` frames; `render_threads` (None: all cores).
 
     Tracker: `tracker_latency_ns` (the pose in a frame is that many ns older than the frame);
@@ -125,6 +127,7 @@ class RigConfig:
     drop_probability: float = 0.01
     drop_sequences: tuple[int, ...] = ()
     realtime: bool = True
+    camera_buffers: int = 1
     n_frames: int | None = None
     camera_queue_size: int = 4
     truth_history: int = 64
@@ -154,6 +157,7 @@ class RigConfig:
         check("camera_jitter_ns", self.camera_jitter_ns >= 0, ">= 0")
         check("camera_latency_ns", self.camera_latency_ns >= 0, ">= 0")
         check("drop_probability", 0 <= self.drop_probability < 1, "in [0, 1)")
+        check("camera_buffers", self.camera_buffers >= 1, ">= 1")
         check("n_frames", self.n_frames is None or self.n_frames >= 0, "None or >= 0")
         check("camera_queue_size", self.camera_queue_size >= 1, ">= 1")
         check("truth_history", self.truth_history >= self.camera_queue_size,
@@ -417,6 +421,7 @@ class SimulatedRig:
             epoch_ns=t0_ns,
             truth_history=config.truth_history,
             queue_size=config.camera_queue_size,
+            buffers=config.camera_buffers,
             host_clock=self.clock,
         )
         self._t0_ns = t0_ns

@@ -30,6 +30,7 @@ from hw.ndi.driver_process import TrackerProcess, raise_priority
 from inference.live.errors import LiveUsageError
 
 START_MARGIN_S = 3.0  # the camera's first exposure after the tracker's power-up, s
+CAMERA_BUFFERS = 4  # as `hw.endoscope.v4l2`: a frame may be read up to 4 periods late
 
 
 @dataclass
@@ -80,8 +81,10 @@ def simulated_devices(rig_config: Any, seconds: float, out: Path, *,
     from hw.sim.rig import SimulatedRig
 
     n_frames = max(1, round(seconds * rig_config.fps))
-    rig_config = dataclasses.replace(rig_config, n_frames=n_frames, realtime=True,
-                                     tracker_process=True)  # fmt: skip
+    rig_config = dataclasses.replace(
+        rig_config, n_frames=n_frames, realtime=True, tracker_process=True,
+        camera_buffers=CAMERA_BUFFERS,
+    )  # fmt: skip
     first = math.ceil(start_margin_s * rig_config.fps)
     cache = RenderCache.ensure(rig_config, first, n_frames, cache_root, progress=progress)
     rig = SimulatedRig(rig_config, renderer=CachedRenderer(cache))

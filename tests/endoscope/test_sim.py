@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import time
 
 import numpy as np
@@ -147,3 +148,35 @@ def test_the_real_renderer_drives_the_simulated_endoscope():
     assert len(set(np.unique(truth.left_labels)) - {0}) >= 1
     assert frames[1].t_device_ns - truth.t_exposure_ns == 10**9
     assert not np.array_equal(frames[0].left, frames[1].left)  # the camera moved
+
+
+class SlowClockRenderer(PoseStampRenderer):
+    """Each render advances the host clock `clock` by 60 ms: a renderer 1.5 frame periods
+    slow, on a clock the test controls."""
+
+    def __init__(self, clock: list[int]):
+        super().__init__()
+        self.clock = clock
+
+    def render(self, T_world_cam):
+        self.clock[0] += 60_000_000
+        return super().render(T_world_cam)
+
+
+@pytest.mark.parametrize(("buffers", "delivered"), [(1, [0, 1, 2, 4, 5, 7]), (4, list(range(8)))])
+def test_a_late_frame_is_delivered_while_the_driver_buffers_hold_it(buffers, delivered):
+    clock = [T0_NS]  # exposures k·40 ms from T0; each render takes 60 ms of this clock
+    source = SimulatedEndoscope(
+        SlowClockRenderer(clock), SweepMotion(), realtime=True, n_frames=8, t0_ns=T0_NS,
+        latency_ns=0, queue_size=8, truth_history=8, buffers=buffers,
+        host_clock=lambda: clock[0],
+    )  # fmt: skip
+    with source:
+        frames = list(source)
+    # frame k is rendered at 60·n ms (n frames rendered before it) and due at 40·k ms: lost
+    # once it is more than `buffers` periods late
+    assert [f.sequence for f in frames] == delivered
+    assert source.overruns == 8 - len(delivered)
+    assert [f.dropped_before for f in frames[1:]] == [
+        b.sequence - a.sequence - 1 for a, b in itertools.pairwise(frames)
+    ]
