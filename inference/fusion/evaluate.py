@@ -161,3 +161,49 @@ def score_map(mesh: LabelledGeometry, truth: TruthSurface, seen: np.ndarray,
         label_accuracy=float(np.mean(mesh.labels == true_labels)),
         vertices=len(mesh), truth_samples=len(seen),
     )  # fmt: skip
+
+
+class PooledScores:
+    """`MapScores` of many maps pooled as one: accuracy, precision and label accuracy over all
+    their vertices, completeness and recall over all their truth samples, each map's truth
+    samples scored against that map (so a chunk's completeness is its own, not helped by its
+    neighbours). For a run that scores chunk maps as they close and keeps no mesh."""
+
+    def __init__(self) -> None:
+        self.maps = 0
+        self.vertices = 0
+        self.samples = 0
+        self._accuracy = 0.0  # sums over vertices / samples
+        self._completeness = 0.0
+        self._labels = 0.0
+        self._precision: dict[str, float] = {}
+        self._recall: dict[str, float] = {}
+
+    def add(self, scores: MapScores) -> None:
+        n, m = scores.vertices, scores.truth_samples
+        self.maps += 1
+        self.vertices += n
+        self.samples += m
+        self._accuracy += scores.accuracy_mm * n
+        self._completeness += scores.completeness_mm * m
+        self._labels += scores.label_accuracy * n
+        for key, p in scores.precision.items():
+            self._precision[key] = self._precision.get(key, 0.0) + p * n
+        for key, r in scores.recall.items():
+            self._recall[key] = self._recall.get(key, 0.0) + r * m
+
+    def result(self) -> MapScores | None:
+        """The pooled scores; None before any map."""
+        if not self.maps:
+            return None
+        accuracy, completeness = self._accuracy / self.vertices, self._completeness / self.samples
+        precision = {k: v / self.vertices for k, v in self._precision.items()}
+        recall = {k: v / self.samples for k, v in self._recall.items()}
+        fscore = {k: 2 * precision[k] * recall[k] / (precision[k] + recall[k])
+                  if precision[k] + recall[k] > 0 else 0.0 for k in precision}  # fmt: skip
+        return MapScores(
+            chamfer_mm=(accuracy + completeness) / 2, accuracy_mm=accuracy,
+            completeness_mm=completeness, fscore=fscore, precision=precision, recall=recall,
+            label_accuracy=self._labels / self.vertices, vertices=self.vertices,
+            truth_samples=self.samples,
+        )  # fmt: skip

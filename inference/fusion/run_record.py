@@ -48,8 +48,10 @@ class RunRecord:
     index: list[int] = field(default_factory=list)
     status: list[int | str] = field(default_factory=list)
     chunks: list[WrittenChunk] = field(default_factory=list)
+    rows: dict[int, int] = field(default_factory=dict)  # frame index → its row
 
     def add(self, frame: RectifiedFrame, T_world_cam: np.ndarray | None) -> None:
+        self.rows[frame.index] = len(self.index)
         self.t_ns.append(frame.t_ns)
         self.index.append(frame.index)
         self.centre.append(np.full(3, np.nan) if T_world_cam is None
@@ -77,11 +79,15 @@ class RunRecord:
 
     def truth_of(self, frames: Sequence[int]) -> tuple[list[np.ndarray], list[np.ndarray]]:
         """(true depth maps, true poses) of those of `frames` that have both."""
-        row = {i: k for k, i in enumerate(self.index)}
-        rows = [row[i] for i in frames]
+        rows = [self.rows[i] for i in frames]
         rows = [k for k in rows if self.depth_true[k] is not None
                 and np.isfinite(self.T_true[k][0, 0])]  # fmt: skip
         return [self.depth_true[k] for k in rows], [self.T_true[k] for k in rows]  # type: ignore[misc]
+
+    def forget_depth(self, frames: Sequence[int]) -> None:
+        """Drop the true depth of `frames` (scored already): a long run's memory stays flat."""
+        for i in frames:
+            self.depth_true[self.rows[i]] = None
 
 
 def write_chunk(chunk: ChunkMap, out_dir: Path, colour: str, view_px: int, n_classes: int,
@@ -132,18 +138,12 @@ def score_chunks(record: RunRecord, truth: Any, K: np.ndarray, depth_max_mm: flo
     """Scores per chunk (stored in each chunk's summary) and over all chunks, against `truth`
     (an `inference.fusion.evaluate.TruthSurface`); `K` is the rectified intrinsics of the
     full-size depth maps. ``{"skipped": why}`` when nothing can be scored."""
-    from inference.fusion.evaluate import score_map, seen_surface
+    from inference.fusion.evaluate import score_map
 
-    # the intrinsics of the depth maps kept every TRUTH_STRIDE-th pixel
-    K_kept = np.diag([1 / TRUTH_STRIDE, 1 / TRUTH_STRIDE, 1.0]) @ np.asarray(K)
     scored, seen_all, meshes = [], [], []
     for chunk in record.chunks:
-        depth, poses = record.truth_of(chunk.frames)
-        if not poses or not len(chunk.mesh) or chunk.mesh.triangles is None:
-            continue
-        seen = seen_surface(truth, K_kept, depth, poses, depth_max_mm, stride=1,
-                            spacing_mm=voxel_mm)  # fmt: skip
-        if not len(seen):
+        seen = chunk_truth(chunk, record, truth, K, depth_max_mm, voxel_mm)
+        if seen is None:
             continue
         chunk.summary["scores"] = score_map(chunk.mesh, truth, seen).as_dict()
         scored.append(chunk.summary["scores"])
@@ -153,6 +153,21 @@ def score_chunks(record: RunRecord, truth: Any, K: np.ndarray, depth_max_mm: flo
         return {"skipped": "no chunk with true poses and a mesh"}
     overall = score_map(concatenate(meshes), truth, np.concatenate(seen_all))
     return {"overall": overall.as_dict(), "chunks_scored": len(scored)}
+
+
+def chunk_truth(chunk: WrittenChunk, record: RunRecord, truth: Any, K: np.ndarray,
+                depth_max_mm: float, voxel_mm: float) -> np.ndarray | None:  # fmt: skip
+    """The truth samples the chunk's frames saw (`inference.fusion.evaluate.seen_surface`),
+    or None when the chunk cannot be scored (no mesh, no true depth and poses)."""
+    from inference.fusion.evaluate import seen_surface
+
+    depth, poses = record.truth_of(chunk.frames)
+    if not poses or not len(chunk.mesh) or chunk.mesh.triangles is None:
+        return None
+    # the intrinsics of the depth maps kept every TRUTH_STRIDE-th pixel
+    K_kept = np.diag([1 / TRUTH_STRIDE, 1 / TRUTH_STRIDE, 1.0]) @ np.asarray(K)
+    seen = seen_surface(truth, K_kept, depth, poses, depth_max_mm, stride=1, spacing_mm=voxel_mm)
+    return seen if len(seen) else None
 
 
 def concatenate(meshes: Sequence[LabelledGeometry]) -> LabelledGeometry:

@@ -37,6 +37,7 @@ writes the report (`inference.live.report`) either way.
 
 from __future__ import annotations
 
+import array
 import collections
 import contextlib
 import queue
@@ -53,14 +54,17 @@ from hw.endoscope.errors import EndoscopeEndOfStream, EndoscopeTimeoutError
 from hw.endoscope.source import StereoSource
 from hw.ndi.errors import NdiTimeoutError
 from inference.fusion.chunks import ChunkFuser, ChunkPolicy
-from inference.fusion.run_record import RunRecord, WrittenChunk
-from inference.fusion.types import ChunkMap, Prediction, RectifiedFrame
+from inference.fusion.evaluate import PooledScores, score_map
+from inference.fusion.run_record import RunRecord, WrittenChunk, chunk_truth
+from inference.fusion.types import ChunkMap, LabelledGeometry, Prediction, RectifiedFrame
 from inference.fusion.volume import VolumeConfig
 from inference.live.devices import Devices
 from inference.live.errors import DeviceStalledError, LiveUsageError
 from sync.synchronizer import SyncedFrame, Synchronizer
 
 POSES = ("tracker", "network", "gt")
+_NO_MESH = LabelledGeometry(np.zeros((0, 3), np.float32), np.zeros(0, np.uint8),
+                            np.zeros((0, 3), np.uint8))  # fmt: skip
 DEPTHS = ("network", "gt")
 _POLL_S = 0.05
 
@@ -138,12 +142,11 @@ class LiveResult:
     record: RunRecord
     chunks: list[WrittenChunk]
     counters: dict[str, Any]
-    timings: dict[str, list[float]]
+    timings: dict[str, Any]
     memory_mb: list[tuple[float, float]]
     tracker: dict[str, Any]
     skipped: dict[str, list[int]]
-    truth_surface: Any
-    K: np.ndarray
+    evaluation: dict[str, Any] | None
 
 
 class _Slot:
@@ -212,7 +215,10 @@ class LivePipeline:
             "tracker_gaps": 0, "longest_tracker_gap_s": 0.0, "chunks": 0,
             "tracker_lost_at_ns": [],
         }  # fmt: skip
-        self.timings: dict[str, list[float]] = collections.defaultdict(list)
+        # per frame, 8 bytes a value: an hour at 25 fps is a few MB a stage
+        self.timings: dict[str, array.array[float]] = collections.defaultdict(
+            lambda: array.array("d")
+        )
         self._fusion_state = {"chunk": 0, "frames_in_chunk": 0, "blocks": 0, "capacity": 0}
         self._record = RunRecord()
         self._chunks: list[WrittenChunk] = []
@@ -221,6 +227,8 @@ class LivePipeline:
         self._truths: dict[int, Any] = {}  # simulator truth of the frames in the synchroniser
         self._fuser_skipped: dict[str, list[int]] = {}
         self._chain: np.ndarray | None = None  # the network pose chain's current pose
+        self._truth: Any = None  # the simulator's true surface, to score chunks as they close
+        self._scores = PooledScores()
 
     def stop(self) -> None:
         """Finish the run: no new frames; what is past the skip point is still fused."""
@@ -241,6 +249,8 @@ class LivePipeline:
         readers: list[threading.Thread] = []
         started = time.monotonic()
         try:
+            if self.devices.truth_surface is not None:
+                self._truth = self.devices.truth_surface()
             self._warm_up()
             synchronizer, camera, readers = self._start_devices()
             started = time.monotonic()
@@ -273,9 +283,7 @@ class LivePipeline:
         return LiveResult(
             state=state, error=error, record=self._record, chunks=self._chunks,
             counters=self.counters, timings=dict(self.timings), memory_mb=self._memory,
-            tracker=tracker_stats, skipped=self._fuser_skipped,
-            truth_surface=self.devices.truth_surface() if self.devices.truth_surface else None,
-            K=self._K,
+            tracker=tracker_stats, skipped=self._fuser_skipped, evaluation=self._evaluation(),
         )  # fmt: skip
 
     def _warm_up(self) -> None:
@@ -509,10 +517,33 @@ class LivePipeline:
             self._to_output.put(None)
 
     def _output_loop(self) -> None:
+        """Each closed chunk: its files (`chunk_written`), its scores against the truth (a
+        simulated run), then its mesh and its frames' true depth are let go, so that a long
+        run's memory stays flat."""
+        volume = self.config.volume
         while (chunk := self._to_output.get()) is not None:
-            self._chunks.append(self.chunk_written(chunk))
+            written = self.chunk_written(chunk)
+            if self._truth is not None:
+                seen = chunk_truth(written, self._record, self._truth, self._K,
+                                   volume.depth_max_mm, volume.voxel_mm)  # fmt: skip
+                if seen is not None:
+                    scores = score_map(written.mesh, self._truth, seen)
+                    written.summary["scores"] = scores.as_dict()
+                    self._scores.add(scores)
+            self._record.forget_depth(chunk.frames)
+            written.mesh = _NO_MESH
+            self._chunks.append(written)
             with self._lock:
                 self.counters["chunks"] = len(self._chunks)
+
+    def _evaluation(self) -> dict[str, Any] | None:
+        if self._truth is None:
+            return None
+        overall = self._scores.result()
+        if overall is None:
+            return {"skipped": "no chunk with true poses and a mesh"}
+        return {"overall": overall.as_dict(), "chunks_scored": self._scores.maps,
+                "pooled": "each chunk's truth samples against its own map"}  # fmt: skip
 
     def _infer(self, job: _Job) -> _Fused:
         """Rectify, predict and pose one frame."""

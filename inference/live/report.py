@@ -1,9 +1,9 @@
 """The report folder of a live run, written when it ends however it ended.
 
-In the run's output folder, beside the chunk maps the run wrote as it went
-(`inference.fusion.run_record`: ``chunk_NNN_mesh.ply``, ``chunk_NNN_points.ply``)::
+In the run's output folder, beside the chunk maps the run wrote as each closed
+(`inference.fusion.run_record`: ``chunk_NNN_mesh.ply``, ``chunk_NNN_points.ply`` and
+``chunk_NNN.png``, the map from a few viewpoints in the class colours)::
 
-    chunk_NNN.png      each map from a few viewpoints, in the class colours
     trajectory.png     the camera centres used, by chunk, skipped frames by reason, truth beneath
     report.md          what happened, the headline figures and the per-stage timing table
     figures.json       every figure of the run (`summary` holds the headline ones)
@@ -14,7 +14,9 @@ Headline figures (`summary`): ``input_fps`` (camera frames received per second),
 by the device, ``camera_queue`` by its source queue, ``tracker`` frames the tracker measured
 and this process never received), ``tracker_lost``, ``peak_mb`` (peak resident memory),
 ``rss_growth_mb`` (resident memory at the end minus after the first quarter of the run), and
-for a simulated run the map's ``chamfer_mm``, ``fscore`` at 0.5 and 1 mm and ``label_acc``.
+for a simulated run the maps' ``chamfer_mm``, ``fscore`` at 0.5 and 1 mm and ``label_acc``,
+pooled over the chunks as they closed (`inference.fusion.evaluate.PooledScores`: each chunk's
+truth samples against its own map).
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from inference.fusion.run_record import score_chunks, timing_stats, write_picture
+from inference.fusion.run_record import timing_stats
 from inference.live.pipeline import LiveConfig, LiveResult
 
 FIGURES_JSON = "figures.json"
@@ -37,13 +39,11 @@ STAGES = ("sync_wait", "rectify", "depth", "seg", "pose", "fusion", "latency")
 
 
 def write_report(result: LiveResult, out: Path, config: LiveConfig, *,
-                 about: dict[str, Any], view_px: int = 320) -> dict[str, Any]:  # fmt: skip
+                 about: dict[str, Any]) -> dict[str, Any]:  # fmt: skip
     """Write the report of `result` into `out` (see the module docstring); its figures.
     `about`: what ran (devices, models, command) for the record."""
     from inference.fusion.plots import plot_trajectory
 
-    for chunk in result.chunks:
-        write_picture(chunk, out, "class", view_px)
     record = result.record
     c = result.counters
     if len(record.t_ns):
@@ -51,10 +51,7 @@ def write_report(result: LiveResult, out: Path, config: LiveConfig, *,
                  f"{c['frames_received']} frames fused ({config.pose} poses)")  # fmt: skip
         plot_trajectory(out / TRAJECTORY_PNG, record.t_s(), record.positions(), record.status,
                         record.true_positions(), title=title)  # fmt: skip
-    evaluation = None
-    if result.truth_surface is not None:
-        evaluation = score_chunks(record, result.truth_surface, result.K,
-                                  config.volume.depth_max_mm, config.volume.voxel_mm)  # fmt: skip
+    evaluation = result.evaluation
     timing = {name: timing_stats(result.timings.get(name, [])) for name in STAGES}
     summary = _summary(result, timing, evaluation)
     figures = {

@@ -71,15 +71,14 @@ def run_live(out: str | Path, config: LiveConfig, *, sim: Any = None, seconds: f
         n_classes = config.volume.n_classes
         pipeline = LivePipeline(
             devices, config, nets=nets, rectifier=rectifier, status=status,
-            chunk_written=lambda chunk: write_chunk(chunk, out, "class", view_px, n_classes,
-                                                    picture=False),
+            chunk_written=lambda chunk: write_chunk(chunk, out, "class", view_px, n_classes),
         )  # fmt: skip
         with _stop_on_interrupt(pipeline):
             result = pipeline.run()
         about = {"devices": devices.description, "out": str(out),
                  "models": None if nets is None else {k: str(getattr(nets, k).source)
                                                       for k in NET_KINDS}}  # fmt: skip
-        return write_report(result, out, config, about=about, view_px=view_px)
+        return write_report(result, out, config, about=about)
 
 
 def yield_to_devices() -> int:

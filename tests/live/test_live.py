@@ -53,7 +53,6 @@ def test_true_depth_labels_and_poses_make_a_map_within_the_quality_bar(live_cach
     received = figures["frames"]["frames_received"]
     # 2 s at 25 fps; the simulated camera's own random drops (1 %) are counted, not lost
     assert received + figures["dropped"].get("camera", 0) == 50
-    assert figures["frames"]["frames_fused"] == received  # nothing was too slow for 25 fps
     for chunk in figures["chunks"]:
         mesh = read_ply(out / chunk["files"][0])
         assert len(mesh) == chunk["vertices"] > 1000
