@@ -157,6 +157,23 @@ def _markdown(figures: dict[str, Any], config: LiveConfig) -> str:
         if t["n"]:
             lines.append(f"| {name} | {t['n']} | {t['mean']:.1f} | {t['p50']:.1f} | "
                          f"{t['p95']:.1f} | {t['max']:.1f} |")  # fmt: skip
+    t = figures["timing_ms"]
+    inference_ms = sum(t[name]["mean"] for name in ("rectify", "depth", "seg", "pose"))
+    fusion_ms = t["fusion"]["mean"]
+    if t["fusion"]["n"]:
+        bound_fps = 1000 / max(inference_ms, fusion_ms, 1e-3)
+        lines += ["", f"What bounds the processed rate: the inference thread takes "
+                  f"{inference_ms:.0f} ms a frame and the fusion thread {fusion_ms:.0f} ms; they "
+                  f"overlap, so the slower bounds the rate at {bound_fps:.0f} fps when both have "
+                  f"a core, and their sum ({inference_ms + fusion_ms:.0f} ms) is what two busy "
+                  "cores share."]  # fmt: skip
+    if figures["drift"]:
+        lines += ["", "## Network poses: drift per chunk (camera centre against truth, mm)", "",
+                  "| chunk | frames | error first | error last | drift | per 100 frames |",
+                  "|---|---|---|---|---|---|"]  # fmt: skip
+        lines += [f"| {d['chunk']} | {d['frames']} | {d['error_first_mm']:.2f} | "
+                  f"{d['error_last_mm']:.2f} | {d['drift_mm']:+.2f} | "
+                  f"{d['drift_mm_per_100_frames']:+.2f} |" for d in figures["drift"]]  # fmt: skip
     lines += ["", "`sync_wait`: frame receipt to its pose being ready; `latency`: frame receipt "
               "to fused. Files: the chunk maps (`chunk_NNN_mesh.ply`, `_points.ply`, `.png`), "
               "`trajectory.png`, `figures.json`.", ""]  # fmt: skip
