@@ -29,6 +29,14 @@ def pytest_addoption(parser: pytest.Parser) -> None:
         default=None,
         help="serial port of a real NDI Aurora: runs the hardware tier of tests/ndi",
     )
+    parser.addoption(
+        "--camera",
+        action="append",
+        default=None,
+        metavar="/dev/videoN",
+        help="a real V4L2 stereo camera (once for a packed device, twice for left and right): "
+        "runs the hardware tier of tests/endoscope",
+    )
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
