@@ -5,8 +5,11 @@ uniformly, 5 % lost, 1 % 10–80 ms late, the counter wrapping) and a 25 fps cam
 30 ms latency, 0–2 ms receipt jitter, 3 % dropped, 1 % late), the sensor sweeping at ~100 mm/s
 (`fast_sweep`). Figures:
 
-- `ts_err_ms_rms` / `ts_err_ms_rms_tracker`: filtered frame / tracker times against truth (after
-  2 s of warm-up); `ts_raw_err_ms_rms`: the raw camera receipts' error, for scale;
+- `camera_ts_err_ms_rms` / `tracker_ts_err_ms_rms`: filtered frame / tracker times against
+  truth (after 2 s of warm-up), with `camera_ts_bias_ms` / `tracker_ts_bias_ms` their mean
+  (receipts here have no delay floor, so the biases are the lower envelope's own) and
+  `camera_ts_err_ms_max`; `camera_ts_raw_err_ms_rms`: the raw camera receipts' error, for
+  scale;
 - `pose_err_mm_rms`, `pose_err_deg_rms`: the synchroniser's pose at each frame against the
   true pose at the frame's exposure (tracker noise off), over frames it did not refuse;
   `paired_fraction`: frames with a pose;
@@ -18,7 +21,8 @@ uniformly, 5 % lost, 1 % 10–80 ms late, the counter wrapping) and a 25 fps cam
   0–80 ms when the camera-side signal comes from the *rendered images* of the simulated rig
   (knee phantom, camera sweeping at 30 mm/s, rendered as fast as possible; the Aurora sim read
   by the real driver, its noise on): image flow against the sensor's body velocity
-  (`sync.offset`); `offset_sigma_ms_images` the mean reported uncertainty. Slow: rendering
+  (`sync.offset`, recorded by `sync.sim_runs`); `offset_sigma_ms_images` the mean reported
+  uncertainty. Slow: rendering
   runs at a few frames per second on 2 cores (``--image-seconds`` of camera time per offset).
 
 Usage: ``python bench/sync.py [--seconds 120] [--images [--image-seconds 20]]``.
@@ -38,15 +42,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from hw.endoscope.source import StereoFrame
 from sync.clock import filter_timestamps, ndi_clock
+from sync.diagnostics import error_stats
 from sync.interpolate import Refusal, pose_error
-from sync.synchronizer import Synchronizer
-from sync.synthetic import (
-    counter_stream,
-    fast_sweep,
-    merge_by_arrival,
-    stereo_frames,
-    tool_samples,
-)
+from sync.synchronizer import Synchronizer, merge_by_arrival
+from sync.synthetic import counter_stream, fast_sweep, stereo_frames, tool_samples
 from sync.temporal import estimate_offset, linear_speed
 
 T0 = 1_000_000_000_000
@@ -76,21 +75,23 @@ def sync_figures(seconds: float) -> dict:
 
     warm = cam.t_true_ns > T0 + 2_000_000_000
     t_out = np.array([o.t_ns for o in out])
-    ts_err = (t_out - cam.t_true_ns)[warm] / 1e6
-    raw_err = (cam.t_receipt_ns - CAM_LATENCY - cam.t_true_ns)[warm] / 1e6
+    cam_err = error_stats((t_out - cam.t_true_ns)[warm] / 1e6)
+    raw_err = error_stats((cam.t_receipt_ns - CAM_LATENCY - cam.t_true_ns)[warm] / 1e6)
     trk_t = filter_timestamps(trk.counter, trk.t_receipt_ns, ndi_clock())
     trk_warm = trk.t_true_ns > T0 + 2_000_000_000
-    trk_err = (trk_t - trk.t_true_ns)[trk_warm] / 1e6
+    trk_err = error_stats((trk_t - trk.t_true_ns)[trk_warm] / 1e6)
 
     ok = np.array([o.reason is Refusal.OK for o in out])
     est = np.stack([o.T_world_sensor for o, good in zip(out, ok, strict=True) if good])
     true = motion.poses_at((cam.t_true_ns[ok] - T0) / 1e9)
     trans, angle = pose_error(est, true)
     return {
-        "ts_err_ms_rms": round(float(np.sqrt(np.mean(ts_err**2))), 4),
-        "ts_err_ms_max": round(float(np.abs(ts_err).max()), 4),
-        "ts_err_ms_rms_tracker": round(float(np.sqrt(np.mean(trk_err**2))), 4),
-        "ts_raw_err_ms_rms": round(float(np.sqrt(np.mean(raw_err**2))), 4),
+        "camera_ts_err_ms_rms": round(cam_err.rms_ms, 4),
+        "camera_ts_bias_ms": round(cam_err.bias_ms, 4),
+        "camera_ts_err_ms_max": round(cam_err.max_abs_ms, 4),
+        "camera_ts_raw_err_ms_rms": round(raw_err.rms_ms, 4),
+        "tracker_ts_err_ms_rms": round(trk_err.rms_ms, 4),
+        "tracker_ts_bias_ms": round(trk_err.bias_ms, 4),
         "pose_err_mm_rms": round(float(np.sqrt(np.mean(trans**2))), 4),
         "pose_err_deg_rms": round(float(np.degrees(np.sqrt(np.mean(angle**2)))), 4),
         "paired_fraction": round(float(ok.mean()), 4),
@@ -128,7 +129,8 @@ def offset_figures(offsets_ms=(0.0, 20.0, 40.0, 60.0, 80.0)) -> dict:
 
 
 def image_offset_figures(seconds: float, offsets_ms=(0.0, 20.0, 40.0, 60.0, 80.0)) -> dict:
-    from sync.offset import estimate_recording_offset, record_sim
+    from sync.offset import estimate_recording_offset
+    from sync.sim_runs import record_sim
 
     errors, sigmas = [], []
     for offset_ms in offsets_ms:

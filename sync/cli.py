@@ -1,5 +1,6 @@
 """`arthromap sync ...`: synchronisation checks. Imports only argparse here; the work is
-imported by the handlers."""
+imported by the handlers: the simulated rig from `sync.sim_runs` (the one module of `sync` that
+drives devices), a recorded session from `sync.sessions` (files), the maths from the rest."""
 
 from __future__ import annotations
 
@@ -75,7 +76,7 @@ def _help(parser: argparse.ArgumentParser) -> int:
 def _check(args: argparse.Namespace) -> int:
     import json
 
-    from sync.check import check_sim
+    from sync.sim_runs import check_sim
 
     print(json.dumps(check_sim(args.seconds, offset_ms=args.offset_ms, plot=args.plot)))
     return 0
@@ -85,11 +86,13 @@ def _offset(args: argparse.Namespace) -> int:
     import json
     import sys
 
-    from sync.offset import SessionReadError, offset_session, offset_sim
+    from sync.sessions import SessionReadError, offset_session
     from sync.temporal import TemporalError
 
     try:
         if args.sim:
+            from sync.sim_runs import offset_sim
+
             result = offset_sim(args.seconds, args.offset_ms, seed=args.seed, plot=args.plot)
         else:
             result = offset_session(args.session, plot=args.plot)

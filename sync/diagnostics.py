@@ -10,8 +10,10 @@ frames by reason. `SyncReport.as_dict()` is what `arthromap sync check` prints.
 
 `plot_diagnostics(path, residuals, offset)` draws, for each stream, the raw receipt minus the
 filtered time (the delays the clock model removes: one-sided, with late reads far above) and,
-when the truth is known, the filtered time minus the true event time (what is left); and the
-offset search: NCC against the offset over the whole range, then around the optimum with the
+when the truth is known, the filtered time minus the true event time (what is left, summarised
+by `error_stats`: its RMS, its bias — the part of the receipt delay that no clock model can
+see, which the camera↔tracker offset absorbs — and its RMS about the bias); and the offset
+search: NCC against the offset over the whole range, then around the optimum with the
 estimate, its ± one standard error band and the true offset when known.
 """
 
@@ -153,6 +155,34 @@ def residuals(
     return Residuals(name, (filtered - origin) / 1e9, (receipt - filtered) / 1e6, error)
 
 
+@dataclass(frozen=True)
+class ErrorStats:
+    """Filtered − true time of one stream's samples, ms: `rms`; `bias`, the mean (a constant
+    part of the receipt delay, which the offset absorbs); `rms_debiased`, the RMS about the
+    bias (what the offset cannot absorb); `max_abs`; over `n` samples."""
+
+    n: int
+    rms_ms: float
+    bias_ms: float
+    rms_debiased_ms: float
+    max_abs_ms: float
+
+
+def error_stats(error_ms: np.ndarray) -> ErrorStats:
+    """`ErrorStats` of timestamp errors `error_ms` (filtered − true, ms; at least one)."""
+    error = np.asarray(error_ms, float)
+    if error.ndim != 1 or len(error) == 0:
+        raise ValueError(f"timestamp errors must be a non-empty 1-D array, got {error.shape}")
+    bias = float(np.mean(error))
+    return ErrorStats(
+        n=len(error),
+        rms_ms=float(np.sqrt(np.mean(error**2))),
+        bias_ms=bias,
+        rms_debiased_ms=float(np.sqrt(np.mean((error - bias) ** 2))),
+        max_abs_ms=float(np.max(np.abs(error))),
+    )
+
+
 _W, _ROW = 1400, 300
 
 
@@ -212,9 +242,10 @@ def _error_panel(image: np.ndarray, box: tuple[int, int, int, int], s: Residuals
                      ylabel="ms")  # fmt: skip
     p.hline(0.0, figure.GREY)
     p.points(s.t_s, s.error_ms, figure.GREEN, radius=1)
-    rms = float(np.sqrt(np.mean(s.error_ms**2)))
-    p.text([f"RMS {rms:.3f} ms, mean {np.mean(s.error_ms):+.3f} ms, "
-            f"max |.| {np.max(np.abs(s.error_ms)):.3f} ms"], corner="top-left")  # fmt: skip
+    e = error_stats(s.error_ms)
+    p.text([f"RMS {e.rms_ms:.3f} ms, bias {e.bias_ms:+.3f} ms, max |.| {e.max_abs_ms:.3f} ms",
+            f"RMS about the bias {e.rms_debiased_ms:.3f} ms, n = {e.n}"],
+           corner="bottom-left")  # fmt: skip
 
 
 def _search_panels(
@@ -258,9 +289,11 @@ def _search_panels(
 
 
 __all__ = [
+    "ErrorStats",
     "Residuals",
     "StreamReport",
     "SyncReport",
+    "error_stats",
     "plot_diagnostics",
     "residuals",
     "stream_report",

@@ -2,8 +2,9 @@
 
 Pure logic driven by arrival events — no threads, no clock reads — so it runs the same on a
 live rig, a replayed session and synthetic arrays. Feed it every `ToolSample` and every
-`StereoFrame` in the order they arrived (`on_sample`, `on_frame`); each call returns the
-`SyncedFrame`s that became ready, always in frame order.
+`StereoFrame` in the order they arrived (`on_sample`, `on_frame`; `merge_by_arrival` restores
+that order from streams recorded apart); each call returns the `SyncedFrame`s that became
+ready, always in frame order.
 
 Times. Each stream has its own `ClockModel`: tracker samples are mapped by the Aurora's frame
 number, frames by the V4L2 sequence number (or the buffer timestamp), so both carry filtered
@@ -239,4 +240,12 @@ class Synchronizer:
         return SyncedFrame(pending.t_query_ns, pending.frame, pose, reason, pending.clock)
 
 
-__all__ = ["SyncStats", "SyncUsageError", "SyncedFrame", "Synchronizer"]
+def merge_by_arrival(*streams: list) -> list:
+    """Events of several recorded streams (each in its own arrival order, with receipt times
+    `t_ns`) in receipt order, as a live consumer saw them (stable: ties keep stream order)."""
+    keyed = [(item.t_ns, k, i, item) for k, s in enumerate(streams) for i, item in enumerate(s)]
+    keyed.sort(key=lambda e: (e[0], e[1], e[2]))
+    return [e[3] for e in keyed]
+
+
+__all__ = ["SyncStats", "SyncUsageError", "SyncedFrame", "Synchronizer", "merge_by_arrival"]

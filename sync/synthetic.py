@@ -1,4 +1,4 @@
-"""Synthetic streams with known truth, for tests, the bench and `arthromap sync check`.
+"""Synthetic streams with known truth, for tests and the bench.
 
 A device counter ticking at a (drifting) period, each tick received by the host after a fixed
 latency plus a one-sided delay; some ticks lost, some received very late; optionally wrapped.
@@ -142,18 +142,10 @@ def stereo_frames(stream: CounterStream, *, device_offset_ns: int = 0) -> list[S
     return frames
 
 
-def merge_by_arrival(*streams: list) -> list:
-    """Events of several streams in receipt order (stable: ties keep stream order)."""
-    keyed = [(item.t_ns, k, i, item) for k, s in enumerate(streams) for i, item in enumerate(s)]
-    keyed.sort(key=lambda e: (e[0], e[1], e[2]))
-    return [e[3] for e in keyed]
-
-
 __all__ = [
     "CounterStream",
     "counter_stream",
     "fast_sweep",
-    "merge_by_arrival",
     "stereo_frames",
     "tool_samples",
 ]

@@ -12,8 +12,8 @@ import pytest
 from hw.endoscope.source import StereoFrame
 from sync.clock import filter_timestamps, ndi_clock, refit_offline
 from sync.diagnostics import plot_diagnostics, residuals, sync_report
-from sync.synchronizer import Synchronizer
-from sync.synthetic import counter_stream, fast_sweep, merge_by_arrival, stereo_frames, tool_samples
+from sync.synchronizer import Synchronizer, merge_by_arrival
+from sync.synthetic import counter_stream, fast_sweep, stereo_frames, tool_samples
 from sync.temporal import estimate_offset, linear_speed
 
 T0 = 1_000_000_000_000

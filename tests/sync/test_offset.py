@@ -16,7 +16,8 @@ from hw.endoscope.replay import SessionFramesWriter
 from hw.endoscope.source import StereoFrame
 from hw.ndi.console import CSV_COLUMNS
 from hw.sim.motion import SweepMotion, make_pose
-from sync.offset import SessionReadError, offset_session, offset_sim, read_session
+from sync.sessions import SessionReadError, offset_session, read_session
+from sync.sim_runs import offset_sim
 from tests.sync.plane import PlaneRenderer
 
 MOTION = SweepMotion(

@@ -12,8 +12,8 @@ from hypothesis import strategies as st
 from hw.endoscope.source import StereoFrame
 from hw.ndi.replies import HandleStatus, PortStatus
 from sync.interpolate import Refusal, pose_error
-from sync.synchronizer import SyncedFrame, Synchronizer, SyncUsageError
-from sync.synthetic import counter_stream, fast_sweep, merge_by_arrival, stereo_frames, tool_samples
+from sync.synchronizer import SyncedFrame, Synchronizer, SyncUsageError, merge_by_arrival
+from sync.synthetic import counter_stream, fast_sweep, stereo_frames, tool_samples
 
 T0 = 1_000_000_000_000
 CAM_LATENCY = 30_000_000
