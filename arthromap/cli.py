@@ -45,6 +45,7 @@ ERROR_ROOTS: tuple[tuple[str, str], ...] = (
     ("hw.ndi.errors", "NdiError"),
     ("hw.endoscope.errors", "EndoscopeError"),
     ("hw.sim.errors", "SimError"),
+    ("sync.errors", "SyncError"),
     ("capture.errors", "CaptureError"),
     ("inference.errors", "InferenceError"),
     ("cv2", "error"),

@@ -20,13 +20,10 @@ from typing import Generic, TypeVar
 
 import numpy as np
 
+from sync.errors import BufferUsageError
 from sync.interpolate import DEFAULT_MAX_GAP_NS, Refusal, SampleState, interpolate_poses
 
 _NAN_POSE = np.full((4, 4), np.nan)
-
-
-class BufferUsageError(ValueError):
-    """A buffer was configured or fed wrongly (the caller's mistake)."""
 
 
 @dataclass(frozen=True)

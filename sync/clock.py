@@ -59,9 +59,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-
-class ClockUsageError(ValueError):
-    """A clock model was configured or fed wrongly (the caller's mistake)."""
+from sync.errors import ClockUsageError
 
 
 class ClockEvent(enum.Enum):

@@ -24,6 +24,8 @@ import enum
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from sync.errors import InterpolationError
+
 TRACKER_PERIOD_NS = 25_000_000
 # two periods — one lost sample is bridged, two are not — plus a tenth of a period so that
 # drift and clock error (µs) do not refuse a bracket of exactly two periods
@@ -52,10 +54,6 @@ class SampleState(enum.IntEnum):
 _REFUSAL_OF_STATE = np.array(
     [Refusal.OK, Refusal.SAMPLE_INVALID, Refusal.OUT_OF_VOLUME], dtype=np.int8
 )
-
-
-class InterpolationError(ValueError):
-    """Arrays handed to the interpolation do not fit together (the caller's mistake)."""
 
 
 def interpolate_poses(

@@ -16,13 +16,10 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from sync.errors import SessionReadError
 from sync.offset import Recording, estimate_recording_offset
 
 TRACKER_CSV = "tracker.csv"
-
-
-class SessionReadError(ValueError):
-    """A recorded session cannot be read for an offset estimate (names the file and line)."""
 
 
 def read_tracker_csv(path: Path) -> tuple[np.ndarray, ...]:

@@ -38,6 +38,7 @@ from hw.endoscope.source import StereoFrame
 from hw.ndi.sample import ToolSample
 from sync.buffer import BoundedQueue, PoseBuffer
 from sync.clock import ClockModel, ClockSample, camera_clock, ndi_clock
+from sync.errors import SyncUsageError
 from sync.interpolate import DEFAULT_MAX_GAP_NS, Refusal, SampleState
 
 
@@ -91,10 +92,6 @@ class _Counts:
     timed_out: int = 0
     forced: int = 0
     refused: Counter[str] = field(default_factory=Counter)
-
-
-class SyncUsageError(ValueError):
-    """The synchroniser was configured or fed wrongly (the caller's mistake)."""
 
 
 class Synchronizer:

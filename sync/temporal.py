@@ -42,9 +42,7 @@ import numpy as np
 from scipy.interpolate import CubicSpline
 from scipy.spatial.transform import Rotation
 
-
-class TemporalError(ValueError):
-    """The signals cannot give an offset (too short, flat, mismatched)."""
+from sync.errors import TemporalError
 
 
 @dataclass(frozen=True)

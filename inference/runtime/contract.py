@@ -35,6 +35,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
+from inference.errors import InferenceDataError
+
 FORMAT = 1
 SIZE = 256  # input height and width, pixels
 NET_KINDS = ("depth", "pose", "seg")
@@ -133,7 +135,7 @@ def encode_metadata(values: Mapping[str, Any]) -> dict[str, str]:
     return {k: json.dumps(v, sort_keys=True) for k, v in values.items()}
 
 
-class MetadataError(ValueError):
+class MetadataError(InferenceDataError, ValueError):
     """Metadata that does not follow the format; the message names the key."""
 
 
