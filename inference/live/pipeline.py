@@ -275,9 +275,10 @@ class LivePipeline:
         if self._failures:
             state, error = "failed", _describe(self._failures[0])
         self.counters["seconds"] = time.monotonic() - started
-        if camera is not None:
+        if camera is not None:  # the source's exact split of what `dropped_before` summed
             stats = camera.stats
-            self.counters["dropped"]["camera_queue"] += stats.dropped_by_consumer
+            self.counters["dropped"]["camera"] = stats.dropped_by_device
+            self.counters["dropped"]["camera_queue"] = stats.dropped_by_consumer
         self._record.chunks = self._chunks
         self._record.resolve(self._fuser_skipped)
         return LiveResult(
