@@ -26,7 +26,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from inference.fusion.errors import FusionUsageError
-from inference.fusion.types import SKIP_REASONS, ChunkMap, Prediction, RectifiedFrame
+from inference.fusion.types import (
+    SKIP_REASONS,
+    ChunkMap,
+    LabelledGeometry,
+    Prediction,
+    RectifiedFrame,
+)
 from inference.fusion.volume import SemanticVolume, VolumeConfig
 
 FRAME_PERIOD_NS = 40_000_000  # 25 fps
@@ -151,6 +157,13 @@ class ChunkFuser:
             return self._next_index, 0, 0, 0
         return (self._next_index, len(chunk.frames), chunk.volume.active_blocks,
                 chunk.volume.capacity)  # fmt: skip
+
+    def partial_mesh(self) -> LabelledGeometry | None:
+        """The open chunk's map so far (its volume is left as it is), or None when no chunk is
+        open; as costly as closing one (marching cubes over the volume)."""
+        if self._chunk is None or not self._chunk.frames:
+            return None
+        return self._chunk.volume.extract_mesh(self.policy.min_observations)
 
     def finish(self) -> ChunkMap | None:
         """Close the open chunk (``end``); None when no frame is waiting."""

@@ -28,6 +28,15 @@ the pose net's relative motions chained from the first frame's tracker (or true)
 ``gt`` — the simulator's truth. Depth and labels (`depth`): ``network`` or ``gt``. Frames are
 fused in the rectified left camera: ``T_world_rect = T_world_cam · T_cam_rect``.
 
+Outputs (`LiveOutput`: OpenIGTLink, a viewer) watch the run off the main path: each hook is
+called from the stage that has the data — `on_sample` from the synchroniser's thread for every
+tracker sample, `on_frame` from the fusion thread after each frame, `on_partial` from the fusion
+thread at most every `partial_every_s` with the open chunk's map so far (only when an output
+wants it; the time it takes is timed as ``partial_map``), `on_chunk` from the output thread
+with each closed chunk — and must return at once (queue the work, skip and count when behind),
+so that a slow output can never stall or drop frames from the pipeline. `close()` ends each
+one and gives its figures for the report (`LiveResult.outputs`).
+
 Stopping: at the end of the camera's stream, after `seconds`, on `stop()` (Ctrl-C), or on a
 failure — a device that delivers nothing for `stall_s` (`DeviceStalledError`), a driver that
 gives up, a stage that raises. Every path drains the frames already past the slot, closes the
@@ -44,15 +53,16 @@ import queue
 import resource
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, TextIO
+from typing import Any, Protocol, TextIO
 
 import numpy as np
 
 from hw.endoscope.errors import EndoscopeEndOfStream, EndoscopeTimeoutError
 from hw.endoscope.source import StereoSource
 from hw.ndi.errors import NdiTimeoutError
+from hw.ndi.sample import ToolSample
 from inference.fusion.chunks import ChunkFuser, ChunkPolicy
 from inference.fusion.evaluate import PooledScores, score_map
 from inference.fusion.run_record import RunRecord, WrittenChunk, chunk_truth
@@ -76,7 +86,7 @@ class LiveConfig:
     `stall_s`, how long a device may deliver nothing; `first_sample_timeout_s` for the
     tracker's first sample; `fusion_queue` frames between inference and fusion; Open3D and
     OpenCV `threads`, and onnxruntime's `onnx_threads`; `status_every_s` between status
-    lines."""
+    lines; `partial_every_s` between partial maps for the outputs that want them."""
 
     pose: str = "tracker"
     depth: str = "network"
@@ -89,6 +99,7 @@ class LiveConfig:
     threads: int = 2
     onnx_threads: int = 2
     status_every_s: float = 1.0
+    partial_every_s: float = 5.0
 
     def __post_init__(self) -> None:
         if self.pose not in POSES:
@@ -97,7 +108,7 @@ class LiveConfig:
             raise LiveUsageError(f"--depth must be one of {DEPTHS}, got {self.depth!r}")
         if self.seconds is not None and not self.seconds > 0:
             raise LiveUsageError(f"--seconds must be > 0, got {self.seconds}")
-        for name in ("stall_s", "first_sample_timeout_s", "status_every_s"):
+        for name in ("stall_s", "first_sample_timeout_s", "status_every_s", "partial_every_s"):
             if not getattr(self, name) > 0:
                 raise LiveUsageError(f"LiveConfig.{name} must be > 0, got {getattr(self, name)}")
         for name in ("fusion_queue", "threads", "onnx_threads"):
@@ -111,6 +122,25 @@ class LiveConfig:
     @property
     def needs_truth(self) -> bool:
         return self.depth == "gt" or self.pose == "gt"
+
+
+class LiveOutput(Protocol):
+    """An observer of a live run (see the module docstring): every hook returns at once.
+    `wants_partial`: whether it takes the open chunk's map at `partial_every_s`."""
+
+    name: str
+    wants_partial: bool
+
+    def on_sample(self, sample: ToolSample) -> None: ...
+
+    def on_frame(self, frame: RectifiedFrame, prediction: Prediction,
+                 T_world_cam: np.ndarray | None) -> None: ...  # fmt: skip
+
+    def on_partial(self, chunk_index: int, mesh: LabelledGeometry) -> None: ...
+
+    def on_chunk(self, chunk: ChunkMap) -> None: ...
+
+    def close(self) -> dict[str, Any]: ...
 
 
 @dataclass
@@ -147,6 +177,7 @@ class LiveResult:
     tracker: dict[str, Any]
     skipped: dict[str, list[int]]
     evaluation: dict[str, Any] | None
+    outputs: dict[str, dict[str, Any]] = field(default_factory=dict)
 
 
 class _Slot:
@@ -183,6 +214,7 @@ class LivePipeline:
 
     def __init__(self, devices: Devices, config: LiveConfig, *, nets: Any = None,
                  rectifier: Any, chunk_written: Callable[[ChunkMap], WrittenChunk],
+                 outputs: Sequence[LiveOutput] = (),
                  status: TextIO | None = None) -> None:  # fmt: skip
         if config.needs_nets and nets is None:
             raise LiveUsageError(f"--depth {config.depth} --pose {config.pose} needs the models")
@@ -191,6 +223,7 @@ class LivePipeline:
         self.devices, self.config, self.nets = devices, config, nets
         self.rectifier = rectifier
         self.chunk_written = chunk_written
+        self.outputs = tuple(outputs)
         self.status = status
         T_cam_rect = np.eye(4)
         T_cam_rect[:3, :3] = np.asarray(rectifier.R1).T
@@ -272,6 +305,7 @@ class LivePipeline:
             if camera is not None:
                 camera.close()
             tracker_stats = self._close_tracker()
+            outputs = self._close_outputs()
         if self._failures:
             state, error = "failed", _describe(self._failures[0])
         self.counters["seconds"] = time.monotonic() - started
@@ -285,6 +319,7 @@ class LivePipeline:
             state=state, error=error, record=self._record, chunks=self._chunks,
             counters=self.counters, timings=dict(self.timings), memory_mb=self._memory,
             tracker=tracker_stats, skipped=self._fuser_skipped, evaluation=self._evaluation(),
+            outputs=outputs,
         )  # fmt: skip
 
     def _warm_up(self) -> None:
@@ -375,6 +410,8 @@ class LivePipeline:
                     )
                     last_sample = now
                 self._count_sample(item)
+                for output in self.outputs:
+                    output.on_sample(item)
                 ready = synchronizer.on_sample(item)
             elif kind == "frame":
                 last_frame = now
@@ -492,6 +529,8 @@ class LivePipeline:
         o3d.utility.set_max_threads(self.config.threads)
         fuser = ChunkFuser(self.config.volume, self.config.policy)
         self._fuser_skipped = fuser.skipped
+        partial = [output for output in self.outputs if output.wants_partial]
+        last_partial = time.monotonic()
         try:
             while True:
                 item = self._to_fusion.get()
@@ -508,9 +547,19 @@ class LivePipeline:
                     self.timings["latency"].append((done_ns - item.t_received_ns) / 1e6)
                     self.timings["done_s"].append(done_ns / 1e9)
                     self.counters["frames_fused"] = fuser.fused
+                for output in self.outputs:
+                    output.on_frame(item.frame, item.prediction, item.T_world_cam)
                 for chunk in closed:
                     self._to_output.put(chunk)
                 self._update_fusion_state(fuser)
+                if partial and time.monotonic() - last_partial >= self.config.partial_every_s:
+                    last_partial = time.monotonic()
+                    mesh = fuser.partial_mesh()
+                    with self._lock:
+                        self.timings["partial_map"].append((time.monotonic() - last_partial) * 1e3)
+                    if mesh is not None:
+                        for output in partial:
+                            output.on_partial(fuser.open_state()[0], mesh)
             last = fuser.finish()
             if last is not None:
                 self._to_output.put(last)
@@ -524,6 +573,8 @@ class LivePipeline:
         volume = self.config.volume
         while (chunk := self._to_output.get()) is not None:
             written = self.chunk_written(chunk)
+            for output in self.outputs:
+                output.on_chunk(chunk)
             if self._truth is not None:
                 seen = chunk_truth(written, self._record, self._truth, self._K,
                                    volume.depth_max_mm, volume.voxel_mm)  # fmt: skip
@@ -611,6 +662,15 @@ class LivePipeline:
 
     def _sample_memory(self, t_s: float) -> None:
         self._memory.append((t_s, _rss_mb()))
+
+    def _close_outputs(self) -> dict[str, dict[str, Any]]:
+        figures = {}
+        for output in self.outputs:
+            try:
+                figures[output.name] = output.close()
+            except Exception as exc:
+                self._failures.append(exc)
+        return figures
 
     def _close_tracker(self) -> dict[str, Any]:
         tracker = self.devices.tracker

@@ -35,7 +35,7 @@ FIGURES_JSON = "figures.json"
 REPORT_MD = "report.md"
 TRAJECTORY_PNG = "trajectory.png"
 REPORT_FILES = (FIGURES_JSON, REPORT_MD, TRAJECTORY_PNG)
-STAGES = ("sync_wait", "rectify", "depth", "seg", "pose", "fusion", "latency")
+STAGES = ("sync_wait", "rectify", "depth", "seg", "pose", "fusion", "partial_map", "latency")
 
 
 def write_report(result: LiveResult, out: Path, config: LiveConfig, *,
@@ -68,7 +68,7 @@ def write_report(result: LiveResult, out: Path, config: LiveConfig, *,
         "memory": {"peak_mb": summary["peak_mb"], "rss_mb": result.memory_mb},
         "chunks": [chunk.summary for chunk in result.chunks],
         "evaluation": evaluation, "drift": _drift(result) if config.pose == "network" else None,
-        "config": _plain(config), "about": about,
+        "outputs": result.outputs, "config": _plain(config), "about": about,
     }  # fmt: skip
     (out / FIGURES_JSON).write_text(json.dumps(figures, indent=2, default=_json) + "\n",
                                     encoding="utf-8")  # fmt: skip

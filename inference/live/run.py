@@ -13,7 +13,7 @@ import contextlib
 import signal
 import sys
 import threading
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any, TextIO
 
@@ -33,13 +33,14 @@ def run_live(out: str | Path, config: LiveConfig, *, sim: Any = None, seconds: f
              models: Path = DEFAULT_MODELS, cache_root: Path | None = None, force: bool = False,
              status: TextIO | None = sys.stderr, progress: TextIO | None = sys.stderr,
              syscalls: Any = None, start_margin_s: float | None = None,
-             view_px: int = 320) -> dict[str, Any]:  # fmt: skip
+             outputs: Sequence[Any] = (), view_px: int = 320) -> dict[str, Any]:  # fmt: skip
     """Run the pipeline on the simulated rig `sim` (a `hw.sim.rig.RigConfig`; `seconds` of
     camera frames) or the real rig of `rig_file` (for ``config.seconds``, None: until Ctrl-C),
     writing maps and the report into `out`; the report's figures. A run that failed still
     writes its report; its figures say ``state: failed`` and why. `start_margin_s`: when the
     simulated camera starts after the tracker's power-up (default
-    `inference.live.devices.START_MARGIN_S`)."""
+    `inference.live.devices.START_MARGIN_S`); `outputs`: `LiveOutput`s watching the run
+    (OpenIGTLink, a viewer), started by their owner and closed by the pipeline."""
     import cv2
 
     from capture.calib_files import RemapRectifier
@@ -70,7 +71,7 @@ def run_live(out: str | Path, config: LiveConfig, *, sim: Any = None, seconds: f
             check_rig(nets.depth, rectifier.K, rectifier.baseline_mm)
         n_classes = config.volume.n_classes
         pipeline = LivePipeline(
-            devices, config, nets=nets, rectifier=rectifier, status=status,
+            devices, config, nets=nets, rectifier=rectifier, status=status, outputs=outputs,
             chunk_written=lambda chunk: write_chunk(chunk, out, "class", view_px, n_classes),
         )  # fmt: skip
         with _stop_on_interrupt(pipeline):
