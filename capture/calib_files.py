@@ -18,7 +18,7 @@ from typing import Protocol
 import cv2
 import numpy as np
 
-from capture.session_errors import SessionFormatError
+from capture.session_errors import SessionExistsError, SessionFormatError
 
 STEREO_YAML = "stereo.yaml"
 HANDEYE_YAML = "handeye.yaml"
@@ -52,10 +52,14 @@ class RigCalibration:
 
 
 def _read_nodes(path: Path) -> dict[str, np.ndarray | float | str]:
+    """The top-level values of an OpenCV YAML file: matrices (``!!opencv-matrix``: rows, cols,
+    dt, data), numbers, strings and sequences of numbers; other maps (a ROS camera_info's
+    ``camera_matrix``, which has no ``dt``) are not ours to read and are left out. A file that
+    OpenCV cannot parse (truncated, not YAML) is a `SessionFormatError` naming it."""
     try:
         storage = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ | cv2.FILE_STORAGE_FORMAT_YAML)
-    except cv2.error as exc:
-        raise SessionFormatError(f"{path}: not OpenCV YAML ({exc})") from exc
+    except (cv2.error, SystemError) as exc:  # OpenCV's parser error, or it wrapped in this
+        raise SessionFormatError(f"{path}: not OpenCV YAML ({opencv_reason(exc)})") from exc
     try:
         if not storage.isOpened():
             raise SessionFormatError(f"{path}: cannot be opened as OpenCV YAML")
@@ -63,10 +67,9 @@ def _read_nodes(path: Path) -> dict[str, np.ndarray | float | str]:
         out: dict[str, np.ndarray | float | str] = {}
         for key in root.keys():  # noqa: SIM118 - a FileNode, not a dict
             node = root.getNode(key)
-            if (node.isMap() and node.getNode("data").isSeq()) or node.type() == cv2.FILE_NODE_MAP:
-                matrix = node.mat()
-                if matrix is not None:
-                    out[key] = np.asarray(matrix, np.float64)
+            if node.isMap():
+                if not node.getNode("dt").empty() and node.getNode("data").isSeq():
+                    out[key] = _matrix(path, key, node)
             elif node.isReal() or node.isInt():
                 out[key] = float(node.real())
             elif node.isString():
@@ -76,6 +79,26 @@ def _read_nodes(path: Path) -> dict[str, np.ndarray | float | str]:
         return out
     finally:
         storage.release()
+
+
+def _matrix(path: Path, key: str, node: cv2.FileNode) -> np.ndarray:
+    try:
+        matrix = node.mat()
+    except cv2.error as exc:
+        raise SessionFormatError(f"{path}: {key}: not a matrix ({opencv_reason(exc)})") from exc
+    if matrix is None:
+        raise SessionFormatError(f"{path}: {key}: not a matrix")
+    return np.asarray(matrix, np.float64)
+
+
+def opencv_reason(error: BaseException) -> str:
+    """The one-line reason in an OpenCV error (its message spans lines and names C++ files);
+    a `SystemError` that wraps one gives the wrapped error's."""
+    cause = error.__cause__ or error.__context__
+    if isinstance(error, SystemError) and cause is not None:
+        error = cause
+    text = " ".join(str(error).split())
+    return text.split(" error: ", 1)[-1]
 
 
 def load_calibration(folder: str | Path) -> RigCalibration:
@@ -107,8 +130,13 @@ def load_calibration(folder: str | Path) -> RigCalibration:
         width, height = (int(v) for v in np.asarray(nodes["image_size"]).ravel()[:2])
     elif "image_width" in nodes and "image_height" in nodes:
         width, height = int(nodes["image_width"]), int(nodes["image_height"])  # type: ignore[arg-type]
+    elif not (folder / STEREO_YAML).exists():
+        raise SessionFormatError(f"{folder / STEREO_YAML}: missing, and no other YAML in {folder} "
+                                 "holds the stereo calibration (image_width/image_height, M1, "
+                                 "D1, M2, D2, R, T)")  # fmt: skip
     else:
-        raise SessionFormatError(f"{folder}: no image_width/image_height (or image_size)")
+        raise SessionFormatError(f"{folder / STEREO_YAML}: no image_width/image_height (or "
+                                 "image_size)")  # fmt: skip
     T_sensor_cam = matrix(("T_sensor_cam",), (4, 4)) if "T_sensor_cam" in nodes else None
     model = nodes.get("model", "pinhole")
     return RigCalibration(
@@ -125,6 +153,14 @@ def load_calibration(folder: str | Path) -> RigCalibration:
     )
 
 
+def check_new_folder(folder: str | Path) -> None:
+    """A `SessionExistsError` unless `folder` is new or an empty folder."""
+    folder = Path(folder)
+    if folder.is_symlink() or (folder.exists() and (not folder.is_dir() or any(folder.iterdir()))):
+        raise SessionExistsError(f"{folder}: exists and is not an empty folder; a calibration is "
+                                 "written only into a new or empty one")  # fmt: skip
+
+
 def write_calibration(
     folder: str | Path,
     *,
@@ -138,9 +174,11 @@ def write_calibration(
     T_sensor_cam: np.ndarray,
     time_offset_ns: int = 0,
 ) -> Path:
-    """Write `stereo.yaml`, `handeye.yaml` and `time_offset.yaml` into a new `folder`."""
+    """Write `stereo.yaml`, `handeye.yaml` and `time_offset.yaml` into `folder`, a new or empty
+    folder (`check_new_folder`: nothing is overwritten)."""
     folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=False)
+    check_new_folder(folder)
+    folder.mkdir(parents=True, exist_ok=True)
     flags = cv2.FILE_STORAGE_WRITE | cv2.FILE_STORAGE_FORMAT_YAML
     storage = cv2.FileStorage(str(folder / STEREO_YAML), flags)
     storage.write("model", "pinhole")

@@ -7,6 +7,8 @@ rows, digests of the append-only files (gt/poses.tum among them, when the sessio
 sessions recorded before the true poses were kept have none). A session that was not closed
 (state `recording`) or was interrupted is not a problem by itself (it is noted): its indexed
 frames must still all be good, and gt/poses.tum rows past them (a killed recorder) are noted.
+When something is wrong or unfinished, its last note says what `repair` would do, or why it
+would refuse: both come from `plan_repair`, so that the advice and the tool agree.
 
 `repair_session` rebuilds what a crash can leave unfinished, from the data on disk: torn last
 lines are cut, complete frames that never got their index row are indexed from the row each
@@ -16,6 +18,14 @@ frames after its last row whose left PNG carries a true pose (and loses rows pas
 frames), temporary files are removed, and the manifest is rewritten (interrupted, with the
 counts found and what was repaired). Repair only appends to the index files (poses.tum and
 gt/poses.tum are replaced atomically); it never rewrites a frame.
+
+A damaged manifest (`capture.manifest.salvage_manifest`) is rewritten keeping every field that
+reads, and the original is kept beside it (``session.json.orig-<n>``); a closed session keeps
+its state, and only its manifest is rewritten. What a repair cannot do without loss it refuses
+before touching anything, saying why: a closed session with a sound manifest (repair never
+rewrites recorded data), an index file damaged other than by a torn last line, a manifest
+of which nothing reads or whose lost fields the data cannot give back (settings, devices,
+calibration digests, times).
 """
 
 from __future__ import annotations
@@ -32,8 +42,16 @@ import numpy as np
 
 from capture import layout
 from capture.diskio import DiskIO
-from capture.manifest import Counts, FileDigest, Manifest, read_manifest, write_manifest
-from capture.session_errors import SessionFormatError, SessionUsageError
+from capture.manifest import (
+    Counts,
+    FileDigest,
+    Manifest,
+    Salvage,
+    read_manifest,
+    salvage_manifest,
+    write_manifest,
+)
+from capture.session_errors import SessionError, SessionFormatError, SessionUsageError
 from hw.endoscope.errors import EndoscopeReplayError
 from hw.endoscope.replay import FrameRecord, read_frames_csv
 
@@ -75,17 +93,18 @@ def check_session(path: str | Path) -> CheckReport:
         manifest = read_manifest(session)
     except SessionFormatError as exc:
         problem(str(exc))
+    unfinished = manifest is not None and manifest.state == "recording"
     if manifest is not None and manifest.state != "complete":
         note(f"{session}: state {manifest.state}"
              + (f" ({manifest.reason})" if manifest.reason else "")
-             + ("; the recorder did not close: run `arthromap dataset repair`"
-                if manifest.state == "recording" else ""))  # fmt: skip
+             + ("; the recorder did not close" if unfinished else ""))  # fmt: skip
     complete = manifest is not None and (manifest.state == "complete" or bool(manifest.repaired))
     try:
-        records = read_frames_csv(session)
+        indexed_records: list[FrameRecord] | None = read_frames_csv(session)
     except EndoscopeReplayError as exc:
         problem(str(exc))
-        records = []
+        indexed_records = None  # what follows from it is left unchecked, not reported as wrong
+    records = indexed_records or []
     report.frames = len(records)
     try:
         checksums = layout.read_checksums(session)
@@ -131,29 +150,31 @@ def check_session(path: str | Path) -> CheckReport:
     indexed = {r.index for r in records}
     orphans = sorted(
         p.name for p in (session / "left").glob("[0-9]*.png") if int(p.stem) not in indexed
-    ) if (session / "left").is_dir() else []  # fmt: skip
+    ) if (session / "left").is_dir() and indexed_records is not None else []  # fmt: skip
     if orphans:
-        note(f"{session / 'left'}: {len(orphans)} frames on disk not indexed ({orphans[0]} ...)"
-             "; `repair` indexes the complete ones")  # fmt: skip
+        note(f"{session / 'left'}: {len(orphans)} frames on disk not indexed ({orphans[0]} ...)")
     temps = list(session.rglob(".*.tmp"))
     if temps:
         note(f"{session}: {len(temps)} temporary files left by a crash ({temps[0]})")
-    sync_rows = _check_sync(session, records, complete, report)
-    _check_gt_poses(session, manifest, sync_rows, complete, report)
+    unfinished = unfinished or bool(orphans or temps)
+    sync_rows = _check_sync(session, indexed_records, complete, report)
+    unfinished = _check_gt_poses(session, manifest, sync_rows, complete, report) or unfinished
     try:
         tracker = layout.read_tracker_csv(session)
     except SessionFormatError as exc:
         problem(str(exc))
         tracker = None
     if manifest is None:
-        return report
+        return _advise(report, unfinished)
     for rel, digest in manifest.calibration.items():
         _check_digest(session / layout.CALIBRATION_DIR / rel, digest, report)
     if complete:
         counts = manifest.counts
-        expected = {"frames": (counts.frames, len(records)),
-                    "dropped_frames": (counts.dropped_frames,
-                                       sum(r.dropped_before for r in records))}  # fmt: skip
+        expected = {}
+        if indexed_records is not None:
+            expected = {"frames": (counts.frames, len(records)),
+                        "dropped_frames": (counts.dropped_frames,
+                                           sum(r.dropped_before for r in records))}  # fmt: skip
         if tracker is not None:
             expected["tracker_samples"] = (counts.tracker_samples, len(tracker))
         for name, (said, found) in expected.items():
@@ -164,6 +185,20 @@ def check_session(path: str | Path) -> CheckReport:
         missing = sorted(set(_append_files(session)) - set(manifest.files))
         if missing:
             problem(f"{session / layout.MANIFEST}: no digests for {missing}")
+    return _advise(report, unfinished)
+
+
+def _advise(report: CheckReport, unfinished: bool) -> CheckReport:
+    """End the notes of a session with problems, or left unfinished, with what `repair` does
+    about it (`plan_repair`, as `repair_session` itself), or why it refuses."""
+    if not (report.problems or unfinished):
+        return report
+    try:
+        plan = plan_repair(report.session)
+    except SessionError as exc:
+        report.notes.append(f"`arthromap dataset repair` cannot fix this: {exc}")
+    else:
+        report.notes.append(f"`arthromap dataset repair` {plan.describe()}")
     return report
 
 
@@ -179,17 +214,20 @@ def _check_digest(file: Path, digest: FileDigest, report: CheckReport) -> None:
         report.problems.append(f"{file}: sha256 does not match the manifest (corrupted)")
 
 
-def _check_sync(session: Path, records: list[FrameRecord], complete: bool,
+def _check_sync(session: Path, records: list[FrameRecord] | None, complete: bool,
                 report: CheckReport) -> list[layout.SyncRow] | None:  # fmt: skip
-    """sync.csv against frames.csv and poses.tum; its rows, or None when unreadable."""
+    """sync.csv against frames.csv (unless that is unreadable: None) and poses.tum; its rows,
+    or None when unreadable."""
     try:
         rows = layout.read_sync_csv(session)
     except SessionFormatError as exc:
         report.problems.append(str(exc))
         return None
-    frame_ids = [r.index for r in records]
+    frame_ids = [r.index for r in records or []]
     sync_ids = [r.index for r in rows]
-    if sync_ids != frame_ids[: len(sync_ids)]:
+    if records is None:
+        pass  # frames.csv is unreadable (reported): nothing to hold sync.csv against
+    elif sync_ids != frame_ids[: len(sync_ids)]:
         report.problems.append(f"{session / layout.SYNC_CSV}: indices do not follow frames.csv")
     elif len(sync_ids) < len(frame_ids):
         message = (f"{session / layout.SYNC_CSV}: {len(frame_ids) - len(sync_ids)} frames have "
@@ -206,35 +244,37 @@ def _check_sync(session: Path, records: list[FrameRecord], complete: bool,
 
 def _check_gt_poses(session: Path, manifest: Manifest | None,
                     sync_rows: list[layout.SyncRow] | None, complete: bool,
-                    report: CheckReport) -> None:  # fmt: skip
+                    report: CheckReport) -> bool:  # fmt: skip
     """gt/poses.tum: well formed, each row at the sync time of a frame, in frame order, as many
-    rows as the manifest says; rows past the indexed frames are a problem once closed."""
+    rows as the manifest says; rows past the indexed frames are a problem once closed, and
+    before that noted (then True: the session is unfinished)."""
     path = session / layout.GT_POSES_TUM
     said = (manifest.gt or {}) if manifest is not None else {}
     if not path.exists():
         if said.get("poses"):
             report.problems.append(f"{path}: missing, but {layout.MANIFEST} says gt poses")
-        return
+        return False
     if sync_rows is None:
-        return  # sync.csv is unreadable (reported): no frame to match the rows to
+        return False  # sync.csv is unreadable (reported): no frame to match the rows to
     try:
         gt = layout.match_gt_poses(session, sync_rows)
     except SessionFormatError as exc:
         report.problems.append(str(exc))
-        return
+        return False
     if gt.unindexed:
         message = (f"{path}: {len(gt.unindexed)} rows (from line {gt.unindexed[0].line}) are "
                    "of no indexed frame")  # fmt: skip
         if complete:
             report.problems.append(message)
         else:
-            report.notes.append(message + " (a killed recorder): `repair` indexes or drops them")
+            report.notes.append(message + " (a killed recorder)")
     expected = said.get("pose_frames")
     if complete and isinstance(expected, int) and expected != len(gt.rows):
         report.problems.append(
             f"{session / layout.MANIFEST}: gt.pose_frames is {expected}, {path} has "
             f"{len(gt.rows)} rows of indexed frames"
         )
+    return bool(gt.unindexed) and not complete
 
 
 def _tum_lines(path: Path, report: CheckReport) -> int | None:
@@ -274,14 +314,136 @@ class RepairReport:
     gt_poses_added: int = 0
     gt_rows_dropped: int = 0
     stopped_at: str | None = None
+    manifest_kept_as: str | None = None
+    manifest_left_out: list[str] = field(default_factory=list)
 
     def summary(self) -> str:
-        return (f"{self.session}: {self.frames_indexed} frames indexed, "
+        text = (f"{self.session}: {self.frames_indexed} frames indexed, "
                 f"{self.sync_rows_added} sync rows and {self.checksums_added} checksums added, "
                 f"{self.gt_poses_added} true poses added and {self.gt_rows_dropped} dropped, "
                 f"torn lines cut in {self.torn_lines_removed or 'no file'}, "
-                f"{self.temp_files_removed} temporary files removed"
-                + (f"; stopped at {self.stopped_at}" if self.stopped_at else ""))  # fmt: skip
+                f"{self.temp_files_removed} temporary files removed")  # fmt: skip
+        if self.stopped_at:
+            text += f"; stopped at {self.stopped_at}"
+        if self.manifest_kept_as:
+            text += f"; {layout.MANIFEST} rewritten, the original kept as {self.manifest_kept_as}"
+        if self.manifest_left_out:
+            text += f" (left out: {'; '.join(self.manifest_left_out)})"
+        return text
+
+
+@dataclass(frozen=True, eq=False)
+class RepairPlan:
+    """What `repair_session` starts from, read without writing anything (`plan_repair`): the
+    manifest as read (None when there is none, or it is damaged), the `salvage` of a damaged
+    one, and the index files' complete rows."""
+
+    session: Path
+    manifest: Manifest | None
+    salvage: Salvage | None
+    records: list[FrameRecord]
+    sync_rows: list[layout.SyncRow]
+    checksums: dict[str, layout.ChecksumRow]
+    missing_sync: list[dict]  # the PNG rows of indexed frames without a sync row
+
+    @property
+    def manifest_only(self) -> bool:
+        """A closed session whose manifest alone is damaged: only the manifest is rewritten."""
+        return self.salvage is not None and self.salvage.manifest.state == "complete"
+
+    @property
+    def base(self) -> Manifest | None:
+        """The manifest a repair starts from: the one read, else what was salvaged."""
+        return self.manifest or (self.salvage.manifest if self.salvage else None)
+
+    def describe(self) -> str:
+        """What the repair does, for `check`'s advice."""
+        if self.salvage is not None:
+            left_out = ", ".join(item.where for item in self.salvage.left_out)
+            what = (f"rewrites {layout.MANIFEST} keeping every field that reads (leaving out "
+                    f"{left_out}; the original is kept beside it)")  # fmt: skip
+            return what if self.manifest_only else f"indexes the complete frames and {what}"
+        made = "rewrites" if self.manifest is not None else "rebuilds"
+        return (
+            f"cuts torn lines, indexes the complete frames and {made} {layout.MANIFEST} "
+            "(as interrupted)"
+        )
+
+
+def plan_repair(path: str | Path) -> RepairPlan:
+    """Read what `repair_session` needs, writing nothing; a `SessionUsageError` or
+    `SessionFormatError` saying why a repair would refuse (see the module docstring)."""
+    session = Path(path)
+    manifest: Manifest | None = None
+    salvage: Salvage | None = None
+    try:
+        manifest = read_manifest(session)
+    except SessionFormatError as exc:
+        if (session / layout.MANIFEST).exists():
+            salvage = _salvage(session / layout.MANIFEST, exc)
+    if manifest is not None and manifest.state == "complete":
+        raise SessionUsageError(
+            f"{session}: complete (closed cleanly), with a sound {layout.MANIFEST}: repair "
+            "never rewrites the recorded data of a closed session (restore a damaged file from "
+            "a copy)"
+        )
+    if not (session / layout.FRAMES_CSV).exists():
+        raise SessionFormatError(f"{session / layout.FRAMES_CSV}: missing; not a session")
+    try:
+        records = read_frames_csv(session)
+        sync_rows = layout.read_sync_csv(session)
+        checksums = layout.read_checksums(session)
+        layout.read_tracker_csv(session)
+        if (session / layout.GT_POSES_TUM).exists():
+            layout.match_gt_poses(session, sync_rows)
+    except (EndoscopeReplayError, SessionFormatError) as exc:
+        raise SessionFormatError(
+            f"cannot repair: {exc} (repair mends only what a crash "
+            "leaves: torn last lines, frames not indexed yet)"
+        ) from exc
+    # rows for frames indexed but without sync rows (a crash between the two appends)
+    sync_ids = {r.index for r in sync_rows}
+    missing_sync = []
+    for record in records:
+        if record.index not in sync_ids:
+            png = layout.image_path(session, "left", record.index)
+            meta = _frame_meta(png.read_bytes()) if png.is_file() else None
+            if meta is None:
+                raise SessionFormatError(f"cannot repair: {session}: frame {record.index} has no "
+                                         f"sync row and {png} carries no frame row")  # fmt: skip
+            missing_sync.append(meta)
+    return RepairPlan(session, manifest, salvage, records, sync_rows, checksums, missing_sync)
+
+
+def _salvage(path: Path, error: SessionFormatError) -> Salvage:
+    """What a repair can keep of the damaged manifest at `path` (`error`: why it does not
+    read); a `SessionFormatError` when keeping it would lose what the data cannot give back."""
+    try:
+        salvage = salvage_manifest(path.read_text(encoding="utf-8"), path)
+    except (OSError, UnicodeDecodeError, SessionFormatError) as exc:
+        raise SessionFormatError(
+            f"{error}; nothing of it reads, and rebuilding it would lose the recording's "
+            "settings, devices, software, calibration digests and times: fix it by hand, or "
+            "move it away to have repair rebuild one from the data"
+        ) from exc
+    if salvage.lost:
+        item = salvage.lost[0]
+        raise SessionFormatError(f"{path}: {item.why}: rewriting {layout.MANIFEST} would lose "
+                                 f"{item.where}, which the data on disk cannot give back: fix "
+                                 "it by hand")  # fmt: skip
+    return salvage
+
+
+def _keep_original(session: Path, disk: DiskIO) -> str:
+    """Copy the manifest to the first free ``session.json.orig-<n>``; its name."""
+    data = (session / layout.MANIFEST).read_bytes()
+    n = 1
+    while (session / f"{layout.MANIFEST}.orig-{n}").exists():
+        n += 1
+    name = f"{layout.MANIFEST}.orig-{n}"
+    disk.write_file_atomic(session / name, data)
+    disk.fsync_dir(session)
+    return name
 
 
 def _cut_torn_line(path: Path) -> bool:
@@ -308,30 +470,24 @@ def _frame_meta(png: bytes) -> dict | None:
 
 
 def repair_session(path: str | Path, disk: DiskIO | None = None) -> RepairReport:
-    """See the module docstring. Refuses a session that was closed cleanly."""
+    """See the module docstring; `plan_repair` says what it refuses."""
     session = Path(path)
     disk = disk or DiskIO()
+    plan = plan_repair(session)
     report = RepairReport(session)
-    try:
-        manifest: Manifest | None = read_manifest(session)
-    except SessionFormatError:
-        manifest = None
-    if manifest is not None and manifest.state == "complete":
-        raise SessionUsageError(f"{session}: complete (closed cleanly); nothing to repair")
-    if not (session / layout.FRAMES_CSV).exists():
-        raise SessionFormatError(f"{session / layout.FRAMES_CSV}: missing; not a session")
+    if plan.salvage is not None:
+        report.manifest_kept_as = _keep_original(session, disk)
+        report.manifest_left_out = [f"{item.where}: {item.why}" for item in plan.salvage.left_out]
+    if plan.manifest_only:
+        _restore_manifest(plan, report, disk)
+        return report
     for tmp in session.rglob(".*.tmp"):
         tmp.unlink()
         report.temp_files_removed += 1
     for name in _append_files(session):
         if _cut_torn_line(session / name):
             report.torn_lines_removed.append(name)
-    try:
-        records = read_frames_csv(session)
-        sync_rows = layout.read_sync_csv(session)
-        checksums = layout.read_checksums(session)
-    except (EndoscopeReplayError, SessionFormatError) as exc:
-        raise SessionFormatError(f"cannot repair: {exc}") from exc
+    records, checksums = plan.records, plan.checksums
     indexed = {r.index for r in records}
     last = records[-1].index if records else -1
     candidates = sorted(int(p.stem) for p in (session / "left").glob("[0-9]*.png")
@@ -364,16 +520,7 @@ def repair_session(path: str | Path, disk: DiskIO | None = None) -> RepairReport
                 new_checksums.append(layout.checksum_line(rel, len(blob), _sha(blob)))
         new_frames.append(meta)
         indexed.add(index)
-    # rows for frames indexed but without sync rows (a crash between the two appends)
-    sync_ids = {r.index for r in sync_rows}
-    missing_sync = []
-    for record in records:
-        if record.index not in sync_ids:
-            meta = _frame_meta((session / "left" / f"{record.index:06d}.png").read_bytes())
-            if meta is None:
-                raise SessionFormatError(f"{session}: frame {record.index} has no sync row and "
-                                         "its PNG carries no frame row")  # fmt: skip
-            missing_sync.append(meta)
+    missing_sync = plan.missing_sync
     for name, lines in (
         (layout.CHECKSUMS_CSV, new_checksums),
         (layout.SYNC_CSV, [_sync(m) for m in missing_sync]),
@@ -399,7 +546,7 @@ def repair_session(path: str | Path, disk: DiskIO | None = None) -> RepairReport
     report.sync_rows_added = len(missing_sync) + len(new_frames)
     report.checksums_added = len(new_checksums)
     _repair_gt_poses(session, {m["index"]: m for m in new_frames}, report, disk)
-    _rewrite_manifest(session, manifest, report, disk)
+    _rewrite_manifest(session, plan.base, report, disk)
     return report
 
 
@@ -456,13 +603,9 @@ def _sync(meta: dict) -> str:
     return layout.sync_line(meta["index"], meta["sync_t_ns"], meta["reason"], pose)
 
 
-def _rewrite_manifest(session: Path, manifest: Manifest | None, report: RepairReport,
-                      disk: DiskIO) -> None:  # fmt: skip
-    records = read_frames_csv(session)
-    rows = layout.read_sync_csv(session)
-    tum = "".join(layout.tum_line(r.t_ns, r.T_world_cam) for r in rows if r.T_world_cam is not None)
-    head = layout.POSES_TUM_HEADER + "\n"
-    disk.write_file_atomic(session / layout.POSES_TUM, (head + tum).encode())
+def _counts(session: Path, records: list[FrameRecord], rows: list[layout.SyncRow]
+            ) -> tuple[Counts, dict[str, int]]:  # fmt: skip
+    """The counts and the refusals by reason that the data on disk gives."""
     tracker = layout.read_tracker_csv(session)
     refused: dict[str, int] = {}
     for r in rows:
@@ -474,26 +617,69 @@ def _rewrite_manifest(session: Path, manifest: Manifest | None, report: RepairRe
                     poses=sum(r.T_world_cam is not None for r in rows),
                     dropped_frames=sum(r.dropped_before for r in records),
                     gt_frames=gt_frames)  # fmt: skip
-    base = manifest or Manifest(reason="the manifest was unreadable; rebuilt by repair")
-    files = {}
-    for name in _append_files(session):
-        data = (session / name).read_bytes()
-        files[name] = FileDigest(len(data), _sha(data))
-    now = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="milliseconds")
+    return counts, refused
+
+
+def _digest(path: Path) -> FileDigest:
+    data = path.read_bytes()
+    return FileDigest(len(data), _sha(data))
+
+
+def _utc_now() -> str:
+    return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="milliseconds")
+
+
+def _manifest_repair(report: RepairReport) -> dict[str, object]:
+    """The `repaired` entry about a rewritten damaged manifest (empty when it was sound)."""
+    if report.manifest_kept_as is None:
+        return {}
+    return {"manifest": {"original": report.manifest_kept_as,
+                         "left_out": report.manifest_left_out}}  # fmt: skip
+
+
+def _restore_manifest(plan: RepairPlan, report: RepairReport, disk: DiskIO) -> None:
+    """Rewrite the damaged manifest of a closed session from what was salvaged: the counts,
+    refusals and digests left out come from the data on disk (a digest that read is kept, so
+    that `check` still holds the data against it), an earlier repair's record is kept; the
+    data is not touched."""
+    assert plan.salvage is not None
+    session, base = plan.session, plan.salvage.manifest
+    left_out = {item.where for item in plan.salvage.left_out}
+    counts, refused = _counts(session, plan.records, plan.sync_rows)
+    files = {name: base.files.get(name) or _digest(session / name)
+             for name in _append_files(session)}  # fmt: skip
+    write_manifest(session, base.with_(
+        counts=base.counts if "counts" not in left_out else counts,
+        refused_poses=base.refused_poses if "refused_poses" not in left_out else refused,
+        files=files,
+        repaired={**(base.repaired or {}), "utc": _utc_now(), **_manifest_repair(report)},
+    ), disk)  # fmt: skip
+
+
+def _rewrite_manifest(session: Path, manifest: Manifest | None, report: RepairReport,
+                      disk: DiskIO) -> None:  # fmt: skip
+    records = read_frames_csv(session)
+    rows = layout.read_sync_csv(session)
+    tum = "".join(layout.tum_line(r.t_ns, r.T_world_cam) for r in rows if r.T_world_cam is not None)
+    head = layout.POSES_TUM_HEADER + "\n"
+    disk.write_file_atomic(session / layout.POSES_TUM, (head + tum).encode())
+    counts, refused = _counts(session, records, rows)
+    base = manifest or Manifest(reason=f"{layout.MANIFEST} was missing; rebuilt by repair")
+    files = {name: _digest(session / name) for name in _append_files(session)}
     reason = base.reason or "the recorder did not close (killed or crashed)"
-    repaired = {"utc": now, "frames_indexed": report.frames_indexed,
+    repaired = {"utc": _utc_now(), "frames_indexed": report.frames_indexed,
                 "sync_rows_added": report.sync_rows_added,
                 "checksums_added": report.checksums_added,
                 "torn_lines_removed": report.torn_lines_removed,
                 "temp_files_removed": report.temp_files_removed,
                 "gt_poses_added": report.gt_poses_added,
                 "gt_rows_dropped": report.gt_rows_dropped,
-                "stopped_at": report.stopped_at}  # fmt: skip
+                "stopped_at": report.stopped_at, **_manifest_repair(report)}  # fmt: skip
     gt_poses = 0
     if (session / layout.GT_POSES_TUM).exists():
         gt_poses = len(layout.match_gt_poses(session, rows).rows)
     gt = base.gt
-    if gt is None and (gt_frames or gt_poses):
+    if gt is None and (counts.gt_frames or gt_poses):
         gt = {"eyes": sorted(p.name for p in (session / "gt").iterdir() if p.is_dir()),
               "depth_units_per_mm": 256}  # fmt: skip
     if gt is not None and (session / layout.GT_POSES_TUM).exists():

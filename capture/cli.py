@@ -7,7 +7,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from arthromap.cli import command_group
+from arthromap.cli import command_group, number
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -47,10 +47,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "rerun with --images OUT/views) and calibrates as --images does.",
     )
     live.add_argument(
-        "--interval", type=float, default=0.5, metavar="S", help="seconds between candidates (0.5)"
+        "--interval",
+        type=number(float, least=0),
+        default=0.5,
+        metavar="S",
+        help="seconds between candidates (0.5)",
     )
     live.add_argument(
-        "--timeout", type=float, default=180.0, metavar="S", help="give up after (180 s)"
+        "--timeout",
+        type=number(float, above=0),
+        default=180.0,
+        metavar="S",
+        help="give up after (180 s)",
     )
     live.add_argument(
         "--format", choices=("MJPG", "YUYV"), default="MJPG", help="V4L2 pixel format (MJPG)"
@@ -61,7 +69,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         metavar="WxH",
         help="V4L2 frame size (default: 384x384 per eye device, 768x384 for one stereo device)",
     )
-    live.add_argument("--fps", type=float, default=25.0, help="camera frame rate (25)")
+    live.add_argument("--fps", type=number(float, above=0), default=25.0,
+                      help="camera frame rate (25)")  # fmt: skip
     live.add_argument(
         "--layout",
         choices=("side-by-side", "top-bottom"),
@@ -74,22 +83,23 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default="pinhole",
         help="lens model: 5 or 8 coefficients, or cv2.fisheye (pinhole)",
     )
-    stereo.add_argument("--rect-size", type=int, default=256, help="rectified size (256)")
+    stereo.add_argument("--rect-size", type=number(int, least=16), default=256,
+                        help="rectified size (256)")  # fmt: skip
     stereo.add_argument(
         "--alpha",
-        type=float,
+        type=number(float, least=0, most=1),
         default=0.0,
         help="rectification: 0 valid pixels only .. 1 all pixels (0)",
     )
     stereo.add_argument(
         "--max-view-error",
-        type=float,
+        type=number(float, above=0),
         metavar="PX",
         help="drop views above this RMS (default: 3x the median)",
     )
     stereo.add_argument(
         "--heldout",
-        type=int,
+        type=number(int, least=0),
         default=8,
         help="with --sim: extra views to check rectification on (8)",
     )
@@ -129,7 +139,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     handeye.add_argument(
         "--offset-ms",
-        type=float,
+        type=number(float),
         default=0.0,
         help="added to frame times before looking up the tracker (0)",
     )
@@ -148,7 +158,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="board config (.toml; default: the simulated 9x6 checkerboard)",
     )
     board.add_argument("--out", type=Path, required=True, metavar="PNG|PDF")
-    board.add_argument("--dpi", type=float, default=600.0, help="printer resolution (600)")
+    board.add_argument("--force", action="store_true", help="replace an existing --out file")
+    board.add_argument("--dpi", type=number(float, above=0, most=4800), default=600.0,
+                       help="printer resolution (600; at most 4800)")  # fmt: skip
     board.set_defaults(handler=_run_board)
 
 
@@ -166,9 +178,16 @@ def _common(parser: argparse.ArgumentParser, what: str) -> None:
         metavar="DIR",
         help=f"folder for the {what} files (must be new or empty)",
     )
-    parser.add_argument("--force", action="store_true", help="replace an existing --out")
     parser.add_argument(
-        "--views", type=int, default=30, help="views to render (--sim) or to capture (30)"
+        "--force",
+        action="store_true",
+        help="write into an existing --out, replacing only this command's earlier outputs",
+    )
+    parser.add_argument(
+        "--views",
+        type=number(int, least=1),
+        default=30,
+        help="views to render (--sim) or to capture (30)",
     )
     parser.add_argument("--seed", type=int, default=0, help="simulator seed (0)")
 
@@ -178,6 +197,8 @@ def _size(text: str) -> tuple[int, int]:
         width, height = (int(part) for part in text.lower().split("x"))
     except ValueError:
         raise argparse.ArgumentTypeError(f"must be WxH, e.g. 768x384, got {text!r}") from None
+    if width <= 0 or height <= 0:
+        raise argparse.ArgumentTypeError(f"{text!r}: width and height must be > 0")
     return width, height
 
 

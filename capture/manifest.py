@@ -4,7 +4,10 @@ The recorder rewrites it every few seconds and at the end (`write_manifest`: wri
 file, fsync, rename over the old one, fsync the folder), so a crash leaves either the previous
 or the new manifest, never a torn one. `read_manifest` accepts only what `Manifest.to_json`
 writes: any other input — not JSON, wrong types, unknown keys, a newer schema — is a
-`SessionFormatError` naming the file and the field.
+`SessionFormatError` naming the file and the field. `salvage_manifest` reads what it can of a
+damaged one, field by field (and digest by digest), for `arthromap dataset repair`: it says
+what it left out, and which of that a repair would lose (`Salvage.lost`: the fields that the
+data on disk cannot give back, `DERIVED_FIELDS` being those that it can).
 
 States::
 
@@ -19,6 +22,7 @@ from __future__ import annotations
 import json
 import math
 import os
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
@@ -30,6 +34,8 @@ from capture.session_errors import SessionFormatError
 SCHEMA = "arthromap.session"
 SCHEMA_VERSION = 1
 STATES = ("recording", "complete", "interrupted")
+# The fields `arthromap dataset repair` recomputes from the data on disk (or sets itself).
+DERIVED_FIELDS = frozenset({"state", "reason", "counts", "refused_poses", "files", "repaired"})
 
 
 @dataclass(frozen=True)
@@ -111,15 +117,69 @@ def read_manifest(session: Path) -> Manifest:
 
 
 def parse_manifest(text: str, path: Path | str = MANIFEST) -> Manifest:
+    return _Parser(str(path)).manifest(_json(text, path))
+
+
+def _json(text: str, path: Path | str) -> Any:
     try:
-        data = json.loads(text, parse_constant=_no_constant)
+        return json.loads(text, parse_constant=_no_constant)
     except (ValueError, RecursionError) as exc:
         raise SessionFormatError(f"{path}: not valid JSON ({exc})") from exc
-    return _Parser(str(path)).manifest(data)
 
 
 def _no_constant(name: str) -> Any:
     raise ValueError(f"{name} is not allowed")
+
+
+@dataclass(frozen=True)
+class LeftOut:
+    """A field (``files``) or entry (``files['x.csv']``) of a damaged manifest that
+    `salvage_manifest` could not read: `why`; `lost`: whether rewriting the manifest without it
+    loses what the data on disk cannot give back (an unknown key is not ours: not lost)."""
+
+    where: str
+    why: str
+    lost: bool
+
+
+@dataclass(frozen=True)
+class Salvage:
+    """What `salvage_manifest` read: `manifest` (defaults where a field was left out) and
+    `left_out`, in the file's order."""
+
+    manifest: Manifest
+    left_out: tuple[LeftOut, ...]
+
+    @property
+    def lost(self) -> tuple[LeftOut, ...]:
+        return tuple(item for item in self.left_out if item.lost)
+
+
+def salvage_manifest(text: str, path: Path | str = MANIFEST) -> Salvage:
+    """What can be read of a manifest that `parse_manifest` refuses (see `Salvage`). Nothing can
+    be, and this is a `SessionFormatError`, when the text is not a JSON object of this schema
+    and version: its fields might not mean what ours do."""
+    parser = _Parser(str(path))
+    top = parser.header(_json(text, path))
+    left_out = [LeftOut(key, "unknown key", lost=False) for key in top if key not in _FIELDS]
+    values: dict[str, Any] = {}
+    for name, read in parser.readers().items():
+        lost = name not in DERIVED_FIELDS
+        if name not in top:
+            left_out.append(LeftOut(name, "missing", lost))
+            continue
+        try:
+            if name in _DIGEST_FIELDS:
+                values[name] = parser.salvage_digests(top[name], name, left_out, lost)
+            else:
+                values[name] = read(top[name], name)
+        except SessionFormatError as exc:
+            left_out.append(LeftOut(name, parser.reason(exc), lost))
+    return Salvage(Manifest(**values), tuple(left_out))
+
+
+_FIELDS = frozenset(f.name for f in fields(Manifest))
+_DIGEST_FIELDS = ("calibration", "files")
 
 
 class _Parser:
@@ -128,6 +188,10 @@ class _Parser:
 
     def fail(self, where: str, message: str) -> SessionFormatError:
         return SessionFormatError(f"{self.path}: field {where}: {message}")
+
+    def reason(self, error: SessionFormatError) -> str:
+        """The message of one of our errors without the file name in front."""
+        return str(error).removeprefix(f"{self.path}: ")
 
     def table(self, value: Any, where: str) -> dict[str, Any]:
         if not isinstance(value, dict):
@@ -171,17 +235,29 @@ class _Parser:
             for i, item in enumerate(value):
                 self.plain(item, f"{where}[{i}]")
 
+    def digest(self, name: str, item: Any, where: str) -> FileDigest:
+        check_relative(Path(self.path), name, f"field {where}")
+        entry = self.table(item, f"{where}.{name}")
+        self.keys(entry, {"bytes", "sha256"}, f"{where}.{name}")
+        digest = self.str_(entry["sha256"], f"{where}.{name}.sha256")
+        assert digest is not None
+        if len(digest) != 64 or any(c not in "0123456789abcdef" for c in digest):
+            raise self.fail(f"{where}.{name}.sha256", f"not a sha256 digest: {digest!r:.70}")
+        return FileDigest(self.count(entry["bytes"], f"{where}.{name}.bytes"), digest)
+
     def digests(self, value: Any, where: str) -> dict[str, FileDigest]:
+        return {name: self.digest(name, item, where)
+                for name, item in self.table(value, where).items()}  # fmt: skip
+
+    def salvage_digests(self, value: Any, where: str, left_out: list[LeftOut],
+                        lost: bool) -> dict[str, FileDigest]:  # fmt: skip
+        """The entries of a digest table that read, each unreadable one in `left_out`."""
         out = {}
         for name, item in self.table(value, where).items():
-            check_relative(Path(self.path), name, f"field {where}")
-            entry = self.table(item, f"{where}.{name}")
-            self.keys(entry, {"bytes", "sha256"}, f"{where}.{name}")
-            digest = self.str_(entry["sha256"], f"{where}.{name}.sha256")
-            assert digest is not None
-            if len(digest) != 64 or any(c not in "0123456789abcdef" for c in digest):
-                raise self.fail(f"{where}.{name}.sha256", f"not a sha256 digest: {digest!r:.70}")
-            out[name] = FileDigest(self.count(entry["bytes"], f"{where}.{name}.bytes"), digest)
+            try:
+                out[name] = self.digest(name, item, where)
+            except SessionFormatError as exc:
+                left_out.append(LeftOut(f"{where}[{name!r:.60}]", self.reason(exc), lost))
         return out
 
     def keys(self, table: dict[str, Any], allowed: set[str], where: str) -> None:
@@ -192,44 +268,52 @@ class _Parser:
         if missing:
             raise self.fail(where, f"missing keys {missing}")
 
-    def manifest(self, data: Any) -> Manifest:
+    def state(self, value: Any, where: str) -> str:
+        state = self.str_(value, where)
+        if state not in STATES:
+            raise self.fail(where, f"expected one of {STATES}, got {state!r:.60}")
+        return state
+
+    def counts(self, value: Any, where: str) -> Counts:
+        table = self.table(value, where)
+        self.keys(table, {f.name for f in fields(Counts)}, where)
+        return Counts(**{k: self.count(v, f"{where}.{k}") for k, v in table.items()})
+
+    def refused(self, value: Any, where: str) -> dict[str, int]:
+        return {k: self.count(v, f"{where}.{k}") for k, v in self.table(value, where).items()}
+
+    def optional_table(self, value: Any, where: str) -> dict[str, Any] | None:
+        return None if value is None else self.json_table(value, where)
+
+    def optional_str(self, value: Any, where: str) -> str | None:
+        return self.str_(value, where, optional=True)
+
+    def optional_int(self, value: Any, where: str) -> int | None:
+        return self.int_(value, where, optional=True)
+
+    def readers(self) -> dict[str, Callable[[Any, str], Any]]:
+        """The reader of each field of `Manifest` but the schema's, by name."""
+        return {
+            "state": self.state, "reason": self.optional_str, "software": self.json_table,
+            "devices": self.json_table, "settings": self.json_table,
+            "calibration_source": self.optional_str, "calibration": self.digests,
+            "started_utc": self.optional_str, "stopped_utc": self.optional_str,
+            "t_start_ns": self.optional_int, "t_stop_ns": self.optional_int,
+            "counts": self.counts, "refused_poses": self.refused, "files": self.digests,
+            "image": self.json_table, "gt": self.optional_table, "repaired": self.optional_table,
+        }  # fmt: skip
+
+    def header(self, data: Any) -> dict[str, Any]:
+        """The top-level object, checked to be of this schema and version."""
         top = self.table(data, "(top level)")
         if top.get("schema") != SCHEMA:
             raise self.fail("schema", f"expected {SCHEMA!r}, got {top.get('schema')!r:.60}")
         version = self.int_(top.get("schema_version"), "schema_version")
         if version != SCHEMA_VERSION:
             raise self.fail("schema_version", f"this reader knows {SCHEMA_VERSION}, got {version}")
-        self.keys(top, {f.name for f in fields(Manifest)}, "(top level)")
-        state = self.str_(top["state"], "state")
-        if state not in STATES:
-            raise self.fail("state", f"expected one of {STATES}, got {state!r:.60}")
-        counts_table = self.table(top["counts"], "counts")
-        self.keys(counts_table, {f.name for f in fields(Counts)}, "counts")
-        counts = Counts(**{k: self.count(v, f"counts.{k}") for k, v in counts_table.items()})
-        refused = {
-            k: self.count(v, f"refused_poses.{k}")
-            for k, v in self.table(top["refused_poses"], "refused_poses").items()
-        }
-        gt = None if top["gt"] is None else self.json_table(top["gt"], "gt")
-        repaired = None if top["repaired"] is None else self.json_table(top["repaired"], "repaired")
-        return Manifest(
-            state=state,
-            reason=self.str_(top["reason"], "reason", optional=True),
-            software=self.json_table(top["software"], "software"),
-            devices=self.json_table(top["devices"], "devices"),
-            settings=self.json_table(top["settings"], "settings"),
-            calibration_source=self.str_(
-                top["calibration_source"], "calibration_source", optional=True
-            ),
-            calibration=self.digests(top["calibration"], "calibration"),
-            started_utc=self.str_(top["started_utc"], "started_utc", optional=True),
-            stopped_utc=self.str_(top["stopped_utc"], "stopped_utc", optional=True),
-            t_start_ns=self.int_(top["t_start_ns"], "t_start_ns", optional=True),
-            t_stop_ns=self.int_(top["t_stop_ns"], "t_stop_ns", optional=True),
-            counts=counts,
-            refused_poses=refused,
-            files=self.digests(top["files"], "files"),
-            image=self.json_table(top["image"], "image"),
-            gt=gt,
-            repaired=repaired,
-        )
+        return top
+
+    def manifest(self, data: Any) -> Manifest:
+        top = self.header(data)
+        self.keys(top, set(_FIELDS), "(top level)")
+        return Manifest(**{name: read(top[name], name) for name, read in self.readers().items()})

@@ -81,9 +81,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     info = dataset.add_parser("info", help="duration, frames, drops, pose coverage, motion")
     info.add_argument("session", type=Path)
     info.add_argument("--plot", type=Path, metavar="PNG", help="trajectory and steps figure")
+    info.add_argument("--force", action="store_true", help="replace the --plot file if it exists")
     info.add_argument("--json", action="store_true", help="print JSON")
     info.set_defaults(handler=_info)
-    repair = dataset.add_parser("repair", help="finish the index of an interrupted session")
+    repair = dataset.add_parser("repair", help="finish the index of an interrupted session, or "
+                                "rewrite a damaged session.json keeping what reads")  # fmt: skip
     repair.add_argument("session", type=Path)
     repair.set_defaults(handler=_repair)
     export = dataset.add_parser("export-tum", help="camera poses as a TUM file (for evo)")
@@ -162,8 +164,9 @@ def run_record(
 ) -> int:
     """`syscalls`: the kernel the ``--config`` cameras go through (tests pass a `FakeV4L2`);
     `make_rig`: builds the ``--sim`` rig from its config (tests pass a cheaper renderer).
-    Every option is checked before any device or file is touched: a bad value is one line on
-    stderr naming the option and the value, and exit status 2."""
+    Every option, and that ``--out`` is new or an empty folder, is checked before any device or
+    file is touched: a bad value is one line on stderr naming the option and the value, and
+    exit status 2."""
     from capture.errors import CaptureError
     from capture.rig_config import load_rig_config
     from capture.rig_record import record_devices, record_simulated, sim_rig_config
@@ -176,6 +179,10 @@ def run_record(
         overrides = sim_motion_overrides(args)
         if args.seconds is not None and not (math.isfinite(args.seconds) and args.seconds > 0):
             raise OptionError(f"--seconds {args.seconds!r}: must be a number > 0")
+        out = Path(args.out)
+        if out.is_symlink() or (out.exists() and (not out.is_dir() or any(out.iterdir()))):
+            raise OptionError(f"--out {out}: exists and is not an empty folder; a recording "
+                              "never overwrites")  # fmt: skip
     except OptionError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -207,10 +214,10 @@ def _check(args: argparse.Namespace) -> int:
     from capture.check import check_session
 
     report = check_session(args.session)
-    for note in report.notes:
-        print(f"note: {note}")
     for problem in report.problems:
         print(f"PROBLEM: {problem}")
+    for note in report.notes:  # the last says what `repair` can do about it
+        print(f"note: {note}")
     verdict = "OK" if report.ok else f"{len(report.problems)} problems"
     print(f"{args.session}: {report.frames} frames checked: {verdict}")
     return 0 if report.ok else 1
@@ -222,8 +229,10 @@ def _info(args: argparse.Namespace) -> int:
     from capture.session_errors import SessionError
 
     try:
+        if args.plot is not None:
+            _check_new_file(args.plot, args.force, ".png", "--plot")
         session = Session(args.session)
-    except SessionError as exc:
+    except (SessionError, OptionError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
     info = session_info(session)
@@ -242,6 +251,17 @@ def _info(args: argparse.Namespace) -> int:
     if args.plot:
         print(f"plot: {plot_session(session, args.plot)}")
     return 0
+
+
+def _check_new_file(path: Path, force: bool, suffix: str, option: str) -> None:
+    """An `OptionError` unless `path` may be written: named *`suffix`*, not a folder, and new
+    unless `force`."""
+    if path.suffix.lower() != suffix:
+        raise OptionError(f"{option} {path}: must be a {suffix} file")
+    if path.is_dir():
+        raise OptionError(f"{option} {path}: is a folder")
+    if path.exists() and not force:
+        raise OptionError(f"{option} {path}: exists (use --force to replace it)")
 
 
 def _repair(args: argparse.Namespace) -> int:
@@ -273,8 +293,14 @@ def _export_tum(args: argparse.Namespace) -> int:
 
 
 def _truth_calibration(args: argparse.Namespace) -> int:
-    from capture.calib_files import write_rig_truth
+    from capture.calib_files import check_new_folder, write_rig_truth
+    from capture.session_errors import SessionError
     from hw.sim.rig import SimulatedRig
 
-    print(write_rig_truth(args.out, SimulatedRig().truth))
+    try:
+        check_new_folder(args.out)  # before building the rig
+        print(write_rig_truth(args.out, SimulatedRig().truth))
+    except SessionError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
     return 0

@@ -2,7 +2,8 @@
 
 Each `run_*` takes the parsed arguments, prints a one-line summary on stdout and returns the
 exit status; a `CalibrationError` becomes ``error: <what to fix>`` on stderr and status 1, with
-nothing written (outputs go through `atomic_output_dir`).
+nothing written (outputs go through `atomic_output_dir`). The outputs are checked before any
+image is read or rendered and before any device is opened.
 """
 
 from __future__ import annotations
@@ -18,8 +19,10 @@ import numpy as np
 
 from capture.calibration.detect import Detection, Detector
 from capture.calibration.files import (
+    Output,
     atomic_output_dir,
     check_output_dir,
+    is_within,
     read_stereo_yaml,
     write_camera_infos,
     write_handeye_yaml,
@@ -52,6 +55,20 @@ from hw.endoscope.syscalls import Syscalls
 from hw.sim.camera import StereoRig, arthroscope_rig
 
 DEFAULT_BOARD = EXAMPLE_DIR / "checkerboard_9x6_1.5mm.toml"
+# What each command writes into --out (the marks: `Output`; summary.txt is written by both).
+STEREO_OUTPUTS = (
+    Output("stereo.yaml", mark="rect_width"),
+    Output("left.yaml", mark="camera_name: arthroscope_left"),
+    Output("right.yaml", mark="camera_name: arthroscope_right"),
+    Output("views.csv", mark="view,used,"),
+    Output("report.png"),
+    Output("summary.txt", mark="stereo ("),
+)
+LIVE_VIEWS = Output("views", holds=("left*.png", "right*.png", "frames.csv"))
+HANDEYE_OUTPUTS = (
+    Output("handeye.yaml", mark="T_world_board"),
+    Output("summary.txt", mark="hand-eye ("),
+)
 
 
 def _fail(error: CalibrationError) -> int:
@@ -171,9 +188,27 @@ def save_sim_folder(folder: Path, session: SimSession, handle: str = "0A") -> No
             )
 
 
+def _check_save_views(args: argparse.Namespace) -> None:
+    """``--save-views``: only with ``--sim``, a new or empty folder apart from ``--out``."""
+    if args.save_views is None:
+        return
+    folder, out = Path(args.save_views), Path(args.out)
+    if not args.sim:
+        raise CalibrationError(f"--save-views {folder}: only with --sim (the rendered views)")
+    if is_within(out, folder) or is_within(folder, out):
+        raise CalibrationError(f"--save-views {folder}: must be a folder apart from --out {out}")
+    if folder.is_symlink() or (folder.exists() and (not folder.is_dir() or any(folder.iterdir()))):
+        raise CalibrationError(f"--save-views {folder}: must be a new or empty folder")
+
+
 def run_stereo(args: argparse.Namespace, syscalls: Syscalls | None = None) -> int:
     """`syscalls`: the kernel that ``--device`` goes through (tests pass a `FakeV4L2`)."""
+    live_capture = bool(args.device) or args.sim_live
+    outputs = STEREO_OUTPUTS + ((LIVE_VIEWS,) if live_capture else ())
+    inputs = (args.images, args.board)
     try:
+        check_output_dir(Path(args.out), args.force, outputs, inputs)  # before any work
+        _check_save_views(args)
         board = load_board(args.board or DEFAULT_BOARD)
         session: SimSession | None = None
         live: LiveCapture | None = None
@@ -188,7 +223,6 @@ def run_stereo(args: argparse.Namespace, syscalls: Syscalls | None = None) -> in
         else:
             if args.device and args.board is None:
                 raise CalibrationError("--device needs --board CONFIG (the printed board)")
-            check_output_dir(Path(args.out), args.force)  # before the capture, not after it
             rig = arthroscope_rig() if args.sim_live else None
             source = live_source(args, board, syscalls, rig)
             live = capture_views(source, Detector(board), args.views, args.interval, args.timeout)
@@ -212,7 +246,7 @@ def run_stereo(args: argparse.Namespace, syscalls: Syscalls | None = None) -> in
         if rig is not None:
             summary += "; " + truth_summary(rig, outcome.calibration)
         example = next((p for p in (heldout or pairs)), pairs[0])
-        with atomic_output_dir(args.out, args.force) as tmp:
+        with atomic_output_dir(args.out, args.force, outputs, inputs) as tmp:
             write_stereo_yaml(tmp / "stereo.yaml", outcome.calibration, outcome.rectification)
             raw = rectify(outcome.calibration, outcome.calibration.image_size, args.alpha)
             write_camera_infos(tmp, outcome.calibration, raw)
@@ -252,10 +286,15 @@ def handeye_views(
 
 
 def run_handeye(args: argparse.Namespace) -> int:
+    inputs = (args.images, args.board, args.tracker, args.stereo)
     try:
+        check_output_dir(Path(args.out), args.force, HANDEYE_OUTPUTS, inputs)  # before any work
         board = load_board(args.board or DEFAULT_BOARD)
         session = None
+        stereo = None
         if args.sim:
+            if args.stereo:  # read before the views are rendered
+                stereo, _ = read_stereo_yaml(args.stereo)
             session = simulate(board, args.views, 0, args.seed)
             pairs = session.pairs
             poses: list[np.ndarray | None] = list(session.T_world_sensor)
@@ -274,10 +313,9 @@ def run_handeye(args: argparse.Namespace) -> int:
             log = read_tracker_log(args.tracker, args.handle)
             offset_ns = round(args.offset_ms * 1e6)
             poses = [log.pose_at(int(p.t_ns) + offset_ns) for p in pairs]  # type: ignore[arg-type]
-        if args.stereo:
-            calibration, _ = read_stereo_yaml(args.stereo)
-        else:  # --sim without a stereo file: calibrate from the same views first
-            calibration = stereo_from_pairs(pairs, board).calibration
+            stereo, _ = read_stereo_yaml(args.stereo)
+        # --sim without a stereo file: calibrate from the same views first
+        calibration = stereo or stereo_from_pairs(pairs, board).calibration
         views, skipped = handeye_views(pairs, poses, board)
         result = calibrate_hand_eye(
             views, calibration.K1, calibration.D1, args.method, calibration.model == "fisheye"
@@ -285,7 +323,7 @@ def run_handeye(args: argparse.Namespace) -> int:
         summary = result.summary() + f", {len(skipped)} pairs skipped"
         if session is not None:
             summary += "; " + handeye_truth(session, result)
-        with atomic_output_dir(args.out, args.force) as tmp:
+        with atomic_output_dir(args.out, args.force, HANDEYE_OUTPUTS, inputs) as tmp:
             write_handeye_yaml(tmp / "handeye.yaml", result)
             (tmp / "summary.txt").write_text(summary + "\n")
     except CalibrationError as error:
@@ -310,6 +348,10 @@ def run_board(args: argparse.Namespace) -> int:
         if writer is None:
             raise CalibrationError(f"{out}: the board is written as PNG or PDF; name it *.png "
                                    "or *.pdf")  # fmt: skip
+        if out.is_dir():
+            raise CalibrationError(f"--out {out}: is a folder; name the board's file")
+        if out.exists() and not args.force:
+            raise CalibrationError(f"--out {out}: exists (use --force to replace it)")
         image = board_image(board, args.dpi)
         out.parent.mkdir(parents=True, exist_ok=True)
         tmp = out.with_name(f".{out.name}.tmp")

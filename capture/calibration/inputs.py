@@ -22,6 +22,8 @@ from capture.calibration.detect import Detection, Detector, Rejection, ViewFilte
 from capture.errors import CalibrationError
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+_JPEG_START, _JPEG_END = b"\xff\xd8", b"\xff\xd9"  # SOI, EOI (some encoders pad with zeros)
+_PNG_START, _PNG_END = b"\x89PNG\r\n\x1a\n", b"IEND\xae\x42\x60\x82"  # signature, IEND + CRC
 TRACKER_COLUMNS = (
     "handle",
     "t_ns",
@@ -109,7 +111,18 @@ def find_image_pairs(folder: str | Path) -> list[tuple[str, Path, Path]]:
 
 
 def read_image(path: Path) -> np.ndarray:
-    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    """The image at `path` (uint8 BGR), decoded whole: a file that does not end where its
+    format says an image ends (a JPEG without its end-of-image marker, a PNG without IEND) is
+    refused by name before the decoder sees it, rather than decoded as what was left of it."""
+    try:
+        data = path.read_bytes()
+    except OSError as error:
+        raise CalibrationError(f"{path}: cannot read ({error.strerror})") from error
+    if data.startswith(_JPEG_START) and not data.rstrip(b"\0").endswith(_JPEG_END):
+        raise CalibrationError(f"{path}: truncated JPEG (no end-of-image marker)")
+    if data.startswith(_PNG_START) and not data.endswith(_PNG_END):
+        raise CalibrationError(f"{path}: truncated PNG (no IEND chunk at the end)")
+    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
     if image is None:
         raise CalibrationError(f"{path}: unreadable image (not a PNG/JPEG, or truncated)")
     return image

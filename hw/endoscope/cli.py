@@ -9,6 +9,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from arthromap.cli import number
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     camera = subparsers.add_parser(
@@ -41,19 +43,23 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--format", choices=("MJPG", "YUYV"), default="MJPG", help="V4L2 pixel format"
     )
     preview.add_argument(
-        "--size", default=None, metavar="WxH",
+        "--size", type=_size, default=None, metavar="WxH",
         help="V4L2 frame size (default: 384x384 per eye device, 768x384 for one stereo device)",
     )  # fmt: skip
-    preview.add_argument("--fps", type=float, default=25.0, help="V4L2 frame rate")
+    preview.add_argument("--fps", type=number(float, above=0), default=25.0,
+                         help="V4L2 frame rate")  # fmt: skip
     preview.add_argument(
         "--layout", choices=("side-by-side", "top-bottom"), default="side-by-side",
         help="how one stereo device packs the eyes",
     )  # fmt: skip
     preview.add_argument(
-        "--skip", type=int, default=0, help="frames to discard first (exposure settling)"
-    )
-    preview.add_argument("--timeout", type=float, default=5.0, help="seconds to wait per frame")
+        "--skip", type=number(int, least=0), default=0,
+        help="frames to discard first (exposure settling)",
+    )  # fmt: skip
+    preview.add_argument("--timeout", type=number(float, above=0), default=5.0,
+                         help="seconds to wait per frame")  # fmt: skip
     preview.add_argument("--out", required=True, metavar="PNG", help="where to write the image")
+    preview.add_argument("--force", action="store_true", help="replace --out if it exists")
     preview.set_defaults(handler=_preview)
     camera.set_defaults(handler=lambda args: _help(camera))
 
@@ -82,19 +88,23 @@ def _list(args: argparse.Namespace) -> int:
     return 0
 
 
-def _parse_size(text: str) -> tuple[int, int]:
+def _size(text: str) -> tuple[int, int]:
+    """``--size WxH``: two positive integers."""
     try:
         width, height = (int(part) for part in text.lower().split("x"))
     except ValueError:
-        raise SystemExit(f"arthromap camera preview: --size must be WxH, got {text!r}") from None
+        raise argparse.ArgumentTypeError(f"{text!r}: must be WxH, e.g. 768x384") from None
+    if width <= 0 or height <= 0:
+        raise argparse.ArgumentTypeError(f"{text!r}: width and height must be > 0")
     return width, height
 
 
 def _preview(args: argparse.Namespace) -> int:
     from hw.endoscope.errors import EndoscopeError
-    from hw.endoscope.preview import save_preview
+    from hw.endoscope.preview import check_preview_path, save_preview
 
     try:
+        check_preview_path(args.out, args.force)  # before any device is opened
         if args.sim:
             from hw.endoscope.sim import SimulatedEndoscope
 
@@ -105,13 +115,14 @@ def _preview(args: argparse.Namespace) -> int:
             from hw.endoscope.v4l2 import CaptureFormat, V4L2StereoSource
 
             if len(args.device) > 2:
-                print("arthromap camera preview: at most two --device", file=sys.stderr)
+                print(f"arthromap camera preview: at most two --device, got "
+                      f"{len(args.device)}", file=sys.stderr)  # fmt: skip
                 return 2
             single = len(args.device) == 1
             default = (768, 384) if single and args.layout == "side-by-side" else (384, 384)
             if single and args.layout == "top-bottom":
                 default = (384, 768)
-            width, height = _parse_size(args.size) if args.size else default
+            width, height = args.size or default
             fmt = CaptureFormat(args.format, width, height, args.fps)
             right = None if single else args.device[1]
             source = V4L2StereoSource(args.device[0], right, fmt=fmt, layout=args.layout)
@@ -119,7 +130,7 @@ def _preview(args: argparse.Namespace) -> int:
             for _ in range(args.skip):
                 source.read(args.timeout)
             frame = source.read(args.timeout)
-        save_preview(frame, args.out)
+        save_preview(frame, args.out, args.force)
     except EndoscopeError as exc:
         print(f"arthromap camera preview: {exc}", file=sys.stderr)
         return 1

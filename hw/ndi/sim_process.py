@@ -67,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         conn.send(("booted", None))  # imports done: the parent may fix the power-up time now
         name, args = conn.recv()
-    except EOFError:
+    except (EOFError, ConnectionError):  # the parent is gone (a reset or broken socket if killed)
         return 0
     if name != "serve":
         raise SystemExit(f"hw.ndi.sim_process: expected 'serve' first, got {name!r}")
@@ -83,16 +83,17 @@ def _serve(conn: Connection, config: ModelConfig, faults: FaultRates, seed: int,
         aurora.start()
         conn.send(("ready", (aurora.path, aurora.control_path)))
         while True:
-            try:
-                name, args = conn.recv()
-            except EOFError:  # the parent is gone
-                return
+            name, args = conn.recv()
             if name == "stop":
                 return
             try:
-                conn.send(("ok", _answer(aurora, name, args)))
+                reply = ("ok", _answer(aurora, name, args))
             except Exception as error:  # the caller's mistake, raised on its side
-                conn.send(("error", error))
+                reply = ("error", error)
+            conn.send(reply)
+    except (EOFError, ConnectionError):
+        # The parent is gone: end of file, or a reset socket when it died with a reply unread.
+        return
     finally:
         aurora.stop()
 

@@ -175,8 +175,9 @@ def test_existing_output_is_kept_unless_forced(tmp_path, sim_folder, capsys):
     folder = _folder(tmp_path, sim_folder, 7)
     _fails(capsys, _stereo(folder, out), "already exists and is not empty (use --force")
     assert (out / "keep.txt").exists()
+    # --force replaces only what the command writes: the user's file stays
     assert main([*_stereo(folder, out), "--force"]) == 0
-    assert (out / "stereo.yaml").exists() and not (out / "keep.txt").exists()
+    assert (out / "stereo.yaml").exists() and (out / "keep.txt").read_text() == "x"
 
 
 def test_handeye_needs_times_and_a_matching_tracker(tmp_path, sim_folder, capsys):
