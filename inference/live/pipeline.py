@@ -261,6 +261,7 @@ class LivePipeline:
         self._fuser_skipped: dict[str, list[int]] = {}
         self._chain: np.ndarray | None = None  # the network pose chain's current pose
         self._truth: Any = None  # the simulator's true surface, to score chunks as they close
+        self._last_sensor_sample = time.monotonic()  # for the status line: a silent tracker
         self._scores = PooledScores()
 
     def stop(self) -> None:
@@ -408,7 +409,7 @@ class LivePipeline:
                     self.counters["longest_tracker_gap_s"] = max(
                         self.counters["longest_tracker_gap_s"], gap
                     )
-                    last_sample = now
+                    last_sample = self._last_sensor_sample = now
                 self._count_sample(item)
                 for output in self.outputs:
                     output.on_sample(item)
@@ -700,11 +701,15 @@ class LivePipeline:
         p50, p95 = np.percentile(latency, [50, 95]) if latency else (0.0, 0.0)
         drops = " ".join(f"{k} {v}" for k, v in sorted(dropped.items()) if v) or "none"
         f = self._fusion_state
+        silent_s = time.monotonic() - self._last_sensor_sample
+        refused = sum(c["refused_by_sync"].values())
+        trouble = (f" | no pose: {refused} frames" if refused else "") + (
+            f" | TRACKER SILENT {silent_s:.1f} s" if silent_s > 0.5 else "")  # fmt: skip
         return (f"live {t_s:5.1f} s | in {in_fps:4.1f} fps | out {out_fps:4.1f} fps | "
                 f"{stages} ms | latency p50 {p50:.0f} p95 {p95:.0f} ms | dropped {drops} | "
                 f"blocks {f['blocks']}/{f['capacity']} | chunk {f['chunk']} "
                 f"({f['frames_in_chunk']}/{self.config.policy.max_frames}) | "
-                f"{c['chunks']} written")  # fmt: skip
+                f"{c['chunks']} written{trouble}")  # fmt: skip
 
 
 def _put_nowait_dropping(q: queue.Queue[Any], item: Any) -> None:
