@@ -8,7 +8,17 @@ sessions recorded before the true poses were kept have none). A session that was
 (state `recording`) or was interrupted is not a problem by itself (it is noted): its indexed
 frames must still all be good, and gt/poses.tum rows past them (a killed recorder) are noted.
 When something is wrong or unfinished, its last note says what `repair` would do, or why it
-would refuse: both come from `plan_repair`, so that the advice and the tool agree.
+would refuse: both come from `plan_repair`, so that the advice and the tool agree. A recording
+that a signal stopped before its planned end is complete (noted, with its planned and recorded
+frames). A symbolic link in the session that leads outside it (`links_outside`) is a problem
+naming the link and its target: repair refuses to write through one, and the exports
+(`check_export`) refuse to follow one, as they refuse a manifest path that leaves the folder.
+
+`check_export` is what both exports (``dataset export-tum``, ``export-bag``) ask first: a
+session whose recorder did not finish its index (state `recording`: killed, or still being
+recorded; `interrupted` and not repaired) is refused until `repair` has finished it, unless the
+caller allows it (``--allow-interrupted``); what an export of an unfinished or stopped session
+then carries is a note saying so.
 
 `repair_session` rebuilds what a crash can leave unfinished, from the data on disk: torn last
 lines are cut, complete frames that never got their index row are indexed from the row each
@@ -42,6 +52,7 @@ import numpy as np
 
 from capture import layout
 from capture.diskio import DiskIO
+from capture.layout import FrameRecord, read_frames_csv
 from capture.manifest import (
     Counts,
     FileDigest,
@@ -51,9 +62,8 @@ from capture.manifest import (
     salvage_manifest,
     write_manifest,
 )
+from capture.session import recording_stop
 from capture.session_errors import SessionError, SessionFormatError, SessionUsageError
-from hw.endoscope.errors import EndoscopeReplayError
-from hw.endoscope.replay import FrameRecord, read_frames_csv
 
 APPEND_FILES = (layout.FRAMES_CSV, layout.SYNC_CSV, layout.POSES_TUM, layout.TRACKER_CSV,
                 layout.CHECKSUMS_CSV)  # fmt: skip
@@ -81,6 +91,68 @@ def _sha(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
 
 
+def links_outside(session: str | Path) -> list[tuple[Path, Path]]:
+    """Every symbolic link in the folder `session` (a file's or a folder's, never followed)
+    that leads outside it, with where it leads (resolved, a dangling link's too), in path order.
+    """
+    root = Path(os.path.realpath(session))
+    found = []
+    folders = [Path(session)] if Path(session).is_dir() else []
+    while folders:
+        with os.scandir(folders.pop()) as entries:
+            for entry in entries:
+                if entry.is_symlink():
+                    target = Path(os.path.realpath(entry.path))
+                    if not target.is_relative_to(root):
+                        found.append((Path(entry.path), target))
+                elif entry.is_dir():
+                    folders.append(Path(entry.path))
+    return sorted(found)
+
+
+def _link_outside(link: Path, target: Path) -> str:
+    return f"{link}: a symbolic link to {target}, outside the session"
+
+
+def session_note(session: Path, manifest: Manifest) -> str | None:
+    """How the recording of `manifest` ended, when not by running its course: the state and
+    reason of an unfinished one, or how a signal stopped it early; None for a complete one (a
+    `SessionFormatError` when its ``settings.stopped`` does not read)."""
+    if manifest.state == "recording":
+        return "state recording (the recorder did not close: killed, or still recording)"
+    if manifest.state != "complete":
+        reason = f" ({manifest.reason})" if manifest.reason else ""
+        return f"{manifest.state}{reason}" + (", repaired" if manifest.repaired else "")
+    stop = recording_stop(manifest, session)
+    return stop.describe() if stop is not None and stop.early else None
+
+
+def check_export(session: str | Path, manifest: Manifest, *, allow_interrupted: bool) -> str | None:
+    """What an export of the session (read with `manifest`) says about how its recording
+    ended (`session_note`); a `SessionUsageError` when its recorder did not finish the index
+    and no repair has since (state `recording`, or `interrupted` and not repaired), unless
+    `allow_interrupted`. Call `refuse_links_outside` before reading the session."""
+    session = Path(session)
+    note = session_note(session, manifest)
+    unfinished = manifest.state != "complete" and not manifest.repaired
+    if unfinished and not allow_interrupted:
+        raise SessionUsageError(
+            f"{session}: {note}, not repaired: its index may lack frames that are on disk; run "
+            f"`arthromap dataset repair {session}` first, or pass --allow-interrupted to export "
+            "what is indexed"
+        )
+    return note
+
+
+def refuse_links_outside(session: str | Path) -> None:
+    """A `SessionFormatError` naming the first symbolic link of `session` that leads outside
+    it (`links_outside`): an export never follows one."""
+    links = links_outside(session)
+    if links:
+        raise SessionFormatError(f"{_link_outside(*links[0])}; an export never follows one "
+                                 "(copy what it points to into the session instead)")  # fmt: skip
+
+
 def check_session(path: str | Path) -> CheckReport:
     session = Path(path)
     report = CheckReport(session)
@@ -88,20 +160,26 @@ def check_session(path: str | Path) -> CheckReport:
     if not session.is_dir():
         problem(f"{session}: not a folder")
         return report
+    for link, target in links_outside(session):
+        problem(_link_outside(link, target))
     manifest: Manifest | None = None
     try:
         manifest = read_manifest(session)
     except SessionFormatError as exc:
         problem(str(exc))
     unfinished = manifest is not None and manifest.state == "recording"
-    if manifest is not None and manifest.state != "complete":
-        note(f"{session}: state {manifest.state}"
-             + (f" ({manifest.reason})" if manifest.reason else "")
-             + ("; the recorder did not close" if unfinished else ""))  # fmt: skip
+    if manifest is not None:
+        try:
+            ended = session_note(session, manifest)
+        except SessionFormatError as exc:
+            problem(str(exc))
+        else:
+            if ended is not None:
+                note(f"{session}: {ended}")
     complete = manifest is not None and (manifest.state == "complete" or bool(manifest.repaired))
     try:
         indexed_records: list[FrameRecord] | None = read_frames_csv(session)
-    except EndoscopeReplayError as exc:
+    except SessionFormatError as exc:
         problem(str(exc))
         indexed_records = None  # what follows from it is left unchecked, not reported as wrong
     records = indexed_records or []
@@ -374,6 +452,12 @@ def plan_repair(path: str | Path) -> RepairPlan:
     """Read what `repair_session` needs, writing nothing; a `SessionUsageError` or
     `SessionFormatError` saying why a repair would refuse (see the module docstring)."""
     session = Path(path)
+    links = links_outside(session)
+    if links:
+        raise SessionUsageError(
+            f"cannot repair: {_link_outside(*links[0])}; repair never writes through one "
+            "(copy what it points to into the session instead)"
+        )
     manifest: Manifest | None = None
     salvage: Salvage | None = None
     try:
@@ -396,7 +480,7 @@ def plan_repair(path: str | Path) -> RepairPlan:
         layout.read_tracker_csv(session)
         if (session / layout.GT_POSES_TUM).exists():
             layout.match_gt_poses(session, sync_rows)
-    except (EndoscopeReplayError, SessionFormatError) as exc:
+    except SessionFormatError as exc:
         raise SessionFormatError(
             f"cannot repair: {exc} (repair mends only what a crash "
             "leaves: torn last lines, frames not indexed yet)"

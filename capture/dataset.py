@@ -39,8 +39,6 @@ from capture import layout
 from capture.calib_files import RECT_SIZE, RemapRectifier, StereoRectifier, load_calibration
 from capture.manifest import Manifest, read_manifest
 from capture.session_errors import SessionFormatError, SessionUsageError
-from hw.endoscope.errors import EndoscopeReplayError
-from hw.endoscope.replay import FrameRecord, read_frames_csv
 
 
 def read_image(path: Path, flags: int = cv2.IMREAD_UNCHANGED) -> np.ndarray:
@@ -63,10 +61,7 @@ class Session:
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
         self.manifest: Manifest = read_manifest(self.path)
-        try:
-            self.frames: list[FrameRecord] = read_frames_csv(self.path)
-        except EndoscopeReplayError as exc:
-            raise SessionFormatError(str(exc)) from exc
+        self.frames: list[layout.FrameRecord] = layout.read_frames_csv(self.path)
         sync_rows = layout.read_sync_csv(self.path)
         sync = {row.index: row for row in sync_rows}
         n = len(self.frames)
@@ -96,7 +91,8 @@ class Session:
         return len(self.frames)
 
     def image(self, row: int, eye: str) -> np.ndarray:
-        return read_image(layout.image_path(self.path, eye, self.frames[row].index))
+        """The raw frame of `row` (uint8 BGR)."""
+        return layout.read_frame_image(self.path, eye, self.frames[row].index)
 
     def gt_depth_mm(self, row: int, eye: str = "left") -> np.ndarray | None:
         path = layout.gt_path(self.path, eye, "depth", self.frames[row].index)

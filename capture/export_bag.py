@@ -27,7 +27,10 @@ image size (``R`` = R1/R2, ``P`` = P1/P2 from `capture.calibration.rectify`).
 
 The bag is rosbag2 format version 9 (ROS 2 Jazzy and later) with the Jazzy message
 definitions. The writer never overwrites: an existing `out_dir` is refused, and a failed export
-removes the folder it created.
+removes the folder it created. It never reads through a symbolic link that leads out of the
+session, and refuses a session whose recorder did not finish its index until it is repaired
+(`capture.check.check_export`); the summary says how the recording ended when it did not run
+its course.
 """
 
 from __future__ import annotations
@@ -42,6 +45,7 @@ from typing import Any
 import numpy as np
 
 from capture import layout
+from capture.check import check_export, refuse_links_outside
 from capture.dataset import Session
 from capture.session_errors import SessionExistsError, SessionFormatError, SessionUsageError
 
@@ -66,10 +70,12 @@ class BagSummary:
     path: Path
     storage: str
     counts: dict[str, int]
+    note: str | None = None  # how the recording ended, when it did not run its course
 
     def summary(self) -> str:
         total = sum(self.counts.values())
-        lines = [f"{self.path}: {total} messages ({self.storage})"]
+        note = f"; the session: {self.note}" if self.note else ""
+        lines = [f"{self.path}: {total} messages ({self.storage}{note})"]
         lines += [f"  {topic}: {n}" for topic, n in sorted(self.counts.items())]
         return "\n".join(lines)
 
@@ -187,8 +193,9 @@ def _tracker_events(tracker: layout.TrackerLog) -> Iterator[tuple[int, int, int,
 
 
 def export_ros2_bag(
-    session_dir: str | Path, out_dir: str | Path, storage: str = "mcap"
-) -> BagSummary:
+    session_dir: str | Path, out_dir: str | Path, storage: str = "mcap", *,
+    allow_interrupted: bool = False,
+) -> BagSummary:  # fmt: skip
     """Write the session at `session_dir` as a new ROS 2 bag folder `out_dir` (`storage`: mcap or
     sqlite3): stereo images, per-eye CameraInfo, the camera pose ``T_world_cam`` of every frame
     with a pose and every valid raw tracker sample, all as described in the module docstring.
@@ -197,7 +204,9 @@ def export_ros2_bag(
     message's position is ``T_world_cam[:3, 3] / 1000``.
 
     Raises `SessionExistsError` if `out_dir` exists (never overwrites), `SessionUsageError` for
-    an unknown storage, `SessionFormatError` for an unreadable session.
+    an unknown storage or a session whose recorder did not finish its index (unless
+    `allow_interrupted`), `SessionFormatError` for an unreadable session or one with a symbolic
+    link that leads out of it.
     """
     from rosbags.rosbag2 import StoragePlugin, Writer
 
@@ -206,7 +215,9 @@ def export_ros2_bag(
     out = Path(out_dir)
     if out.exists() or out.is_symlink():
         raise SessionExistsError(f"{out} exists already; a bag export never overwrites")
+    refuse_links_outside(session_dir)
     session = Session(session_dir)
+    note = check_export(session.path, session.manifest, allow_interrupted=allow_interrupted)
     infos = camera_infos(session.calibration())
     tracker = layout.read_tracker_csv(session.path)
 
@@ -249,4 +260,4 @@ def export_ros2_bag(
         writer.abort()
         shutil.rmtree(out, ignore_errors=True)
         raise
-    return BagSummary(out, storage, counts)
+    return BagSummary(out, storage, counts, note)

@@ -12,6 +12,7 @@ from pathlib import Path
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     from arthromap.cli import command_group
+    from capture.record_cli import add_allow_interrupted
 
     dataset = command_group(subparsers, "dataset", "check, summarise, repair recorded sessions")
     bag = dataset.add_parser(
@@ -23,6 +24,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     bag.add_argument("--out", type=Path, required=True, help="new bag folder")
     bag.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap",
                      help="rosbag2 storage plugin (mcap)")  # fmt: skip
+    add_allow_interrupted(bag)
     bag.set_defaults(handler=_export_bag)
 
 
@@ -31,7 +33,9 @@ def _export_bag(args: argparse.Namespace) -> int:
     from capture.session_errors import SessionError
 
     try:
-        print(export_ros2_bag(args.session, args.out, args.storage).summary())
+        summary = export_ros2_bag(args.session, args.out, args.storage,
+                                  allow_interrupted=args.allow_interrupted)  # fmt: skip
+        print(summary.summary())
     except SessionError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1

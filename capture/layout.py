@@ -1,18 +1,21 @@
-"""The recorded session's files, their row formats and strict readers (DESIGN.md §6).
+"""The recorded session's index files, their row formats and strict readers (DESIGN.md §6):
+the one module that defines, writes (a row at a time) and reads each of them.
 
 ::
 
     <session>/
       session.json      manifest (capture.manifest), replaced atomically
       calibration/      the calibration in use, copied (stereo YAML, hand-eye, time offset)
-      frames.csv        index,t_ns,t_device_ns,sequence,dropped_before    (hw.endoscope.replay)
+      frames.csv        index,t_ns,t_device_ns,sequence,dropped_before: each frame's host receipt
+                        time, the device's timestamp and sequence number, the drops before it
       left/NNNNNN.png   right/NNNNNN.png     raw BGR frames, lossless; each PNG carries its own
                         frame row in a tEXt chunk, so that `repair` can re-index it
       sync.csv          index,t_ns,reason,tx_mm,ty_mm,tz_mm,qx,qy,qz,qw — the synchronised
                         T_world_cam of each frame at its common-clock time t_ns; empty pose
                         fields when refused, `reason` says why (sync.interpolate.Refusal)
       poses.tum         the OK rows of sync.csv as TUM: t_s tx ty tz qx qy qz qw (mm)
-      tracker.csv       every raw tracker sample (columns of hw.ndi.console.CSV_COLUMNS)
+      tracker.csv       every raw tracker sample, as received: the rows of hw.ndi.sample_csv,
+                        which `arthromap tracker --csv` writes too
       checksums.csv     path,bytes,sha256 of every image written (appended before its index row)
       gt/<eye>/depth/NNNNNN.png  (uint16, `depth_units_per_mm` in the manifest; 0 = invalid)
       gt/<eye>/labels/NNNNNN.png (uint8 classes)
@@ -45,16 +48,16 @@ import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from capture.session_errors import SessionFormatError
-from hw.endoscope.replay import COLUMNS as FRAME_COLUMNS
-from hw.endoscope.replay import FRAMES_CSV, image_path
-from hw.ndi.console import CSV_COLUMNS as TRACKER_COLUMNS
+from hw.ndi import sample_csv
 from hw.ndi.sample import ToolSample
 
 MANIFEST = "session.json"
 CALIBRATION_DIR = "calibration"
+FRAMES_CSV = "frames.csv"
 SYNC_CSV = "sync.csv"
 POSES_TUM = "poses.tum"
 TRACKER_CSV = "tracker.csv"
@@ -65,15 +68,32 @@ POSES_TUM_HEADER = "# T_world_cam at each frame time: t_s tx ty tz qx qy qz qw (
 GT_POSES_TUM_HEADER = ("# true T_world_cam (raw left camera at the true exposure) at each frame's "
                        "sync time: t_s tx ty tz qx qy qz qw (mm)")  # fmt: skip
 EYES = ("left", "right")
+FRAME_COLUMNS = ("index", "t_ns", "t_device_ns", "sequence", "dropped_before")
+TRACKER_COLUMNS = sample_csv.COLUMNS
 SYNC_COLUMNS = ("index", "t_ns", "reason", "tx_mm", "ty_mm", "tz_mm", "qx", "qy", "qz", "qw")
 CHECKSUM_COLUMNS = ("path", "bytes", "sha256")
 PNG_KEYWORD = b"arthromap-frame"
 
-__all__ = [
-    "CALIBRATION_DIR", "CHECKSUMS_CSV", "CHECKSUM_COLUMNS", "EYES", "FRAMES_CSV", "FRAME_COLUMNS",
-    "GT_DIR", "GT_POSES_TUM", "GT_POSES_TUM_HEADER", "MANIFEST", "POSES_TUM", "POSES_TUM_HEADER",
-    "SYNC_COLUMNS", "SYNC_CSV", "TRACKER_COLUMNS", "TRACKER_CSV", "image_path",
-]  # fmt: skip
+
+def image_path(session: Path, eye: str, index: int) -> Path:
+    """``<eye>/NNNNNN.png``: the raw frame `index` of one eye (uint8 BGR, lossless)."""
+    return Path(session) / eye / f"{index:06d}.png"
+
+
+def read_frame_image(session: Path, eye: str, index: int) -> np.ndarray:
+    """The raw frame `index` of `eye` (uint8 BGR (H, W, 3)), or a `SessionFormatError` naming
+    the file."""
+    path = image_path(session, eye, index)
+    if not path.is_file():
+        raise SessionFormatError(f"{path}: missing")
+    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if image is None:
+        raise SessionFormatError(f"{path}: not a readable image")
+    if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
+        raise SessionFormatError(
+            f"{path}: expected uint8 BGR (H, W, 3), got {image.dtype} {image.shape}"
+        )
+    return image
 
 
 def gt_path(session: Path, eye: str, kind: str, index: int) -> Path:
@@ -83,17 +103,13 @@ def gt_path(session: Path, eye: str, kind: str, index: int) -> Path:
 
 # -- rows ---------------------------------------------------------------------------------------
 def frame_line(index: int, t_ns: int, t_device_ns: int, sequence: int, dropped: int) -> str:
+    """One frames.csv row (`FRAME_COLUMNS`): times in ns, `dropped` the frames lost before it."""
     return f"{int(index)},{int(t_ns)},{int(t_device_ns)},{int(sequence)},{int(dropped)}\n"
 
 
 def tracker_line(sample: ToolSample) -> str:
-    """One tracker.csv row, formatted as `arthromap tracker --csv` writes it."""
-    rotation = sample.rotation_xyzw or ("",) * 4
-    translation = sample.translation_mm or ("",) * 3
-    fields = [f"{sample.handle:02X}", sample.t_ns, sample.frame, sample.status.name,
-              f"{sample.port_status:08X}", f"{sample.system_status:04X}", *rotation,
-              *translation, "" if sample.error_mm is None else sample.error_mm]  # fmt: skip
-    return ",".join(str(v) for v in fields) + "\n"
+    """One tracker.csv row: the tool-sample row of `hw.ndi.sample_csv`."""
+    return sample_csv.format_row(sample)
 
 
 @dataclass(frozen=True, eq=False)
@@ -207,6 +223,35 @@ def _float(path: Path, line_no: int, name: str, value: str) -> float:
     if not math.isfinite(number):
         raise SessionFormatError(f"{path}: line {line_no}, field {name}: {value!r} not finite")
     return number
+
+
+@dataclass(frozen=True)
+class FrameRecord:
+    """One row of frames.csv: frame `index`, host receipt `t_ns`, the device's `t_device_ns`
+    and `sequence`, and the frames `dropped_before` it (ns, counts)."""
+
+    index: int
+    t_ns: int
+    t_device_ns: int
+    sequence: int
+    dropped_before: int
+
+
+def read_frames_csv(session: Path) -> list[FrameRecord]:
+    """The rows of frames.csv, checked (header, integers, increasing index, no negative index
+    or drop count)."""
+    path = Path(session) / FRAMES_CSV
+    out: list[FrameRecord] = []
+    for line_no, row in _complete_rows(path, FRAME_COLUMNS):
+        values = [_int(path, line_no, name, v) for name, v in zip(FRAME_COLUMNS, row, strict=True)]
+        record = FrameRecord(*values)
+        if out and record.index <= out[-1].index:
+            raise SessionFormatError(f"{path}: line {line_no}, field index: {record.index} does "
+                                     f"not follow {out[-1].index}")  # fmt: skip
+        if record.index < 0 or record.dropped_before < 0:
+            raise SessionFormatError(f"{path}: line {line_no}: negative index or drop count")
+        out.append(record)
+    return out
 
 
 def read_sync_csv(session: Path) -> list[SyncRow]:
@@ -339,8 +384,9 @@ def read_gt_poses(session: Path, sync_rows: list[SyncRow] | None = None) -> dict
 
 @dataclass(frozen=True)
 class TrackerLog:
-    """tracker.csv as arrays: handle, t_ns, frame, valid (bool), and the pose fields (NaN when
-    not valid)."""
+    """A tracker log as arrays, one entry a sample in arrival order: `handle`, `t_ns` (host
+    receipt), `frame` (device counter), `valid` (bool), `translation_mm` (N, 3) and
+    `rotation_xyzw` (N, 4), NaN where not valid."""
 
     handle: np.ndarray
     t_ns: np.ndarray
@@ -352,9 +398,23 @@ class TrackerLog:
     def __len__(self) -> int:
         return len(self.t_ns)
 
+    @property
+    def T_world_sensor(self) -> np.ndarray:
+        """(N, 4, 4) float64 poses (mm), NaN where not valid."""
+        from scipy.spatial.transform import Rotation
 
-def read_tracker_csv(session: Path) -> TrackerLog:
-    path = Path(session) / TRACKER_CSV
+        T = np.full((len(self), 4, 4), np.nan)
+        if self.valid.any():
+            T[self.valid] = np.eye(4)
+            T[self.valid, :3, :3] = Rotation.from_quat(self.rotation_xyzw[self.valid]).as_matrix()
+            T[self.valid, :3, 3] = self.translation_mm[self.valid]
+        return T
+
+
+def read_tracker_log(path: Path) -> TrackerLog:
+    """A tracker log at `path` (tracker.csv, or what `arthromap tracker --csv` wrote): the
+    rows of `hw.ndi.sample_csv`, checked; an error names the file, line and field."""
+    path = Path(path)
     rows = _complete_rows(path, TRACKER_COLUMNS)
     n = len(rows)
     handle = np.zeros(n, np.int64)
@@ -364,18 +424,19 @@ def read_tracker_csv(session: Path) -> TrackerLog:
     pose = np.full((n, 7), np.nan)
     for i, (line_no, row) in enumerate(rows):
         try:
-            handle[i] = int(row[0], 16)
+            sample = sample_csv.parse_row(row)
         except ValueError as exc:
-            raise SessionFormatError(f"{path}: line {line_no}, field handle: {row[0]!r}") from exc
-        t_ns[i] = _int(path, line_no, "t_ns", row[1])
-        frame[i] = _int(path, line_no, "frame", row[2])
-        if row[3] not in ("VALID", "MISSING", "DISABLED"):
-            raise SessionFormatError(f"{path}: line {line_no}, field status: {row[3]!r}")
-        valid[i] = row[3] == "VALID"
-        if valid[i]:
-            names = TRACKER_COLUMNS[6:13]
-            pose[i] = [_float(path, line_no, k, v) for k, v in zip(names, row[6:13], strict=False)]
+            raise SessionFormatError(f"{path}: line {line_no}, {exc}") from exc
+        handle[i], t_ns[i], frame[i] = sample.handle, sample.t_ns, sample.frame
+        valid[i] = sample.valid
+        if sample.rotation_xyzw is not None and sample.translation_mm is not None:
+            pose[i] = (*sample.rotation_xyzw, *sample.translation_mm)
     return TrackerLog(handle, t_ns, frame, valid, pose[:, 4:7], pose[:, :4])
+
+
+def read_tracker_csv(session: Path) -> TrackerLog:
+    """The session's tracker.csv (`read_tracker_log`)."""
+    return read_tracker_log(Path(session) / TRACKER_CSV)
 
 
 @dataclass(frozen=True)

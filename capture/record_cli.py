@@ -1,7 +1,8 @@
 """`arthromap record` (a lab session into a crash-safe dataset), `arthromap dataset
 check|info|repair|export-tum` and `arthromap sim truth-calibration`.
 
-Only argparse at module level: the handlers import the work when they run.
+Only argparse at module level: the handlers import the work when they run, and ``record
+--config`` (real devices) never imports the simulated rig (`capture.sim_record`, Open3D).
 """
 
 from __future__ import annotations
@@ -9,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import signal
 import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -16,6 +18,8 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     from collections.abc import Callable
 
+    from capture.manifest import Manifest
+    from capture.rig_record import StopSignals
     from hw.endoscope.syscalls import Syscalls
     from hw.sim.rig import RigConfig, SimulatedRig
 
@@ -95,6 +99,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="the true poses of a simulated session (gt/poses.tum), at the same "
                         "stamps as the tracker's")  # fmt: skip
     export.add_argument("--force", action="store_true", help="replace OUT if it exists")
+    add_allow_interrupted(export)
     export.set_defaults(handler=_export_tum)
 
     sim = command_group(subparsers, "sim", "simulated devices")
@@ -104,22 +109,33 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     truth.set_defaults(handler=_truth_calibration)
 
 
+def add_allow_interrupted(parser: argparse.ArgumentParser) -> None:
+    """The exports' ``--allow-interrupted`` (see `capture.check.check_export`)."""
+    parser.add_argument("--allow-interrupted", action="store_true",
+                        help="export what is indexed of a session whose recorder did not "
+                        "finish (killed, or interrupted and not repaired) instead of refusing "
+                        "it")  # fmt: skip
+
+
 class OptionError(ValueError):
     """A command-line value that is not allowed; the message names the option and the value."""
 
 
 def sim_motion_overrides(args: argparse.Namespace) -> dict[str, Any]:
     """The `RigConfig` fields that ``record --sim``'s motion options set (only those given),
-    checked with `capture.rig_record.check_sim_motion`; an `OptionError` naming the first bad
-    option and its value. Makes nothing and opens nothing."""
-    from capture.rig_record import check_sim_motion
-    from hw.sim.rig import RigConfig
-
+    checked with `capture.sim_record.check_sim_motion`; an `OptionError` naming the first bad
+    option and its value. Makes nothing and opens nothing; with ``--config`` (real devices),
+    refuses any of them without importing the simulated rig."""
     given = {option: getattr(args, option[2:].replace("-", "_"), None) for option in SIM_OPTIONS}
     given = {option: raw for option, raw in given.items() if raw is not None}
-    if args.config is not None and given:
-        option = next(iter(given))
-        raise OptionError(f"{option} {given[option]!r}: only with --sim")
+    if args.config is not None:
+        if given:
+            option = next(iter(given))
+            raise OptionError(f"{option} {given[option]!r}: only with --sim")
+        return {}
+    from capture.sim_record import check_sim_motion
+    from hw.sim.rig import RigConfig
+
     values: dict[str, Any] = {}
     for option, raw in given.items():
         names = SIM_OPTIONS[option]
@@ -164,50 +180,78 @@ def run_record(
 ) -> int:
     """`syscalls`: the kernel the ``--config`` cameras go through (tests pass a `FakeV4L2`);
     `make_rig`: builds the ``--sim`` rig from its config (tests pass a cheaper renderer).
-    Every option, and that ``--out`` is new or an empty folder, is checked before any device or
-    file is touched: a bad value is one line on stderr naming the option and the value, and
-    exit status 2."""
+    Every option is checked before any device or file is touched (a bad value is one line on
+    stderr naming the option and the value, and exit status 2); the recorder then refuses an
+    ``--out`` that is not new or an empty folder before the devices are opened.
+
+    SIGINT (Ctrl-C) and SIGTERM stop the recording (`capture.rig_record.StopSignals`): the
+    session is complete with what was recorded, and its manifest says which signal stopped it
+    at which frame. The exit status is 0 for a recording that ran its course (or, without
+    ``--seconds`` on real devices, was stopped, as it is meant to be), 128 + the signal's number
+    for one stopped early, 1 for one interrupted by a failure."""
     from capture.errors import CaptureError
-    from capture.rig_config import load_rig_config
-    from capture.rig_record import record_devices, record_simulated, sim_rig_config
-    from capture.session import RecorderConfig
+    from capture.rig_record import StopSignals
+    from capture.session import recording_stop
+    from capture.session_errors import stop_signal
     from hw.endoscope.errors import EndoscopeError
     from hw.ndi.errors import NdiError
-    from hw.sim.rig import SimulatedRig
 
     try:
         overrides = sim_motion_overrides(args)
         if args.seconds is not None and not (math.isfinite(args.seconds) and args.seconds > 0):
             raise OptionError(f"--seconds {args.seconds!r}: must be a number > 0")
-        out = Path(args.out)
-        if out.is_symlink() or (out.exists() and (not out.is_dir() or any(out.iterdir()))):
-            raise OptionError(f"--out {out}: exists and is not an empty folder; a recording "
-                              "never overwrites")  # fmt: skip
     except OptionError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     try:
-        recorder_config = RecorderConfig(durable=not args.no_fsync)
-        if args.config is not None:
-            manifest = record_devices(args.out, args.calib, rig=load_rig_config(args.config),
-                                      seconds=args.seconds, recorder_config=recorder_config,
-                                      syscalls=syscalls, status=sys.stderr)  # fmt: skip
-        else:
-            seconds = 10.0 if args.seconds is None else args.seconds
-            rig_config = sim_rig_config(seconds, look=args.look, seed=args.seed,
-                                        realtime=args.pace == "realtime",
-                                        **overrides)  # fmt: skip
-            manifest = record_simulated(args.out, args.calib, rig_config=rig_config,
-                                        recorder_config=recorder_config, status=sys.stderr,
-                                        make_rig=make_rig or SimulatedRig)  # fmt: skip
+        with StopSignals() as stop:
+            manifest = _record(args, overrides, stop, syscalls, make_rig)
     except (CaptureError, NdiError, EndoscopeError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt as exc:  # a second signal: the session was closed on the way out
+        name = stop_signal(exc)
+        print(f"error: {args.out}: stopped at once by a second {name}", file=sys.stderr)
+        return 128 + signal.Signals[name].value
     counts = manifest.counts
-    print(f"{args.out}: {manifest.state}; {counts.frames} frames, {counts.poses} poses, "
-          f"{counts.tracker_samples} tracker samples, {counts.dropped_frames} dropped, "
+    print(f"{args.out}: {manifest.state}" + (f" ({manifest.reason})" if manifest.reason else "")
+          + f"; {counts.frames} frames, {counts.poses} poses, {counts.tracker_samples} tracker "
+          f"samples, {counts.dropped_frames} dropped, "
           f"refused {manifest.refused_poses or 0}")  # fmt: skip
-    return 0 if manifest.state == "complete" else 1
+    if manifest.state != "complete":
+        return 1
+    stopped = recording_stop(manifest, args.out)
+    return 128 + signal.Signals[stopped.signal].value if stopped and stopped.early else 0
+
+
+def _record(
+    args: argparse.Namespace,
+    overrides: dict[str, Any],
+    stop: StopSignals,
+    syscalls: Syscalls | None,
+    make_rig: Callable[[RigConfig], SimulatedRig] | None,
+) -> Manifest:
+    """Record as `args` say: the real rig of ``--config``, or the simulated one (imported only
+    then) with the motion `overrides`."""
+    from capture.session import RecorderConfig
+
+    recorder_config = RecorderConfig(durable=not args.no_fsync)
+    if args.config is not None:
+        from capture.rig_config import load_rig_config
+        from capture.rig_record import record_devices
+
+        return record_devices(args.out, args.calib, rig=load_rig_config(args.config),
+                              seconds=args.seconds, recorder_config=recorder_config,
+                              syscalls=syscalls, stop=stop, status=sys.stderr)  # fmt: skip
+    from capture.sim_record import record_simulated, sim_rig_config
+    from hw.sim.rig import SimulatedRig
+
+    seconds = 10.0 if args.seconds is None else args.seconds
+    rig_config = sim_rig_config(seconds, look=args.look, seed=args.seed,
+                                realtime=args.pace == "realtime", **overrides)  # fmt: skip
+    return record_simulated(args.out, args.calib, rig_config=rig_config,
+                            recorder_config=recorder_config, make_rig=make_rig or SimulatedRig,
+                            stop=stop, status=sys.stderr)  # fmt: skip
 
 
 def _check(args: argparse.Namespace) -> int:
@@ -226,21 +270,25 @@ def _check(args: argparse.Namespace) -> int:
 def _info(args: argparse.Namespace) -> int:
     from capture.dataset import Session, session_info
     from capture.plot import plot_session
+    from capture.session import recording_stop
     from capture.session_errors import SessionError
 
     try:
         if args.plot is not None:
             _check_new_file(args.plot, args.force, ".png", "--plot")
         session = Session(args.session)
+        stop = recording_stop(session.manifest, session.path)
     except (SessionError, OptionError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
     info = session_info(session)
+    info["stopped"] = None if stop is None else stop.as_dict()
     if args.json:
         print(json.dumps(info, indent=2))
     else:
         m = info["motion"]
-        print(f"{info['session']}: {info['state']}, {info['duration_s']:.2f} s, "
+        state = info["state"] + (f" ({info['reason']})" if info["reason"] else "")
+        print(f"{info['session']}: {state}, {info['duration_s']:.2f} s, "
               f"{info['frames']} frames ({info['fps']:.2f} fps), {info['dropped_frames']} dropped "
               f"({100 * info['drop_rate']:.2f} %)\n"
               f"  poses: {100 * info['pose_coverage']:.1f} % of frames; refused "
@@ -277,18 +325,24 @@ def _repair(args: argparse.Namespace) -> int:
 
 
 def _export_tum(args: argparse.Namespace) -> int:
-    from capture.dataset import export_tum
+    from capture.check import check_export, refuse_links_outside
+    from capture.dataset import Session, export_tum
     from capture.session_errors import SessionError
 
     try:
-        count = export_tum(args.session, args.out, gt=args.gt, force=args.force)
+        refuse_links_outside(args.session)
+        session = Session(args.session)
+        note = check_export(session.path, session.manifest,
+                            allow_interrupted=args.allow_interrupted)  # fmt: skip
+        count = export_tum(session, args.out, gt=args.gt, force=args.force)
     except SessionError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
     except OSError as exc:
         print(f"error: {args.out}: cannot write: {exc.strerror or exc}", file=sys.stderr)
         return 1
-    print(f"{args.out}: {count} {'true' if args.gt else 'tracked'} poses")
+    print(f"{args.out}: {count} {'true' if args.gt else 'tracked'} poses"
+          + (f" (the session: {note})" if note else ""))  # fmt: skip
     return 0
 
 

@@ -33,7 +33,7 @@ CALIBRATION = "calibration"
 _SYNC_MAX_WAIT_NS: int = inspect.signature(Synchronizer).parameters["max_wait_ns"].default
 
 
-class RigConfigError(CaptureError, ValueError):
+class RigFileError(CaptureError, ValueError):
     """A rig file is missing, not TOML, or holds a key or value it may not (the message names
     the file and the key)."""
 
@@ -78,8 +78,9 @@ class SyncSection:
 
 
 @dataclass(frozen=True)
-class RigConfig:
-    """A rig file, loaded (`path`: where from; None for one built in code)."""
+class RigFile:
+    """A rig file, loaded (`path`: where from; None for one built in code). (The simulated
+    rig's settings are `hw.sim.rig.RigConfig`.)"""
 
     tracker: TrackerSection
     camera: CameraSection
@@ -121,15 +122,15 @@ class _Table:
 
     def __init__(self, path: Path, name: str, values: Any, known: tuple[str, ...]) -> None:
         if not isinstance(values, dict):
-            raise RigConfigError(f"{path}: [{name}] must be a table, got {values!r}")
+            raise RigFileError(f"{path}: [{name}] must be a table, got {values!r}")
         self.path, self.name, self.values = path, name, values
         unknown = sorted(set(values) - set(known))
         if unknown:
-            raise RigConfigError(f"{path}: [{name}] unknown key {unknown[0]!r} "
+            raise RigFileError(f"{path}: [{name}] unknown key {unknown[0]!r} "
                                  f"(known: {', '.join(known)})")  # fmt: skip
 
-    def fail(self, key: str, message: str) -> RigConfigError:
-        return RigConfigError(f"{self.path}: [{self.name}] {key}: {message}")
+    def fail(self, key: str, message: str) -> RigFileError:
+        return RigFileError(f"{self.path}: [{self.name}] {key}: {message}")
 
     def has(self, key: str) -> bool:
         return key in self.values
@@ -225,25 +226,25 @@ def _sync(table: _Table) -> SyncSection:
                     time_offset_ms=offset)  # fmt: skip
 
 
-def load_rig_config(path: str | Path) -> RigConfig:
-    """Read and check a rig file; `RigConfigError` names the file and the key on any problem."""
+def load_rig_config(path: str | Path) -> RigFile:
+    """Read and check a rig file; `RigFileError` names the file and the key on any problem."""
     path = Path(path)
     try:
         with path.open("rb") as handle:
             data = tomllib.load(handle)
     except FileNotFoundError:
-        raise RigConfigError(f"{path}: rig config file not found") from None
+        raise RigFileError(f"{path}: rig config file not found") from None
     except OSError as exc:
-        raise RigConfigError(f"{path}: cannot be read ({exc})") from exc
+        raise RigFileError(f"{path}: cannot be read ({exc})") from exc
     except tomllib.TOMLDecodeError as exc:
-        raise RigConfigError(f"{path}: not valid TOML ({exc})") from exc
+        raise RigFileError(f"{path}: not valid TOML ({exc})") from exc
     root = _Table(path, "top level", data, ("tracker", "camera", "sync"))
     for name in ("tracker", "camera"):
         if not root.has(name):
-            raise RigConfigError(f"{path}: the [{name}] table is missing (required)")
+            raise RigFileError(f"{path}: the [{name}] table is missing (required)")
     known = {cls: tuple(f.name for f in fields(cls))
              for cls in (TrackerSection, CameraSection, SyncSection)}  # fmt: skip
-    return RigConfig(
+    return RigFile(
         tracker=_tracker(
             _Table(path, "tracker", data["tracker"], known[TrackerSection]), path.parent
         ),

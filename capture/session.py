@@ -7,6 +7,7 @@ Owner's view::
         rec.add_synced(synced_frame, gt=truth)       # or add_frame(frame, t_ns, T_world_sensor)
         print(format_status(rec.status()))
     # leaving the block closes: complete, or interrupted with the reason of a failure
+    # (an interrupt, Ctrl-C: complete, with how it was stopped)
 
 Writing is off the capture path: `add_frame` only enqueues (a bounded queue, `queue_frames`
 deep); `writer_threads` threads encode PNGs (low compression), write each file under a
@@ -27,7 +28,13 @@ the reason; every frame `add_frame` accepted is then either indexed or counted i
 manifest's `settings.frames_lost_on_failure`. tracker.csv is fsynced (with `durable`) at least
 every `sync_interval_s` by `add_sample` itself, so that a camera stall does not hold back its
 durability. A recording never overwrites: `open()` checks its inputs (the calibration folder)
-and refuses an existing, non-empty folder before it creates anything.
+and refuses an existing, non-empty folder (or a symbolic link) before it creates anything.
+
+A recording ended by a stop signal (``close(stopped_by="SIGINT")``, or a `KeyboardInterrupt`
+leaving the ``with`` block) is `complete` — every frame accepted is indexed, the digests are
+taken — and says so: its reason reads "stopped early by SIGINT: 11 of 750 planned frames
+recorded" (`planned_frames`: how many the owner meant to record; None: until stopped), and
+``settings.stopped`` holds the same as data (`RecordingStop`, read back by `recording_stop`).
 
 Lifecycle: created --open()--> recording --close()--> closing --> closed. `close()` ends in
 `closed` whatever happens on the way: a fault it can work around (a file it cannot read back
@@ -69,13 +76,16 @@ from capture.session_errors import (
     DiskWriteError,
     RecorderBehindError,
     SessionExistsError,
+    SessionFormatError,
     SessionUsageError,
     WriterStuckError,
+    stop_signal,
 )
 from hw.endoscope.source import StereoFrame
 from hw.ndi.sample import ToolSample
 
 _NOT_CLOSED = "the program exited without closing the recorder"
+STOPPED = "stopped"  # the key, in the manifest's settings, of how a stop signal ended it
 
 
 @dataclass(frozen=True)
@@ -170,6 +180,57 @@ class GroundTruth:
 
 
 @dataclass(frozen=True)
+class RecordingStop:
+    """How a stop signal ended a recording (the manifest's ``settings.stopped``): the `signal`
+    (SIGINT, SIGTERM), the frames planned (None: it was to run until stopped) and those
+    recorded, all indexed. `early`: it stopped short of the plan."""
+
+    signal: str
+    planned_frames: int | None
+    recorded_frames: int
+
+    @property
+    def early(self) -> bool:
+        return self.planned_frames is not None and self.recorded_frames < self.planned_frames
+
+    def describe(self) -> str:
+        if not self.early:
+            plan = ("it was to record until stopped" if self.planned_frames is None
+                    else f"of {self.planned_frames} planned")  # fmt: skip
+            return f"stopped by {self.signal} after {self.recorded_frames} frames ({plan})"
+        return (f"stopped early by {self.signal}: {self.recorded_frames} of "
+                f"{self.planned_frames} planned frames recorded")  # fmt: skip
+
+    def as_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def _is_count(value: object) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and value >= 0
+
+
+def recording_stop(manifest: Manifest, session: str | Path) -> RecordingStop | None:
+    """The `RecordingStop` in `manifest` (of the session folder `session`), or None when no
+    signal stopped the recording; a `SessionFormatError` naming the field when it is not one."""
+    value = manifest.settings.get(STOPPED)
+    if value is None:
+        return None
+    keys = [f.name for f in dataclasses.fields(RecordingStop)]
+    good = isinstance(value, dict) and sorted(value) == sorted(keys)
+    if good:
+        planned = value["planned_frames"]
+        good = (isinstance(value["signal"], str) and _is_count(value["recorded_frames"])
+                and (planned is None or _is_count(planned)))  # fmt: skip
+    if not good:
+        raise SessionFormatError(
+            f"{Path(session) / layout.MANIFEST}: field settings.{STOPPED}: expected "
+            f"{{signal: name, planned_frames: count or null, recorded_frames: count}}, got "
+            f"{value!r:.80}"
+        )
+    return RecordingStop(**{key: value[key] for key in keys})
+
+
+@dataclass(frozen=True)
 class RecorderStatus:
     """A snapshot for the status line. `frames` are committed (indexed); `queue_depth` frames
     wait for the writers; `behind` is set once the queue has been full; `failure` is the
@@ -219,7 +280,9 @@ def _utc_now() -> str:
 
 class SessionRecorder:
     """See the module docstring. `T_sensor_cam` (4×4, mm) is the hand-eye transform that turns
-    synchronised sensor poses into camera poses; `calibration_dir` is copied into the session."""
+    synchronised sensor poses into camera poses; `calibration_dir` is copied into the session;
+    `planned_frames`: the frames the owner means to record (None: until stopped), which a
+    stopped recording's manifest compares with those recorded."""
 
     def __init__(
         self,
@@ -230,13 +293,19 @@ class SessionRecorder:
         calibration_dir: str | Path | None = None,
         devices: Mapping[str, Any] | None = None,
         settings: Mapping[str, Any] | None = None,
+        planned_frames: int | None = None,
         disk: DiskIO | None = None,
         clock: Callable[[], int] = time.monotonic_ns,
     ) -> None:
         T = np.asarray(T_sensor_cam, dtype=np.float64)
         if T.shape != (4, 4) or not np.allclose(T[3], [0, 0, 0, 1]):
             raise SessionUsageError(f"T_sensor_cam must be a 4×4 transform, got {T!r}")
+        if planned_frames is not None and not _is_count(planned_frames):
+            raise SessionUsageError(
+                f"planned_frames must be None or a count, got {planned_frames!r}"
+            )
         self.path = Path(path)
+        self.planned_frames = planned_frames
         self.T_sensor_cam = T
         self.config = config or RecorderConfig()
         self.calibration_dir = None if calibration_dir is None else Path(calibration_dir)
@@ -280,6 +349,10 @@ class SessionRecorder:
             raise SessionUsageError(f"{self.path}: open() on a recorder that is {self._state}")
         if self.calibration_dir is not None and not self.calibration_dir.is_dir():
             raise SessionUsageError(f"{self.calibration_dir}: calibration folder not found")
+        if self.path.is_symlink():
+            raise SessionExistsError(
+                f"{self.path}: a symbolic link; a recording never writes through one"
+            )
         if self.path.exists() and (not self.path.is_dir() or any(self.path.iterdir())):
             raise SessionExistsError(
                 f"{self.path}: exists and is not empty; a recording never overwrites a session"
@@ -371,9 +444,11 @@ class SessionRecorder:
         self.disk.fsync_dir(target)
         return digests
 
-    def close(self, reason: str | None = None) -> Manifest:
+    def close(self, reason: str | None = None, *, stopped_by: str | None = None) -> Manifest:
         """Finish: wait for the writers, fsync, and write the final manifest — `complete`, or
-        `interrupted` with `reason` (or the failure's message) — and return it. Idempotent: a
+        `interrupted` with `reason` (or the failure's message) — and return it. `stopped_by`:
+        the signal that ended the recording (SIGINT, SIGTERM), kept as a `RecordingStop` (and,
+        without another reason, as the reason); the session stays complete. Idempotent: a
         later call returns the same manifest, or raises again what the first one raised (a
         `DiskWriteError` when the final manifest could not be written, a `WriterStuckError`
         naming a writer thread that did not finish within `close_timeout_s`)."""
@@ -386,7 +461,7 @@ class SessionRecorder:
         self._state = "closing"
         atexit.unregister(self._close_at_exit)
         try:
-            self._manifest = self._finish(reason)
+            self._manifest = self._finish(reason, stopped_by)
         except BaseException as exc:
             self._close_error = exc
             raise
@@ -394,7 +469,7 @@ class SessionRecorder:
             self._state = "closed"
         return self._manifest
 
-    def _finish(self, reason: str | None) -> Manifest:
+    def _finish(self, reason: str | None, stopped_by: str | None) -> Manifest:
         stuck = self._stop_writers()
         errors = [str(error) for error in (self._failure, stuck) if error is not None]
         if errors:
@@ -418,8 +493,12 @@ class SessionRecorder:
         # a stuck writer may hold the lock, stuck in a system call: then counts are not moving
         locked = self._commit_lock.acquire(timeout=self.config.close_timeout_s)
         try:
+            stop = None
+            if stopped_by is not None:
+                stop = RecordingStop(stopped_by, self.planned_frames, self._counts.frames)
+                why = why or stop.describe()
             manifest = self._snapshot(state=state, reason=why, stopped_utc=_utc_now(),
-                                      t_stop_ns=self.clock(), files=files)  # fmt: skip
+                                      t_stop_ns=self.clock(), files=files, stop=stop)  # fmt: skip
         finally:
             if locked:
                 self._commit_lock.release()
@@ -480,8 +559,10 @@ class SessionRecorder:
 
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
                  tb: object) -> None:  # fmt: skip
-        if exc is None or isinstance(exc, KeyboardInterrupt):
-            self.close()  # Ctrl-C is how a live recording ends
+        if exc is None:
+            self.close()
+        elif isinstance(exc, KeyboardInterrupt):  # Ctrl-C: what was recorded is complete
+            self.close(stopped_by=stop_signal(exc))
         else:
             self.close(reason=f"{type(exc).__name__}: {exc}")
 
@@ -734,7 +815,7 @@ class SessionRecorder:
         with self._tracker_lock:
             return dataclasses.replace(self._counts, tracker_samples=self._tracker_count)
 
-    def _snapshot(self, **changes: Any) -> Manifest:
+    def _snapshot(self, stop: RecordingStop | None = None, **changes: Any) -> Manifest:
         gt = None
         if self._counts.gt_frames or self._gt_poses:
             gt = {"eyes": list(self.config.gt_eyes),
@@ -744,6 +825,8 @@ class SessionRecorder:
         lost = self._next_index - self._counts.frames  # accepted by add_frame, never indexed
         if self._failure is not None and lost:
             settings["frames_lost_on_failure"] = lost
+        if stop is not None:
+            settings[STOPPED] = stop.as_dict()
         return self._manifest.with_(counts=self._counts_now(), refused_poses=dict(self._refused),
                                     gt=gt, settings=settings, **changes)  # fmt: skip
 
@@ -814,4 +897,5 @@ def _rate(times_ns: list[int]) -> float:
     return (len(times_ns) - 1) / ((times_ns[-1] - times_ns[0]) / 1e9)
 
 
-__all__ = ["GroundTruth", "RecorderConfig", "RecorderStatus", "SessionRecorder", "format_status"]
+__all__ = ["GroundTruth", "RecorderConfig", "RecorderStatus", "RecordingStop", "SessionRecorder",
+           "format_status", "recording_stop"]  # fmt: skip

@@ -6,6 +6,9 @@ that does not parse, naming the file, line and field) or the *disk* failed us
 cannot keep up; `WriterStuckError`, also a `TimeoutError`, when a writer does not finish at
 close). Misuse of the API is a `SessionUsageError` (also a `ValueError`); refusing to
 overwrite a session is a `SessionExistsError` (also a `FileExistsError`).
+
+Not an error: `RecordingStopped` (a `KeyboardInterrupt`) is how a stop signal that cannot wait
+for the recording loop interrupts it; `stop_signal` names the signal behind any interrupt.
 """
 
 from __future__ import annotations
@@ -47,3 +50,19 @@ class WriterStuckError(SessionError, TimeoutError):
     """A writer thread did not finish within `RecorderConfig.close_timeout_s` of `close()` (a
     hung disk, or a bug): the message names the thread. The session is marked interrupted, and
     its files stay open until that thread ends, never closed under it."""
+
+
+class RecordingStopped(KeyboardInterrupt):
+    """A stop signal interrupted the recording at once (`capture.rig_record.StopSignals`: the
+    second SIGINT or SIGTERM); `signal` is its name. A `KeyboardInterrupt`, so that whatever
+    ends on Ctrl-C (the recorder's ``with`` closes the session) ends on it too."""
+
+    def __init__(self, signal: str) -> None:
+        super().__init__(signal)
+        self.signal = signal
+
+
+def stop_signal(interrupt: KeyboardInterrupt) -> str:
+    """The name of the signal behind `interrupt`: a `RecordingStopped`'s, else SIGINT (the one
+    for which Python raises `KeyboardInterrupt`)."""
+    return interrupt.signal if isinstance(interrupt, RecordingStopped) else "SIGINT"

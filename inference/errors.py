@@ -19,3 +19,19 @@ class InferenceUsageError(InferenceError, ValueError):
 
 class InferenceDataError(InferenceError):
     """Input data (a session, a checkpoint, a weights file) that does not hold what is needed."""
+
+
+_UNPICKLER = "WeightsUnpickler error:"  # where torch's weights-only refusal says what it met
+
+
+def torch_load_reason(error: BaseException) -> str:
+    """Why ``torch.load`` refused a file, in one line: its weights-only refusal is a paragraph
+    in which "WeightsUnpickler error: ..." says what it met; other errors keep their first
+    line."""
+    text = str(error)
+    start = text.find(_UNPICKLER)
+    if start >= 0:  # the reason may follow on a line of its own
+        said = [line.strip() for line in text[start + len(_UNPICKLER) :].splitlines()]
+        return " ".join([_UNPICKLER, *[line for line in said if line][:1]])
+    lines = [line.strip() for line in text.splitlines() if line.strip()]
+    return lines[0] if lines else type(error).__name__

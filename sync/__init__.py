@@ -1,12 +1,11 @@
 """Putting the tracker and the camera on one clock: clock models, buffers, interpolation, the
-synchroniser and latency estimation (pure maths; `sync.sim_runs` and `sync.sessions` drive
-devices and read files for the command line)."""
+synchroniser and latency estimation (pure maths; `sync.sim_runs` drives the simulated devices
+for the command line; recorded sessions are read by capture, which owns their files)."""
 
 from sync.errors import (
     BufferUsageError,
     ClockUsageError,
     InterpolationError,
-    SessionReadError,
     SyncError,
     SyncUsageError,
     TemporalError,
@@ -16,7 +15,6 @@ __all__ = [
     "BufferUsageError",
     "ClockUsageError",
     "InterpolationError",
-    "SessionReadError",
     "SyncError",
     "SyncUsageError",
     "TemporalError",

@@ -27,7 +27,3 @@ class SyncUsageError(SyncError):
 
 class TemporalError(SyncError):
     """The signals cannot give an offset (too short, flat, mismatched)."""
-
-
-class SessionReadError(SyncError):
-    """A recorded session cannot be read for an offset estimate (names the file and line)."""

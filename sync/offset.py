@@ -3,9 +3,9 @@ signal taken from the *images*: pure maths on arrays (no files, no devices, no t
 
 A `Recording` is what such an estimate needs: each frame's receipt time and sequence number and
 its left image (grey), and every raw tracker sample (receipt, frame number, handle, pose or
-none). Where one comes from is the business of the layers that do I/O: `sync.sessions` reads a
-recorded session (``arthromap sync offset SESSION``), `sync.sim_runs` records the simulated rig
-(``arthromap sync offset --sim``).
+none). Where one comes from is the business of the layers that do I/O: capture reads a
+recorded session (`capture.session_offset`, ``arthromap sync offset SESSION``), `sync.sim_runs`
+records the simulated rig (``arthromap sync offset --sim``).
 
 `estimate_recording_offset` filters both streams' times with their clock models (camera by
 sequence, tracker by frame number, as the `Synchronizer` does, but refitted over the whole

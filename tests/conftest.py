@@ -5,6 +5,7 @@ leaves a thread running that would keep the interpreter from exiting."""
 from __future__ import annotations
 
 import threading
+from concurrent.futures.thread import _worker as _pool_worker
 from pathlib import Path
 
 import pytest
@@ -55,9 +56,11 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
 
 def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
     """Fail the run, naming them, when non-daemon threads outlive the tests: they would hang
-    the exit of pytest (and CI) with every test passed."""
+    the exit of pytest (and CI) with every test passed. A `ThreadPoolExecutor`'s idle workers
+    do not (the interpreter shuts the pools down at exit): they are left out."""
     left = [t.name for t in threading.enumerate()
-            if t.is_alive() and not t.daemon and t is not threading.main_thread()]  # fmt: skip
+            if t.is_alive() and not t.daemon and t is not threading.main_thread()
+            and getattr(t, "_target", None) is not _pool_worker]  # fmt: skip
     if left:
         session.config.get_terminal_writer().line(
             f"threads still running after the tests (a missing close()?): {', '.join(left)}",

@@ -5,7 +5,8 @@ Each class of bad input is a table of (command × input), run in-process through
 option, file, field or value, and the digests of every input before and after (nothing touched).
 The sessions are recorded by the real recorder (`tests.capture.support`: a few synthetic frames),
 the calibration folder by ``arthromap sim truth-calibration``, the calibration images rendered
-by the calibration simulator.
+by the calibration simulator, the checkpoint (``{w}/run``, copied in for the cases that name it)
+by ``arthromap train seg`` on that session.
 """
 
 from __future__ import annotations
@@ -75,6 +76,13 @@ def expand(argv: list[str], w: Path) -> list[str]:
     return [arg.format(w=w, board=DEFAULT_BOARD) for arg in argv]
 
 
+def with_run(request: pytest.FixtureRequest, w: Path, argv: list[str]) -> None:
+    """Copy the trained run to ``{w}/run`` when `argv` names it (training takes a while: only
+    the cases that need a real checkpoint pay for it)."""
+    if any("{w}/run" in arg for arg in argv):
+        shutil.copytree(request.getfixturevalue("seg_run"), w / "run")
+
+
 # -- what the commands are run on -----------------------------------------------------------------
 @pytest.fixture(scope="module")
 def built(tmp_path_factory: pytest.TempPathFactory) -> Path:
@@ -85,12 +93,25 @@ def built(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return root
 
 
+@pytest.fixture(scope="module")
+def seg_run(built: Path) -> Path:
+    """A segmentation run (best.pt, checkpoint.pt) trained for one step on the session, with
+    blocks short enough for its few frames to give a validation split."""
+    argv = ["train", "seg", "--data", str(built / "session"), "--out", str(built / "run"),
+            "--epochs", "1", "--batch-size", "2", "--max-steps", "1", "--val-block-s", "0.12",
+            "--val-every", "2", "--threads", "1"]  # fmt: skip
+    assert main(argv) == 0
+    return built / "run"
+
+
 @pytest.fixture
 def w(built: Path, tmp_path: Path) -> Path:
-    """A fresh copy of `built` and a few files to find untouched afterwards."""
+    """A fresh copy of `built` and a few files to find untouched afterwards (existing.pt: a
+    "checkpoint" that is not one)."""
     for name in ("calib", "session"):
         shutil.copytree(built / name, tmp_path / name)
-    for name in ("existing.tum", "existing.csv", "existing.png", "existing.pdf"):
+    for name in ("existing.tum", "existing.csv", "existing.png", "existing.pdf", "existing.pt",
+                 "existing.onnx"):  # fmt: skip
         (tmp_path / name).write_text(f"{name}: made by the user\n")
     (tmp_path / "garbage").mkdir()  # "images" that do not decode
     for name in ("left_0.png", "right_0.png"):
@@ -142,11 +163,31 @@ BAD_VALUES = [
     (["camera", "preview", "--sim", "--timeout", "0", "--out", "{w}/new.png"], "--timeout", "0"),
     (["camera", "preview", "--device", "/dev/video0", "--size", "0x384", "--out", "{w}/new.png"],
      "--size", "0x384"),
+    *[(["train", "depth-pose", "--data", "{w}/session", "--out", "{w}/new", option, value],
+       option, value)
+      for option, value in (("--epochs", "0"), ("--epochs", "1.5"), ("--batch-size", "-1"),
+                            ("--lr", "0"), ("--lr", "nan"), ("--stride", "0"),
+                            ("--pose-filter-s", "-1"), ("--val-block-s", "0"),
+                            ("--val-every", "1"), ("--max-steps", "0"), ("--threads", "0"),
+                            ("--seed", "-1"))],
+    (["train", "seg", "--data", "{w}/session", "--out", "{w}/new", "--momentum", "-0.5"],
+     "--momentum", "-0.5"),
+    (["evaluate", "--data", "{w}/session", "--seg", "{w}/existing.pt", "--out", "{w}/new",
+      "--chunk", "1"], "--chunk", "1"),
+    (["evaluate", "--data", "{w}/session", "--seg", "{w}/existing.pt", "--out", "{w}/new",
+      "--threads", "0"], "--threads", "0"),
+    (["export", "{w}/existing.pt", "--out", "{w}/new.onnx", "--opset", "16"], "--opset", "16"),
+    (["export", "{w}/existing.pt", "--out", "{w}/new.onnx", "--opset", "x"], "--opset", "x"),
+    *[(["fuse", "{w}/session", "--out", "{w}/new", option, value], option, value)
+      for option, value in (("--chunk", "0"), ("--voxel-mm", "0"), ("--voxel-mm", "nan"),
+                            ("--voxel-mm", "-0.25"), ("--jobs", "0"), ("--threads", "0"),
+                            ("--threads", "two"))],
 ]  # fmt: skip
 
 
 @pytest.mark.parametrize(("argv", "option", "value"), BAD_VALUES,
-                         ids=[" ".join([*c[0][:2], c[1], c[2]]) for c in BAD_VALUES])  # fmt: skip
+                         ids=[" ".join([*c[0][:2], c[1], c[2]]).replace("{w}/", "")
+                              for c in BAD_VALUES])  # fmt: skip
 def test_a_value_out_of_range_is_refused_before_anything_is_touched(capsys, w, argv, option,
                                                                     value):  # fmt: skip
     before = digests(w)
@@ -185,12 +226,21 @@ NO_OVERWRITE = [
     ("calibrate handeye into a non-empty folder",
      ["calibrate", "handeye", "--images", "{w}/garbage", "--board", "{board}", "--tracker",
       "{w}/existing.csv", "--stereo", "{w}/calib/stereo.yaml", "--out", "{w}/calib"], "calib"),
+    ("train into a non-empty folder", ["train", "depth-pose", "--data", "{w}/session", "--out",
+                                       "{w}/calib"], "calib"),
+    # refused before the checkpoint is read (it is not one: the message would name it)
+    ("evaluate into a non-empty folder", ["evaluate", "--data", "{w}/session", "--seg",
+                                          "{w}/existing.pt", "--out", "{w}/calib"], "calib"),
+    ("export onto a model file", ["export", "{w}/run/best.pt", "--out", "{w}/existing.onnx"],
+     "existing.onnx"),
+    ("fuse into a non-empty folder", ["fuse", "{w}/session", "--out", "{w}/calib"], "calib"),
 ]  # fmt: skip
 
 
 @pytest.mark.parametrize(("argv", "target"), [c[1:] for c in NO_OVERWRITE],
                          ids=[c[0] for c in NO_OVERWRITE])  # fmt: skip
-def test_nothing_is_overwritten_without_force(capsys, w, argv, target):
+def test_nothing_is_overwritten_without_force(capsys, request, w, argv, target):
+    with_run(request, w, argv)
     before = digests(w)
     result = run(capsys, expand(argv, w))
     assert result.code in (1, 2), result
@@ -304,6 +354,51 @@ def _manifest_path_outside(w: Path) -> None:
     set_manifest(w / "session", lambda m: m["files"].update({"../x.csv": m["files"]["sync.csv"]}))
 
 
+def link_outside(session: Path, name: str) -> Path:
+    """Move `name` (a file or folder of `session`) to ``outside/`` beside it and leave a
+    symbolic link to it in its place; where it now is."""
+    target = session.parent / "outside" / name
+    target.parent.mkdir(parents=True, exist_ok=True)
+    (session / name).rename(target)
+    (session / name).symlink_to(target)
+    return target
+
+
+def _sync_csv_outside(w: Path) -> None:
+    link_outside(w / "session", "sync.csv")
+
+
+def _left_folder_outside(w: Path) -> None:
+    link_outside(w / "session", "left")
+
+
+def _killed_session(w: Path) -> None:
+    as_recording(w / "session")
+
+
+def _interrupted_session(w: Path) -> None:
+    write_manifest(w / "session", read_manifest(w / "session").with_(
+        state="interrupted", reason="No space left on device", files={}))  # fmt: skip
+
+
+def _garbage_run(w: Path) -> None:
+    (w / "garbage-run").mkdir()
+    (w / "garbage-run" / "checkpoint.pt").write_text("not a checkpoint\n")
+
+
+def _checkpoint_that_does_not_fit(w: Path) -> None:
+    """A checkpoint written as training writes one, whose seg weights are of no seg net."""
+    import torch
+
+    from inference.train.checkpoint import save_checkpoint
+
+    save_checkpoint(w / "unfit.pt", {
+        "kind": "seg", "profile": "realtime", "config": {}, "run_id": "unfit", "epoch": 1,
+        "step": 1, "models": {"seg": {"weight": torch.zeros(3)}}, "optimizer": {},
+        "scheduler": {}, "rng": torch.get_rng_state(), "history": [], "data": [],
+    })  # fmt: skip
+
+
 def _truncated_images(suffix: str) -> Callable[[Path], None]:
     def make(w: Path) -> None:
         folder = w / "cut"
@@ -361,12 +456,75 @@ ONE_LINE = [
     ("calibrate --save-views without --sim", None,
      ["calibrate", "stereo", "--images", "{w}/garbage", "--board", "{board}", "--out", "{w}/new",
       "--save-views", "{w}/saved"], ("--save-views", "only with --sim")),
+    # sessions whose recorder did not finish: refused until repaired
+    *[(f"{export[1]} of {kind} session", setup, export,
+       ("session:", text, "not repaired", "dataset repair", "--allow-interrupted"))
+      for kind, setup, text in (("a killed", _killed_session, "state recording"),
+                                ("an interrupted", _interrupted_session,
+                                 "interrupted (No space left on device)"))
+      for export in (["dataset", "export-tum", "{w}/session", "{w}/new.tum"],
+                     ["dataset", "export-bag", "{w}/session", "--out", "{w}/new"])],
+    # symbolic links out of the session: never followed
+    ("export-tum of a session whose sync.csv links outside", _sync_csv_outside,
+     ["dataset", "export-tum", "{w}/session", "{w}/new.tum"],
+     ("session/sync.csv: a symbolic link to", "outside/sync.csv", "never follows")),
+    ("export-bag of a session whose left folder links outside", _left_folder_outside,
+     ["dataset", "export-bag", "{w}/session", "--out", "{w}/new"],
+     ("session/left: a symbolic link to", "outside/left", "never follows")),
+    # the inference commands: checkpoints and sessions that are not what they should be
+    ("train on a missing session", None,
+     ["train", "depth-pose", "--data", "{w}/nowhere", "--out", "{w}/new"],
+     ("nowhere/session.json", "missing")),
+    ("train on a folder that is no session", None,
+     ["train", "seg", "--data", "{w}/calib", "--out", "{w}/new"], ("calib/session.json",)),
+    ("train on a session too short to split", None,
+     ["train", "seg", "--data", "{w}/session", "--out", "{w}/new"], ("validation split",)),
+    ("train --resume of a garbage checkpoint", _garbage_run,
+     ["train", "seg", "--resume", "{w}/garbage-run"],
+     ("garbage-run/checkpoint.pt", "not a readable checkpoint")),
+    ("train --resume of a seg run as depth-pose", None,
+     ["train", "depth-pose", "--resume", "{w}/run"],
+     ("run/checkpoint.pt", "a seg checkpoint, not depth-pose")),
+    ("evaluate with a garbage checkpoint", None,
+     ["evaluate", "--data", "{w}/session", "--seg", "{w}/existing.pt", "--out", "{w}/new"],
+     ("existing.pt", "not a readable checkpoint")),
+    ("evaluate with a missing checkpoint", None,
+     ["evaluate", "--data", "{w}/session", "--seg", "{w}/nowhere.pt", "--out", "{w}/new"],
+     ("nowhere.pt", "no such checkpoint")),
+    ("evaluate with a seg checkpoint as depth-pose", None,
+     ["evaluate", "--data", "{w}/session", "--depth-pose", "{w}/run/best.pt", "--out", "{w}/new"],
+     ("run/best.pt", "a seg checkpoint, not depth-pose")),
+    ("evaluate with weights of no net", _checkpoint_that_does_not_fit,
+     ["evaluate", "--data", "{w}/session", "--seg", "{w}/unfit.pt", "--out", "{w}/new"],
+     ("unfit.pt", "models.seg", "does not fit")),
+    ("evaluate on a missing session", None,
+     ["evaluate", "--data", "{w}/nowhere", "--seg", "{w}/run/best.pt", "--out", "{w}/new"],
+     ("nowhere/session.json", "missing")),
+    ("export a garbage checkpoint", None, ["export", "{w}/existing.pt", "--out", "{w}/new.onnx"],
+     ("existing.pt", "not a readable checkpoint")),
+    ("export to a .txt", None, ["export", "{w}/run/best.pt", "--out", "{w}/new.txt"],
+     ("new.txt", ".onnx")),
+    ("export a net the checkpoint has not", None,
+     ["export", "{w}/run/best.pt", "--out", "{w}/new.onnx", "--net", "depth"],
+     ("run/best.pt", "no depth net")),
+    ("export with a parity session that is no session", None,
+     ["export", "{w}/run/best.pt", "--out", "{w}/new.onnx", "--parity-session", "{w}/calib"],
+     ("calib/session.json", "missing")),
+    ("fuse a missing session", None, ["fuse", "{w}/nowhere", "--out", "{w}/new"],
+     ("nowhere", "no such session")),
+    ("fuse a folder that is no session", None, ["fuse", "{w}/calib", "--out", "{w}/new"],
+     ("calib/session.json", "missing")),
+    ("fuse onto a file", None, ["fuse", "{w}/session", "--out", "{w}/existing.tum"],
+     ("existing.tum", "not a folder")),
+    ("fuse --voxel-mm beyond the volume's bound", None,
+     ["fuse", "{w}/session", "--out", "{w}/new", "--voxel-mm", "50"], ("voxel_mm", "50")),
 ]  # fmt: skip
 
 
 @pytest.mark.parametrize(("setup", "argv", "message"), [c[1:] for c in ONE_LINE],
                          ids=[c[0] for c in ONE_LINE])  # fmt: skip
-def test_a_bad_input_is_one_line_naming_it(capsys, w, setup, argv, message):
+def test_a_bad_input_is_one_line_naming_it(capsys, request, w, setup, argv, message):
+    with_run(request, w, argv)
     if setup is not None:
         setup(w)
     before = digests(w)
@@ -461,6 +619,10 @@ def _damaged_manifest(session: Path) -> None:
     set_manifest(session, _unknown_key)
 
 
+def _linked_outside(session: Path) -> None:
+    link_outside(session, "sync.csv")
+
+
 AGREE = [
     # (damage, repair fixes it, text check names)
     pytest.param(_complete_with_a_garbage_line, False, "frames.csv: line 3",
@@ -471,6 +633,8 @@ AGREE = [
                  id="not closed, garbage tracker line"),
     pytest.param(_killed, True, "not indexed", id="killed"),
     pytest.param(_damaged_manifest, True, "unknown keys ['extra']", id="an unknown key"),
+    pytest.param(_linked_outside, False, "sync.csv: a symbolic link to",
+                 id="a file linked outside"),
 ]  # fmt: skip
 
 
@@ -495,7 +659,43 @@ def test_check_advises_what_repair_does(capsys, w, damage, fixable, named):
         assert run(capsys, ["dataset", "check", str(session)]).code == 0
 
 
-# -- 7. a reader that went away: no traceback -----------------------------------------------------
+def test_check_names_each_link_out_of_the_session_and_where_it_points(capsys, w):
+    session = w / "session"
+    targets = {"right": link_outside(session, "right"),
+               "tracker.csv": link_outside(session, "tracker.csv")}  # fmt: skip
+    (session / "poses-again.tum").symlink_to(session / "poses.tum")  # inside: no problem
+    result = run(capsys, ["dataset", "check", str(session)])
+    problems = [line for line in result.out.splitlines() if line.startswith("PROBLEM")]
+    assert result.code == 1
+    assert problems == [
+        f"PROBLEM: {session / name}: a symbolic link to {target.resolve()}, outside the session"
+        for name, target in sorted(targets.items())
+    ]
+
+
+# -- 7. how a recording ended goes with its exports -----------------------------------------------
+EXPORTS = [
+    pytest.param(["dataset", "export-tum", "{w}/session", "{w}/out.tum"], id="export-tum"),
+    pytest.param(["dataset", "export-bag", "{w}/session", "--out", "{w}/out.bag"],
+                 id="export-bag"),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize("argv", EXPORTS)
+def test_a_killed_session_is_exported_when_allowed_or_once_repaired(capsys, w, argv):
+    _killed_session(w)
+    assert run(capsys, expand(argv, w)).code == 1  # refused: see the one-line cases
+    allowed = run(capsys, expand([*argv, "--allow-interrupted"], w))
+    assert allowed.code == 0 and "the session: state recording" in allowed.out, allowed
+    out = Path(expand(argv, w)[-1])
+    shutil.rmtree(out) if out.is_dir() else out.unlink()
+    assert run(capsys, ["dataset", "repair", str(w / "session")]).code == 0
+    repaired = run(capsys, expand(argv, w))
+    assert repaired.code == 0 and "the session: interrupted (" in repaired.out, repaired
+    assert "), repaired" in repaired.out
+
+
+# -- 8. a reader that went away: no traceback -----------------------------------------------------
 @pytest.mark.parametrize(
     "reply_arrived",
     [True, False],

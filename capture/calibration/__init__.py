@@ -1,6 +1,8 @@
-"""Rig calibration: boards, detection, stereo, rectification, hand-eye, files and report.
+"""Rig calibration: boards, detection, stereo, rectification, hand-eye, outputs and report.
 
 Modules: `targets` (board configs, printing), `detect` (corners, rejections, coverage),
 `inputs` (image folders, tracker logs), `stereo`, `rectify` (`Rectifier`), `handeye`,
-`files` (OpenCV/ROS YAML), `report`, `sim` (simulated sessions with truth), `commands` (CLI).
+`outputs` (atomic output folders), `report`, `sim` (simulated sessions with truth), `commands`
+(CLI). The calibration files themselves (stereo.yaml, handeye.yaml, ...) are
+`capture.calib_files`'.
 """

@@ -16,28 +16,30 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from scipy.spatial.transform import Rotation
 
-from capture.calibration.detect import Detection, Detector
-from capture.calibration.files import (
-    Output,
-    atomic_output_dir,
-    check_output_dir,
-    is_within,
+from capture import layout
+from capture.calib_files import (
+    HANDEYE_YAML,
+    STEREO_YAML,
     read_stereo_yaml,
     write_camera_infos,
     write_handeye_yaml,
     write_stereo_yaml,
 )
+from capture.calibration.detect import Detection, Detector
 from capture.calibration.handeye import HandEyeResult, HandEyeView, calibrate_hand_eye
 from capture.calibration.inputs import (
-    TRACKER_COLUMNS,
+    FRAME_TIMES_CSV,
     ImagePair,
     StereoView,
     detect_pairs,
     read_image_pairs,
-    read_tracker_log,
+    read_tool_track,
+    write_image_pairs,
 )
-from capture.calibration.live import LiveCapture, capture_views, live_source, save_views
+from capture.calibration.live import LiveCapture, capture_views, live_source
+from capture.calibration.outputs import Output, atomic_output_dir, check_output_dir, is_within
 from capture.calibration.rectify import Rectification, Rectifier, rectify, vertical_misalignment
 from capture.calibration.report import stereo_report
 from capture.calibration.sim import SimSession, rotation_error_deg, simulate
@@ -52,21 +54,24 @@ from capture.calibration.targets import (
 )
 from capture.errors import CalibrationError
 from hw.endoscope.syscalls import Syscalls
+from hw.ndi.replies import HandleStatus, PortStatus
+from hw.ndi.sample import ToolSample
+from hw.ndi.sample_csv import HEADER, format_row
 from hw.sim.camera import StereoRig, arthroscope_rig
 
 DEFAULT_BOARD = EXAMPLE_DIR / "checkerboard_9x6_1.5mm.toml"
 # What each command writes into --out (the marks: `Output`; summary.txt is written by both).
 STEREO_OUTPUTS = (
-    Output("stereo.yaml", mark="rect_width"),
+    Output(STEREO_YAML, mark="rect_width"),
     Output("left.yaml", mark="camera_name: arthroscope_left"),
     Output("right.yaml", mark="camera_name: arthroscope_right"),
     Output("views.csv", mark="view,used,"),
     Output("report.png"),
     Output("summary.txt", mark="stereo ("),
 )
-LIVE_VIEWS = Output("views", holds=("left*.png", "right*.png", "frames.csv"))
+LIVE_VIEWS = Output("views", holds=("left*.png", "right*.png", FRAME_TIMES_CSV))
 HANDEYE_OUTPUTS = (
-    Output("handeye.yaml", mark="T_world_board"),
+    Output(HANDEYE_YAML, mark="T_world_board"),
     Output("summary.txt", mark="hand-eye ("),
 )
 
@@ -152,40 +157,22 @@ def _write_views_csv(path: Path, outcome: StereoOutcome) -> None:
                 writer.writerow([view.name, 0, "", "", reason])
 
 
-def save_sim_folder(folder: Path, session: SimSession, handle: str = "0A") -> None:
+def save_sim_folder(folder: Path, session: SimSession, handle: int = 0x0A) -> None:
     """Write a simulated session as an image folder (left_*.png, right_*.png, frames.csv) and a
-    tracker log (tracker.csv, the driver's columns), as a lab would bring them."""
-    folder.mkdir(parents=True, exist_ok=True)
-    with (folder / "frames.csv").open("w", newline="") as handle_csv:
-        writer = csv.writer(handle_csv)
-        writer.writerow(["name", "t_ns"])
-        for pair in session.pairs:
-            cv2.imwrite(str(folder / f"left{pair.name}.png"), pair.left)
-            cv2.imwrite(str(folder / f"right{pair.name}.png"), pair.right)
-            writer.writerow([pair.name, pair.t_ns])
-    from scipy.spatial.transform import Rotation
-
-    with (folder / "tracker.csv").open("w", newline="") as handle_csv:
-        writer = csv.writer(handle_csv)
-        writer.writerow(TRACKER_COLUMNS)
-        for frame, (pair, T) in enumerate(zip(session.pairs, session.T_world_sensor, strict=True)):
-            qx, qy, qz, qw = Rotation.from_matrix(T[:3, :3]).as_quat()
-            writer.writerow(
-                [
-                    handle,
-                    pair.t_ns,
-                    frame,
-                    "VALID",
-                    "00000031",
-                    "0000",
-                    qx,
-                    qy,
-                    qz,
-                    qw,
-                    *T[:3, 3],
-                    0.1,
-                ]
-            )
+    tracker log (tracker.csv, as `arthromap tracker --csv` writes it: one VALID sample of tool
+    `handle` per pair), as a lab would bring them."""
+    write_image_pairs(folder, session.pairs)
+    port_status = int(PortStatus.OCCUPIED | PortStatus.INITIALISED | PortStatus.ENABLED)
+    rows = [HEADER]
+    for frame, (pair, T) in enumerate(zip(session.pairs, session.T_world_sensor, strict=True)):
+        qx, qy, qz, qw = (float(v) for v in Rotation.from_matrix(T[:3, :3]).as_quat())
+        tx, ty, tz = (float(v) for v in T[:3, 3])
+        sample = ToolSample(handle=handle, t_ns=int(pair.t_ns), frame=frame,
+                            status=HandleStatus.VALID, port_status=port_status, system_status=0,
+                            rotation_xyzw=(qx, qy, qz, qw), translation_mm=(tx, ty, tz),
+                            error_mm=0.1)  # fmt: skip
+        rows.append(format_row(sample))
+    (folder / layout.TRACKER_CSV).write_text("".join(rows))
 
 
 def _check_save_views(args: argparse.Namespace) -> None:
@@ -247,7 +234,7 @@ def run_stereo(args: argparse.Namespace, syscalls: Syscalls | None = None) -> in
             summary += "; " + truth_summary(rig, outcome.calibration)
         example = next((p for p in (heldout or pairs)), pairs[0])
         with atomic_output_dir(args.out, args.force, outputs, inputs) as tmp:
-            write_stereo_yaml(tmp / "stereo.yaml", outcome.calibration, outcome.rectification)
+            write_stereo_yaml(tmp / STEREO_YAML, outcome.calibration, outcome.rectification)
             raw = rectify(outcome.calibration, outcome.calibration.image_size, args.alpha)
             write_camera_infos(tmp, outcome.calibration, raw)
             _write_views_csv(tmp / "views.csv", outcome)
@@ -257,7 +244,7 @@ def run_stereo(args: argparse.Namespace, syscalls: Syscalls | None = None) -> in
             cv2.imwrite(str(tmp / "report.png"), report)
             (tmp / "summary.txt").write_text(summary + "\n")
             if live is not None:
-                save_views(tmp / "views", live.pairs)
+                write_image_pairs(tmp / "views", live.pairs)
         if session is not None and args.save_views:
             save_sim_folder(Path(args.save_views), session)
     except CalibrationError as error:
@@ -310,7 +297,7 @@ def run_handeye(args: argparse.Namespace) -> int:
                     f"{args.images}: pair {missing} has no time: add frames.csv with columns "
                     "name,t_ns (or index,t_ns) giving each pair's host time"
                 )
-            log = read_tracker_log(args.tracker, args.handle)
+            log = read_tool_track(args.tracker, args.handle)
             offset_ns = round(args.offset_ms * 1e6)
             poses = [log.pose_at(int(p.t_ns) + offset_ns) for p in pairs]  # type: ignore[arg-type]
             stereo, _ = read_stereo_yaml(args.stereo)
@@ -324,7 +311,7 @@ def run_handeye(args: argparse.Namespace) -> int:
         if session is not None:
             summary += "; " + handeye_truth(session, result)
         with atomic_output_dir(args.out, args.force, HANDEYE_OUTPUTS, inputs) as tmp:
-            write_handeye_yaml(tmp / "handeye.yaml", result)
+            write_handeye_yaml(tmp / HANDEYE_YAML, result.T_sensor_cam, result)
             (tmp / "summary.txt").write_text(summary + "\n")
     except CalibrationError as error:
         return _fail(error)

@@ -3,8 +3,10 @@
 A folder holds pairs either flat (``left_007.png`` beside ``right_007.png``: the text after
 ``left``/``right`` pairs them) or as a recorded session (``left/000007.png``, ``right/...``).
 PNG and JPEG are read. For hand-eye, ``frames.csv`` in the folder gives each pair's host time:
-a ``t_ns`` column and either ``name`` (the pair's key, e.g. ``_007``) or ``index`` (the number
-in the file name). The tracker log is the CSV that ``arthromap tracker --csv`` writes.
+in a flat folder, a ``t_ns`` column and either ``name`` (the pair's key, e.g. ``_007``) or
+``index`` (the number in the file name); in a recorded session, the session's own frames.csv
+(`capture.layout`, its owner, reads it). The tracker log is the CSV that ``arthromap tracker
+--csv`` writes (a session's tracker.csv is one too), read by `capture.layout.read_tracker_log`.
 """
 
 from __future__ import annotations
@@ -18,28 +20,15 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
+from capture import layout
 from capture.calibration.detect import Detection, Detector, Rejection, ViewFilter
 from capture.errors import CalibrationError
+from capture.session_errors import SessionFormatError
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+FRAME_TIMES_CSV = "frames.csv"  # of an image folder: name,t_ns (or index,t_ns)
 _JPEG_START, _JPEG_END = b"\xff\xd8", b"\xff\xd9"  # SOI, EOI (some encoders pad with zeros)
 _PNG_START, _PNG_END = b"\x89PNG\r\n\x1a\n", b"IEND\xae\x42\x60\x82"  # signature, IEND + CRC
-TRACKER_COLUMNS = (
-    "handle",
-    "t_ns",
-    "frame",
-    "status",
-    "port_status",
-    "system_status",
-    "qx",
-    "qy",
-    "qz",
-    "qw",
-    "tx_mm",
-    "ty_mm",
-    "tz_mm",
-    "error_mm",
-)
 
 
 @dataclass(frozen=True)
@@ -148,11 +137,31 @@ def read_image_pairs(folder: str | Path) -> list[ImagePair]:
     return pairs
 
 
+def write_image_pairs(folder: Path, pairs: list[ImagePair]) -> None:
+    """`pairs` as ``left<name>.png`` / ``right<name>.png`` and ``frames.csv`` (name, t_ns):
+    the flat layout `read_image_pairs` reads."""
+    folder.mkdir(parents=True, exist_ok=True)
+    with (folder / FRAME_TIMES_CSV).open("w", newline="") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(["name", "t_ns"])
+        for pair in pairs:
+            for eye, image in (("left", pair.left), ("right", pair.right)):
+                path = folder / f"{eye}{pair.name}.png"
+                if not cv2.imwrite(str(path), image):
+                    raise CalibrationError(f"{path}: could not write the view")
+            writer.writerow([pair.name, pair.t_ns])
+
+
 def read_frame_times(folder: Path) -> dict[str, int] | None:
     """``frames.csv`` as {key or index: t_ns}, or None when there is none."""
-    path = folder / "frames.csv"
+    path = folder / FRAME_TIMES_CSV
     if not path.is_file():
         return None
+    if (folder / "left").is_dir() and (folder / "right").is_dir():  # a recorded session
+        try:
+            return {str(r.index): r.t_ns for r in layout.read_frames_csv(folder)}
+        except SessionFormatError as error:
+            raise CalibrationError(str(error)) from error
     with path.open(newline="") as handle:
         reader = csv.DictReader(handle)
         columns = reader.fieldnames or []
@@ -205,8 +214,9 @@ def detect_pairs(
 
 
 @dataclass(frozen=True)
-class TrackerLog:
-    """The valid samples of one tool: `t_ns` (N,) host times, sorted; `T_world_sensor` (N,4,4)."""
+class ToolTrack:
+    """The valid samples of one tool of a tracker log at `path`: `handle` (2 hex digits),
+    `t_ns` (N,) host times, sorted; `T_world_sensor` (N, 4, 4), mm."""
 
     path: Path
     handle: str
@@ -234,46 +244,31 @@ class TrackerLog:
         return pose
 
 
-def read_tracker_log(path: str | Path, handle: str | None = None) -> TrackerLog:
-    """The VALID samples of `handle` (hex, e.g. ``0A``; None: the log's only tool)."""
+def read_tool_track(path: str | Path, handle: str | None = None) -> ToolTrack:
+    """The VALID samples of `handle` (hex, e.g. ``0A``; None: the log's only tool) in the
+    tracker log at `path`."""
     path = Path(path)
     try:
-        with path.open(newline="") as stream:
-            rows = list(csv.DictReader(stream))
-            columns = list(rows[0]) if rows else []
-    except OSError as error:
-        raise CalibrationError(f"{path}: cannot read the tracker log ({error.strerror})") from error
-    missing = [
-        c
-        for c in ("handle", "t_ns", "status", "qx", "qy", "qz", "qw", "tx_mm", "ty_mm", "tz_mm")
-        if c not in columns
-    ]
-    if not rows or missing:
+        log = layout.read_tracker_log(path)
+    except SessionFormatError as error:
         raise CalibrationError(
-            f"{path}: not a tracker log (missing columns {missing}; expected {TRACKER_COLUMNS})"
-        )
-    handles = sorted({row["handle"].upper() for row in rows})
+            f"{error} (not a tracker log from arthromap tracker --csv?)"
+        ) from error
+    if not len(log):
+        raise CalibrationError(f"{path}: a tracker log without samples")
+    handles = sorted({f"{h:02X}" for h in log.handle})
     if handle is None:
         if len(handles) != 1:
             raise CalibrationError(f"{path}: has tools {handles}: say which with --handle")
         handle = handles[0]
-    handle = handle.upper()
+    try:
+        handle = f"{int(handle, 16):02X}"
+    except ValueError:
+        raise CalibrationError(f"--handle {handle!r}: not a port handle (hex, e.g. 0A)") from None
     if handle not in handles:
         raise CalibrationError(f"{path}: no tool with handle {handle} (has {handles})")
-    times, poses = [], []
-    for line, row in enumerate(rows, start=2):
-        if row["handle"].upper() != handle or row["status"] != "VALID":
-            continue
-        try:
-            quat = [float(row[c]) for c in ("qx", "qy", "qz", "qw")]
-            pose = np.eye(4)
-            pose[:3, :3] = Rotation.from_quat(quat).as_matrix()
-            pose[:3, 3] = [float(row[c]) for c in ("tx_mm", "ty_mm", "tz_mm")]
-            times.append(int(row["t_ns"]))
-        except ValueError as error:
-            raise CalibrationError(f"{path}:{line}: bad sample ({error})") from error
-        poses.append(pose)
-    if not times:
+    chosen = log.valid & (log.handle == int(handle, 16))
+    if not chosen.any():
         raise CalibrationError(f"{path}: tool {handle} has no VALID samples")
-    order = np.argsort(times, kind="stable")
-    return TrackerLog(path, handle, np.asarray(times)[order], np.asarray(poses)[order])
+    order = np.argsort(log.t_ns[chosen], kind="stable")
+    return ToolTrack(path, handle, log.t_ns[chosen][order], log.T_world_sensor[chosen][order])

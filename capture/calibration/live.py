@@ -6,22 +6,20 @@ on a virtual clock is sampled the same way), runs it through the `Detector` and 
 `ViewFilter`, reports each candidate — accepted, or rejected with the reason — with the running
 share of the image grid that each eye's accepted corners cover, and stops when `n_views` are
 accepted or after `timeout_s` of wall-clock time. Accepted pairs are named ``_000``, ``_001``,
-... and `save_views` writes them as ``left_000.png`` / ``right_000.png`` (with ``frames.csv``),
-the folder layout ``--images`` reads, so a live run can be repeated offline.
+... and `capture.calibration.inputs.write_image_pairs` writes them as ``left_000.png`` /
+``right_000.png`` (with ``frames.csv``), the folder layout ``--images`` reads, so a live run
+can be repeated offline.
 """
 
 from __future__ import annotations
 
 import argparse
 import collections
-import csv
 import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
 
-import cv2
 import numpy as np
 
 from capture.calibration.detect import Detection, Detector, Rejection, ViewFilter, coverage
@@ -206,20 +204,6 @@ def _too_few(
         f"{where}, {min_views} are needed at least; rejections: {tally}. Move the board through "
         "more poses (tilted, near the image corners) or give a longer --timeout"
     )
-
-
-def save_views(folder: Path, pairs: list[ImagePair]) -> None:
-    """`pairs` as ``left<name>.png`` / ``right<name>.png`` and ``frames.csv`` (name, t_ns)."""
-    folder.mkdir(parents=True, exist_ok=True)
-    with (folder / "frames.csv").open("w", newline="") as handle:
-        writer = csv.writer(handle)
-        writer.writerow(["name", "t_ns"])
-        for pair in pairs:
-            for eye, image in (("left", pair.left), ("right", pair.right)):
-                path = folder / f"{eye}{pair.name}.png"
-                if not cv2.imwrite(str(path), image):
-                    raise CalibrationError(f"{path}: could not write the view")
-            writer.writerow([pair.name, pair.t_ns])
 
 
 def default_size(n_devices: int, layout: str) -> tuple[int, int]:

@@ -21,20 +21,23 @@ from scipy.spatial.transform import Rotation
 from capture.calibration.inputs import ImagePair
 from capture.calibration.targets import BoardConfig
 from hw.endoscope.sim import SimulatedEndoscope
+from hw.ndi.sim_model import ModelConfig
 from hw.sim.camera import PinholeCamera, StereoRig, arthroscope_rig
 from hw.sim.motion import TiltMotion, make_pose
 from hw.sim.targets import PlanarTarget
 
-# The same numbers as hw.sim.rig.RigConfig's defaults (sensor a few mm behind and beside the tip).
-SENSOR_ROTATION_DEG = (4.0, -7.0, 95.0)
-SENSOR_TRANSLATION_MM = (1.8, -2.4, -6.5)
-POSITION_NOISE_MM = 0.5  # hw.ndi.sim_model.ModelConfig.position_noise_mm
-ROTATION_NOISE_DEG = 0.3  # hw.ndi.sim_model.ModelConfig.rotation_noise_deg
+# The simulated Aurora's noise (RMS 3D position, mm; RMS rotation angle, degrees).
+POSITION_NOISE_MM = ModelConfig.position_noise_mm
+ROTATION_NOISE_DEG = ModelConfig.rotation_noise_deg
 
 
 def default_T_sensor_cam() -> np.ndarray:
-    rotation = Rotation.from_euler("xyz", SENSOR_ROTATION_DEG, degrees=True)
-    return make_pose(rotation, np.array(SENSOR_TRANSLATION_MM))
+    """The simulated rig's sensor mount, ``T_sensor_cam`` (4×4, mm): `hw.sim.rig.RigConfig`'s
+    default, the one place it is written down (imported here, as the rig module loads the
+    phantom's libraries)."""
+    from hw.sim.rig import RigConfig
+
+    return RigConfig().T_sensor_cam
 
 
 def default_T_world_board() -> np.ndarray:

@@ -50,6 +50,29 @@ class StereoCalibration:
     view_errors_px: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     dropped: dict[str, str] = field(default_factory=dict)
 
+    @classmethod
+    def known(
+        cls, model: str, image_size: tuple[int, int], K1: np.ndarray, D1: np.ndarray,
+        K2: np.ndarray, D2: np.ndarray, R: np.ndarray, T: np.ndarray,
+    ) -> StereoCalibration:  # fmt: skip
+        """A calibration known rather than measured (the simulated rig's truth, a file without
+        the derived matrices): ``E = [T]ₓ R`` and ``F = K2⁻ᵀ E K1⁻¹`` from the given intrinsics
+        and extrinsics (mm), no reprojection error (NaN) and no views."""
+        if model not in MODELS:
+            raise CalibrationError(f"model {model!r}: must be one of {', '.join(MODELS)}")
+        R = np.asarray(R, np.float64).reshape(3, 3)
+        T = np.asarray(T, np.float64).reshape(3)
+        K1 = np.asarray(K1, np.float64).reshape(3, 3)
+        K2 = np.asarray(K2, np.float64).reshape(3, 3)
+        tx, ty, tz = T
+        E = np.array([[0.0, -tz, ty], [tz, 0.0, -tx], [-ty, tx, 0.0]]) @ R
+        F = np.linalg.inv(K2).T @ E @ np.linalg.inv(K1)
+        nan = float("nan")
+        return cls(model=model, image_size=(int(image_size[0]), int(image_size[1])), K1=K1,
+                   D1=np.asarray(D1, np.float64).ravel(), K2=K2,
+                   D2=np.asarray(D2, np.float64).ravel(), R=R, T=T, E=E, F=F, rms_px=nan,
+                   mono_rms_px=(nan, nan))  # fmt: skip
+
     @property
     def T_right_left(self) -> np.ndarray:
         pose = np.eye(4)

@@ -1,6 +1,7 @@
-"""Stereo endoscope capture: the `StereoSource` interface and its sources — V4L2 devices
-(`hw.endoscope.v4l2`), recorded sessions (`hw.endoscope.replay`) and the simulated endoscope
-(`hw.endoscope.sim`) — with one exception tree (`hw.endoscope.errors`)."""
+"""Stereo endoscope capture: the `StereoSource` interface and its device sources — V4L2 devices
+(`hw.endoscope.v4l2`) and the simulated endoscope (`hw.endoscope.sim`) — with one exception
+tree (`hw.endoscope.errors`). Replaying a recorded session is capture's (`capture.replay`),
+as the session's files are."""
 
 from hw.endoscope.errors import (
     EndoscopeDeviceError,
@@ -9,7 +10,6 @@ from hw.endoscope.errors import (
     EndoscopeError,
     EndoscopeFormatError,
     EndoscopeFrameError,
-    EndoscopeReplayError,
     EndoscopeTimeoutError,
     EndoscopeUsageError,
 )
@@ -22,7 +22,6 @@ __all__ = [
     "EndoscopeError",
     "EndoscopeFormatError",
     "EndoscopeFrameError",
-    "EndoscopeReplayError",
     "EndoscopeTimeoutError",
     "EndoscopeUsageError",
     "SourceStats",

@@ -1,12 +1,11 @@
 """The endoscope package's exceptions: one tree, each message naming the device or file, the
 field and the offending value.
 
-As in `hw.ndi.errors`, two kinds of trouble: the *device* (or a recording) misbehaved
-(`EndoscopeDeviceError`, `EndoscopeFormatError`, `EndoscopeFrameError` and its
-`EndoscopeCorruptFrameError`, `EndoscopeReplayError`, `EndoscopeTimeoutError`), or the *caller*
-misused the API (`EndoscopeUsageError`). Members also subclass the matching builtin, so a
-timeout is a `TimeoutError`, a vanished device a `ConnectionError` and the end of a recording
-an `EOFError`.
+As in `hw.ndi.errors`, two kinds of trouble: the *device* misbehaved (`EndoscopeDeviceError`,
+`EndoscopeFormatError`, `EndoscopeFrameError` and its `EndoscopeCorruptFrameError`,
+`EndoscopeTimeoutError`), or the *caller* misused the API (`EndoscopeUsageError`). Members also
+subclass the matching builtin, so a timeout is a `TimeoutError`, a vanished device a
+`ConnectionError` and the end of a finite stream an `EOFError`.
 """
 
 from __future__ import annotations
@@ -45,10 +44,6 @@ class EndoscopeFrameError(EndoscopeError, ValueError):
 class EndoscopeCorruptFrameError(EndoscopeFrameError):
     """A payload that does not decode at all (an empty or corrupt MJPG buffer): one bad frame,
     which a stream counts and skips rather than ending."""
-
-
-class EndoscopeReplayError(EndoscopeError, ValueError):
-    """A recorded session folder that is missing a file or holds a malformed one."""
 
 
 class EndoscopeTimeoutError(EndoscopeError, TimeoutError):

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import collections
-import csv
 import signal
 import sys
 import threading
@@ -16,12 +15,10 @@ import numpy as np
 
 from hw.ndi.errors import NdiError
 from hw.ndi.sample import ToolSample
+from hw.ndi.sample_csv import HEADER, format_row
 from hw.ndi.sim import FaultRates, SimulatedAurora
 from hw.ndi.sim_model import ModelConfig, default_tools
 from hw.ndi.tracker import Tracker, TrackerConfig, list_tools
-
-CSV_COLUMNS = ("handle", "t_ns", "frame", "status", "port_status", "system_status",
-               "qx", "qy", "qz", "qw", "tx_mm", "ty_mm", "tz_mm", "error_mm")  # fmt: skip
 
 
 def serve_simulator(args: argparse.Namespace) -> int:
@@ -92,14 +89,6 @@ def _describe(sample: ToolSample, t0_ns: int) -> str:
     )
 
 
-def _csv_row(sample: ToolSample) -> list[object]:
-    rotation = sample.rotation_xyzw or ("",) * 4
-    translation = sample.translation_mm or ("",) * 3
-    return [f"{sample.handle:02X}", sample.t_ns, sample.frame, sample.status.name,
-            f"{sample.port_status:08X}", f"{sample.system_status:04X}", *rotation, *translation,
-            "" if sample.error_mm is None else sample.error_mm]  # fmt: skip
-
-
 def stream_tracker(args: argparse.Namespace, out: TextIO | None = None) -> int:
     """Connect, list tools, stream; always close and print the summary."""
     out = out or sys.stdout
@@ -120,11 +109,10 @@ def stream_tracker(args: argparse.Namespace, out: TextIO | None = None) -> int:
                 ModelConfig(tools=default_tools(args.tools)), faults))  # fmt: skip
             print(f"simulated Aurora with {args.tools} tools on {sim.path}", file=out)
         score = _PoseScore(sim) if sim else None
-        writer = None
-        if args.csv:
-            handle = stack.enter_context(args.csv.open("w", newline="", buffering=1))
-            writer = csv.writer(handle)
-            writer.writerow(CSV_COLUMNS)
+        log = None
+        if args.csv:  # the tool-sample log (hw.ndi.sample_csv), a line written per sample
+            log = stack.enter_context(args.csv.open("w", newline="", buffering=1))
+            log.write(HEADER)
         tracker = Tracker(sim.url if sim else args.port, config)
         try:
             tracker.connect()
@@ -138,8 +126,8 @@ def stream_tracker(args: argparse.Namespace, out: TextIO | None = None) -> int:
             every_ns = int(args.print_every * 1e9)
             for sample in tracker.samples(args.seconds):
                 per_tool[sample.handle] += 1
-                if writer:
-                    writer.writerow(_csv_row(sample))
+                if log:
+                    log.write(format_row(sample))
                 if score:
                     score.add(sample)
                 if args.quiet:

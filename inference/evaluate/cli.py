@@ -12,6 +12,8 @@ from pathlib import Path
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
+    from arthromap.cli import number
+
     p = subparsers.add_parser(
         "evaluate",
         help="score trained nets on simulated sessions (depth, pose, segmentation)",
@@ -24,9 +26,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--depth-pose", type=Path, metavar="CHECKPOINT", help="a depth-pose run's checkpoint.pt"
     )
     p.add_argument("--seg", type=Path, metavar="CHECKPOINT", help="a seg run's checkpoint.pt")
-    p.add_argument("--chunk", type=int, default=100, help="frames per ATE chunk (100)")
+    p.add_argument("--chunk", type=number(int, least=2), default=100,
+                   help="frames per ATE chunk, >= 2 (100)")  # fmt: skip
     p.add_argument("--out", type=Path, required=True, help="new folder for the figures")
-    p.add_argument("--threads", type=int, metavar="N", help="torch intra-op threads")
+    p.add_argument("--threads", type=number(int, least=1), metavar="N",
+                   help="torch intra-op threads")  # fmt: skip
     p.set_defaults(handler=_evaluate)
 
 
@@ -38,7 +42,7 @@ def _evaluate(args: argparse.Namespace) -> int:
     from inference.evaluate.run import evaluate
 
     if args.threads is not None:
-        torch.set_num_threads(max(1, args.threads))
+        torch.set_num_threads(args.threads)
     try:
         result = evaluate(
             args.data,

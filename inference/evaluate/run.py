@@ -35,42 +35,67 @@ def _rect_poses(T_world_cam: np.ndarray, R1: np.ndarray) -> np.ndarray:
 
 
 def load_depth_pose(path: Path) -> tuple[dict[str, Any], torch.nn.Module, torch.nn.Module]:
+    """The state and the depth and pose nets (eval mode) of a depth-pose checkpoint; an
+    `InferenceDataError` naming the file and the field that does not hold what the nets need."""
     from inference.train.checkpoint import load_checkpoint
     from inference.train.depth_pose import DepthPoseConfig, build_nets
 
     state = load_checkpoint(path, kind="depth-pose")
     config = DepthPoseConfig.from_dict({**state["config"], "encoder_weights": None})
-    rect = state["rectified"]
-    depth_net, pose_net = build_nets(
-        config, focal_px=float(rect["K"][0][0]), baseline_mm=float(rect["baseline_mm"])
-    )
-    depth_net.load_state_dict(state["models"]["depth"])
-    pose_net.load_state_dict(state["models"]["pose"])
+    try:
+        rect = state["rectified"]
+        focal_px, baseline_mm = float(rect["K"][0][0]), float(rect["baseline_mm"])
+    except (KeyError, IndexError, TypeError, ValueError) as exc:
+        raise InferenceDataError(
+            f"{path}: field rectified: expected K (3×3) and baseline_mm, got "
+            f"{state.get('rectified')!r:.80}"
+        ) from exc
+    depth_net, pose_net = build_nets(config, focal_px=focal_px, baseline_mm=baseline_mm)
+    _load_weights(path, state, "depth", depth_net)
+    _load_weights(path, state, "pose", pose_net)
     return state, depth_net.eval(), pose_net.eval()
 
 
 def load_seg(path: Path) -> tuple[dict[str, Any], torch.nn.Module]:
+    """The state and the segmentation net (eval mode) of a seg checkpoint (see
+    `load_depth_pose`)."""
     from inference.train.checkpoint import load_checkpoint
     from inference.train.seg import build_seg_net
 
     state = load_checkpoint(path, kind="seg")
     net = build_seg_net(state["profile"])
-    net.load_state_dict(state["models"]["seg"])
+    _load_weights(path, state, "seg", net)
     return state, net.eval()
+
+
+def _load_weights(path: Path, state: dict[str, Any], name: str, net: torch.nn.Module) -> None:
+    """``state["models"][name]`` into `net`; an `InferenceDataError` naming the file and the
+    field when it is missing or does not fit the net (weights missing, unknown or misshaped)."""
+    weights = state["models"].get(name)
+    where = f"{path}: field models.{name}"
+    if not isinstance(weights, dict):
+        raise InferenceDataError(f"{where}: missing or not a state dict")
+    try:
+        fit = net.load_state_dict(weights, strict=False)
+    except RuntimeError as exc:  # a weight of another shape
+        lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
+        raise InferenceDataError(f"{where}: does not fit the {state['profile']} {name} net "
+                                 f"({lines[-1] if lines else exc})") from exc  # fmt: skip
+    for what, keys in (("missing", fit.missing_keys), ("unknown", fit.unexpected_keys)):
+        if keys:
+            raise InferenceDataError(f"{where}: does not fit the {state['profile']} {name} net "
+                                     f"({len(keys)} weights {what}, e.g. {keys[0]})")  # fmt: skip
 
 
 def _batches(n: int) -> list[range]:
     return [range(i, min(n, i + BATCH)) for i in range(0, n, BATCH)]
 
 
-def evaluate_session(
-    session_path: Path, out: Path, *, depth_pose: tuple | None, seg: tuple | None, chunk: int
-) -> dict[str, Any]:
-    """Figures of one session (see module); files go to ``out/<session name>/``."""
+def open_for_evaluation(session_path: Path) -> tuple[Any, Any]:
+    """The session at `session_path` and its pairs of consecutive frames with ground truth
+    (`capture.dataset.Session`, `StereoPairDataset`); an `InferenceDataError` when it has no
+    true poses (not simulated) or no frames with poses."""
     from capture.dataset import Session, StereoPairDataset
-    from inference.evaluate import plots
-    from inference.evaluate.metrics import DepthAccumulator, SegAccumulator
-    from inference.train.data import to_tensor
 
     session = Session(session_path)
     if not session.has_pose_gt.any():
@@ -78,12 +103,25 @@ def evaluate_session(
             f"{session_path}: no true camera poses (gt/poses.tum); "
             "evaluate needs a simulated session"
         )
-    folder = out / session.name
-    folder.mkdir(parents=True, exist_ok=False)
-    figures: dict[str, Any] = {"session": str(session_path), "frames": len(session)}
     frames = StereoPairDataset([session], stride=1, with_gt=True)
     if len(frames) == 0:
         raise InferenceDataError(f"{session_path}: no frames with poses")
+    return session, frames
+
+
+def evaluate_session(
+    session: Any, frames: Any, out: Path, *, depth_pose: tuple | None, seg: tuple | None,
+    chunk: int,
+) -> dict[str, Any]:  # fmt: skip
+    """Figures of one session and its `frames` (`open_for_evaluation`, see module); files go to
+    ``out/<session name>/``."""
+    from inference.evaluate import plots
+    from inference.evaluate.metrics import DepthAccumulator, SegAccumulator
+    from inference.train.data import to_tensor
+
+    folder = out / session.name
+    folder.mkdir(parents=True, exist_ok=False)
+    figures: dict[str, Any] = {"session": str(session.path), "frames": len(session)}
     examples: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
     if depth_pose is not None:
         state, depth_net, pose_net = depth_pose
@@ -211,25 +249,28 @@ def evaluate(
     log=sys.stderr,
 ) -> dict[str, Any]:
     """Score the checkpoints on every session; writes ``out/figures.json`` and per-session
-    folders. `out` must be absent or empty."""
-    from inference.train.run import prepare_new, write_json
+    folders. `out` must be absent or empty; it is checked first, and made only once the
+    checkpoints and every session have been read."""
+    from inference.train.run import check_new_run, prepare_new, write_json
 
     if depth_pose_ckpt is None and seg_ckpt is None:
         raise InferenceUsageError("give --depth-pose CHECKPOINT and/or --seg CHECKPOINT")
     if chunk < 2:
         raise InferenceUsageError(f"--chunk must be >= 2 frames, got {chunk}")
+    check_new_run(out)
     depth_pose = None if depth_pose_ckpt is None else load_depth_pose(depth_pose_ckpt)
     seg = None if seg_ckpt is None else load_seg(seg_ckpt)
+    opened = [open_for_evaluation(Path(path)) for path in sessions]
     prepare_new(out)
     result: dict[str, Any] = {
         "depth_pose_checkpoint": None if depth_pose_ckpt is None else str(depth_pose_ckpt),
         "seg_checkpoint": None if seg_ckpt is None else str(seg_ckpt),
         "sessions": [],
     }
-    for path in sessions:
-        print(f"evaluating {path} ...", file=log, flush=True)
+    for session, frames in opened:
+        print(f"evaluating {session.path} ...", file=log, flush=True)
         result["sessions"].append(
-            evaluate_session(Path(path), out, depth_pose=depth_pose, seg=seg, chunk=chunk)
+            evaluate_session(session, frames, out, depth_pose=depth_pose, seg=seg, chunk=chunk)
         )
     write_json(out / "figures.json", result)
     return result

@@ -12,6 +12,8 @@ from pathlib import Path
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
+    from arthromap.cli import number
+
     p = subparsers.add_parser(
         "export",
         help="export a trained checkpoint's nets to ONNX (with a parity check against torch)",
@@ -24,7 +26,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("checkpoint", type=Path, metavar="CHECKPOINT", help="a run's best.pt")
     p.add_argument("--out", type=Path, required=True, metavar="MODEL.onnx")
     p.add_argument("--net", choices=("depth", "pose", "seg"), help="only this net")
-    p.add_argument("--opset", type=int, default=17, help="ONNX opset, >= 17 (17)")
+    # 17: inference.export.onnx_export.MIN_OPSET (a module that imports torch and onnx)
+    p.add_argument("--opset", type=number(int, least=17), default=17,
+                   help="ONNX opset, >= 17 (17)")  # fmt: skip
     p.add_argument(
         "--parity-session",
         type=Path,

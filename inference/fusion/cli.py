@@ -14,6 +14,7 @@ from pathlib import Path
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
+    from arthromap.cli import number
     from inference.fusion.sources import DEPTH_SOURCES, POSE_SOURCES
 
     fuse = subparsers.add_parser(
@@ -29,20 +30,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                       "default gt")  # fmt: skip
     fuse.add_argument("--depth", choices=sorted(DEPTH_SOURCES), default="gt",
                       help="depth and labels: gt (simulated truth); default gt")  # fmt: skip
-    fuse.add_argument("--chunk", type=int, default=100, metavar="N",
+    fuse.add_argument("--chunk", type=number(int, least=1), default=100, metavar="N",
                       help="frames a chunk (the paper: 70–200); default 100")  # fmt: skip
-    fuse.add_argument("--voxel-mm", type=float, default=0.25, metavar="V",
+    fuse.add_argument("--voxel-mm", type=number(float, above=0), default=0.25, metavar="V",
                       help="voxel edge in mm (0.25–0.5); default 0.25")  # fmt: skip
     fuse.add_argument(
         "--jobs",
-        type=int,
+        type=number(int, least=1),
         default=1,
         metavar="J",
         help="sessions fused at once, each in its own process; default 1",
     )
     fuse.add_argument(
         "--threads",
-        type=int,
+        type=number(int, least=1),
         default=None,
         metavar="T",
         help="Open3D/OpenCV threads per session; default: cores / jobs",
@@ -69,7 +70,7 @@ def run_fuse(args: argparse.Namespace) -> int:
     from inference.fusion.offline import FuseConfig, fuse_sessions
     from inference.fusion.volume import VolumeConfig
 
-    threads = args.threads or max(1, (os.cpu_count() or 1) // max(args.jobs, 1))
+    threads = args.threads or max(1, (os.cpu_count() or 1) // args.jobs)
     try:
         config = FuseConfig(pose=args.pose, depth=args.depth,
                             volume=VolumeConfig(voxel_mm=args.voxel_mm, threads=threads),

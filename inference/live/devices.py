@@ -31,6 +31,9 @@ from inference.live.errors import LiveUsageError
 
 START_MARGIN_S = 3.0  # the camera's first exposure after the tracker's power-up, s
 CAMERA_BUFFERS = 4  # as `hw.endoscope.v4l2`: a frame may be read up to 4 periods late
+# The camera source's queue: frames wait there only while the synchroniser's thread is starved
+# (a busy machine); the skip point, after the synchroniser, keeps the latency bounded.
+SOURCE_QUEUE = 16
 
 
 @dataclass
@@ -83,7 +86,7 @@ def simulated_devices(rig_config: Any, seconds: float, out: Path, *,
     n_frames = max(1, round(seconds * rig_config.fps))
     rig_config = dataclasses.replace(
         rig_config, n_frames=n_frames, realtime=True, tracker_process=True,
-        camera_buffers=CAMERA_BUFFERS,
+        camera_buffers=CAMERA_BUFFERS, camera_queue_size=SOURCE_QUEUE,
     )  # fmt: skip
     first = math.ceil(start_margin_s * rig_config.fps)
     cache = RenderCache.ensure(rig_config, first, n_frames, cache_root, progress=progress)
@@ -148,6 +151,7 @@ def rig_devices(rig_file: Path, calibration_dir: Path, *, syscalls: Any = None) 
     source = V4L2StereoSource(
         devices[0], devices[1] if len(devices) == 2 else None,
         fmt=rig.camera.capture_format(), layout=rig.camera.layout, syscalls=syscalls,
+        queue_size=SOURCE_QUEUE,
     )  # fmt: skip
     return Devices(
         tracker=TrackerProcess(rig.tracker.port, rig.tracker.driver_config()),

@@ -15,7 +15,7 @@ from collections.abc import Mapping
 import torch
 from torch import nn
 
-from inference.errors import InferenceDataError
+from inference.errors import InferenceDataError, torch_load_reason
 
 LAYERS = {18: (2, 2, 2, 2), 34: (3, 4, 6, 3), 50: (3, 4, 6, 3)}
 
@@ -159,7 +159,9 @@ def load_encoder_weights(encoder: ResNetEncoder, path: str) -> None:
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # torch raises many types for a damaged or foreign file
-        raise EncoderWeightsError(f"{path}: cannot read encoder weights ({exc})") from exc
+        raise EncoderWeightsError(
+            f"{path}: cannot read encoder weights ({torch_load_reason(exc)})"
+        ) from exc
     if not isinstance(state, Mapping):
         raise EncoderWeightsError(f"{path}: not a state dict (got {type(state).__name__})")
     try:

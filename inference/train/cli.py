@@ -1,17 +1,26 @@
 """`arthromap train depth-pose|seg`: the paper's networks trained on recorded sessions.
 
-Only argparse at module level; torch is imported when a command runs.
+Only argparse at module level; torch is imported when a command runs. Numbers out of range are
+refused by argparse (`arthromap.cli.number`); the run folder (``--out``) is checked before
+anything is read, and a folder made for a run that fails before writing into it is removed
+again, so that a refused run leaves nothing behind.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
+from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from inference.train.config import DictConfig
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    from arthromap.cli import command_group
+    from arthromap.cli import command_group, number
 
     train = command_group(subparsers, "train", "train the depth+pose and segmentation networks")
     dp = train.add_parser(
@@ -39,10 +48,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     dp.add_argument(
         "--self-supervised-only", action="store_true", help="no pose loss (the paper's baseline)"
     )
-    dp.add_argument("--stride", type=int, help="frames between t and t+1 (3)")
+    dp.add_argument("--stride", type=number(int, least=1), help="frames between t and t+1 (3)")
     dp.add_argument(
         "--pose-filter-s",
-        type=float,
+        type=number(float, least=0),
         help="Gaussian window (s) of the tracker-pose smoothing for the targets (0.15)",
     )
     dp.add_argument(
@@ -67,11 +76,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default=None,
         help="without the 6x augmentation",
     )
-    seg.add_argument("--momentum", type=float, help="SGD momentum (0.9)")
+    seg.add_argument("--momentum", type=number(float, least=0), help="SGD momentum, < 1 (0.9)")
     seg.set_defaults(handler=_seg)
 
 
 def _common(p: argparse.ArgumentParser) -> None:
+    from arthromap.cli import number
+
     p.add_argument("--data", nargs="+", type=Path, metavar="SESSION", help="recorded sessions")
     p.add_argument("--out", type=Path, help="new run folder")
     p.add_argument(
@@ -81,10 +92,11 @@ def _common(p: argparse.ArgumentParser) -> None:
         help="continue the run in this folder (its config; --epochs may extend it)",
     )
     p.add_argument("--profile", choices=("realtime", "paper"), help="network sizes (realtime)")
-    p.add_argument("--epochs", type=int)
-    p.add_argument("--batch-size", type=int)
-    p.add_argument("--lr", type=float, help="learning rate")
-    p.add_argument("--seed", type=int, help="data order, initialisation and augmentation (0)")
+    p.add_argument("--epochs", type=number(int, least=1))
+    p.add_argument("--batch-size", type=number(int, least=1))
+    p.add_argument("--lr", type=number(float, above=0), help="learning rate")
+    p.add_argument("--seed", type=number(int, least=0),
+                   help="data order, initialisation and augmentation (0)")  # fmt: skip
     p.add_argument(
         "--val-sessions",
         nargs="+",
@@ -92,14 +104,15 @@ def _common(p: argparse.ArgumentParser) -> None:
         help="whole sessions (folder names among --data) for validation; default: "
         "every 5th block of 4 s of each session",
     )
-    p.add_argument(
-        "--val-block-s", type=float, help="validation by time: blocks of this many seconds (4)"
-    )
-    p.add_argument("--val-every", type=int, help="every N-th block is validation (5)")
-    p.add_argument("--max-steps", type=int, help="batches per epoch (default: all)")
+    p.add_argument("--val-block-s", type=number(float, above=0),
+                   help="validation by time: blocks of this many seconds (4)")  # fmt: skip
+    p.add_argument("--val-every", type=number(int, least=2),
+                   help="every N-th block is validation (5)")  # fmt: skip
+    p.add_argument("--max-steps", type=number(int, least=1),
+                   help="batches per epoch (default: all)")  # fmt: skip
     p.add_argument(
         "--threads",
-        type=int,
+        type=number(int, least=1),
         metavar="N",
         help="torch intra-op threads (default: torch's; 1 is faster on a busy CPU)",
     )
@@ -127,24 +140,26 @@ COMMON = (
 )
 
 
-def _run(args: argparse.Namespace, kind: str, config_cls, names: tuple[str, ...], train) -> int:
+def _run(
+    args: argparse.Namespace,
+    kind: str,
+    config_cls: type[DictConfig],
+    names: tuple[str, ...],
+    train: Callable[..., object],
+) -> int:
     import torch
 
     from capture.errors import CaptureError
     from inference.errors import InferenceError
     from inference.train.checkpoint import load_checkpoint
-    from inference.train.run import CHECKPOINT, prepare_new, session_digest
+    from inference.train.run import CHECKPOINT, check_new_run, session_digest
 
     if args.threads is not None:
-        if args.threads < 1:
-            print(
-                f"arthromap train {kind}: --threads must be >= 1, got {args.threads}",
-                file=sys.stderr,
-            )
-            return 2
         torch.set_num_threads(args.threads)
     try:
         overrides = _overrides(args, names)
+        if args.resume is None and args.out is not None:
+            check_new_run(args.out)  # before any input is read
         if args.resume is not None:
             if args.out is not None and args.out.resolve() != args.resume.resolve():
                 raise InferenceError(f"--resume continues {args.resume} in place; drop --out")
@@ -168,13 +183,31 @@ def _run(args: argparse.Namespace, kind: str, config_cls, names: tuple[str, ...]
             config, sessions, out, resume = overrides, args.data, args.out, None
         config_obj = config_cls.from_dict(config)
         if resume is None:
-            prepare_new(out)
-        train(config_obj, sessions, out, resume=resume)
+            _in_new_run(out, lambda: train(config_obj, sessions, out, resume=None))
+        else:
+            train(config_obj, sessions, out, resume=resume)
     except (InferenceError, CaptureError) as exc:
         print(f"arthromap train {kind}: {exc}", file=sys.stderr)
         return 2
     print(f"run folder: {out}")
     return 0
+
+
+def _in_new_run(out: Path, work: Callable[[], object]) -> None:
+    """`work()` in the new run folder `out`, made here (`prepare_new`); if the work fails
+    before writing anything into it (a session that does not read, an empty split), the folder
+    is removed again: only when it is empty, and only when it was made here."""
+    from inference.train.run import prepare_new
+
+    made = not out.exists()
+    prepare_new(out)
+    try:
+        work()
+    except BaseException:
+        if made:
+            with contextlib.suppress(OSError):  # not empty: what the run wrote stays
+                out.rmdir()
+        raise
 
 
 def _depth_pose(args: argparse.Namespace) -> int:

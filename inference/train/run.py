@@ -34,13 +34,19 @@ def new_run_id() -> str:
     return uuid.uuid4().hex[:12]
 
 
-def prepare_new(out: Path) -> None:
-    """Make `out` for a new run, refusing a non-empty folder or a file (nothing is removed)."""
+def check_new_run(out: Path) -> None:
+    """An `InferenceUsageError` unless `out` may become a new run's folder: absent, or an empty
+    folder (nothing is ever replaced)."""
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise InferenceUsageError(
             f"{out}: exists and is not an empty folder; choose a new --out, or --resume {out} "
             "to continue its run"
         )
+
+
+def prepare_new(out: Path) -> None:
+    """Make `out` for a new run, refusing a non-empty folder or a file (`check_new_run`)."""
+    check_new_run(out)
     out.mkdir(parents=True, exist_ok=True)
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import re
 import shutil
 import struct
@@ -11,8 +12,14 @@ import cv2
 import numpy as np
 import pytest
 
-from arthromap.cli import main
-from capture.calibration.files import read_handeye_yaml, read_stereo_yaml
+from arthromap.cli import COMMAND_MODULES, main
+from capture import calibrate_cli
+from capture.calib_files import (
+    RemapRectifier,
+    load_calibration,
+    read_handeye_yaml,
+    read_stereo_yaml,
+)
 from capture.calibration.sim import rotation_error_deg
 from tests.calibration.conftest import CHARUCO, CHECKERBOARD
 
@@ -79,6 +86,18 @@ def test_stereo_then_handeye_from_folders(tmp_path, sim_folder, session, capsys)
     T_sensor_cam = read_handeye_yaml(handeye / "handeye.yaml")
     assert rotation_error_deg(T_sensor_cam, session.T_sensor_cam) <= 0.3
     assert np.linalg.norm(T_sensor_cam[:3, 3] - session.T_sensor_cam[:3, 3]) <= 0.5
+
+    # the two output folders, copied whole into one calibration folder, are what `record`
+    # and `live` load (`load_calibration`) and rectify with (`RemapRectifier`)
+    calib = tmp_path / "calib"
+    shutil.copytree(out, calib / "stereo")
+    shutil.copytree(handeye, calib / "handeye")
+    rig = load_calibration(calib)
+    assert np.array_equal(rig.K1, calibration.K1) and np.array_equal(rig.D2, calibration.D2)
+    assert np.array_equal(rig.T_sensor_cam, T_sensor_cam) and rig.time_offset_ns == 0
+    rectifier = RemapRectifier(rig)
+    assert abs(rectifier.baseline_mm - calibration.baseline_mm) < 1e-6
+    assert rectifier.size == (256, 256) and rectifier.K[0, 0] > 0
 
 
 @pytest.mark.slow
@@ -199,11 +218,41 @@ def test_handeye_needs_times_and_a_matching_tracker(tmp_path, sim_folder, capsys
     _fails(capsys, base, "has no time: add frames.csv")
     shutil.copy(sim_folder / "frames.csv", folder / "frames.csv")
     _fails(capsys, [*base, "--handle", "0B"], "no tool with handle 0B (has ['0A'])")
-    _fails(capsys, base, "stereo.yaml: no such stereo calibration file")
+    _fails(capsys, base, "stereo.yaml: missing (no such calibration file)")
     bad_log = tmp_path / "log.csv"
     bad_log.write_text("a,b\n1,2\n")
     base[base.index(str(sim_folder / "tracker.csv"))] = str(bad_log)
-    _fails(capsys, base, "not a tracker log (missing columns")
+    _fails(capsys, base, "log.csv: header must be handle,t_ns,frame,status,")
+
+
+def test_handeye_refuses_a_tracker_row_the_session_reader_refuses(tmp_path, sim_folder, capsys):
+    """One reader of the tracker log: a row with no NDI status (a corrupt line) is an error
+    naming the file, line and field, as it is in a recorded session's tracker.csv (it used to
+    be skipped as a sample that is not VALID)."""
+    folder = _folder(tmp_path, sim_folder, 7)
+    shutil.copy(sim_folder / "frames.csv", folder / "frames.csv")
+    lines = (sim_folder / "tracker.csv").read_text().splitlines(keepends=True)
+    lines[4] = lines[4].replace(",VALID,", ",VALIX,")
+    (tmp_path / "tracker.csv").write_text("".join(lines))
+    args = ["calibrate", "handeye", "--images", str(folder), "--board", str(CHECKERBOARD),
+            "--stereo", str(tmp_path / "stereo.yaml"), "--tracker", str(tmp_path / "tracker.csv"),
+            "--out", str(tmp_path / "h")]  # fmt: skip
+    _fails(capsys, args, "tracker.csv: line 5, field status: 'VALIX'", tmp_path / "h")
+
+
+def test_handeye_on_the_truth_calibration(tmp_path, capsys):
+    """`sim truth-calibration` writes the stereo.yaml that `calibrate handeye --stereo` reads
+    (the simulated rig's true intrinsics): the hand-eye from 8 views is near the truth."""
+    assert main(["sim", "truth-calibration", "--out", str(tmp_path / "calib")]) == 0
+    capsys.readouterr()
+    args = ["calibrate", "handeye", "--sim", "--views", "8", "--stereo",
+            str(tmp_path / "calib" / "stereo.yaml"), "--out", str(tmp_path / "h")]  # fmt: skip
+    assert main(args) == 0, capsys.readouterr().err
+    line = capsys.readouterr().out
+    degrees, mm = (
+        float(v) for v in re.search(r"truth: within ([\d.]+)° / ([\d.]+) mm", line).groups()
+    )
+    assert degrees < 1.0 and mm < 1.5, line
 
 
 def test_board_png_carries_its_dpi(tmp_path, capsys):
@@ -239,6 +288,14 @@ def test_board_pdf_page_is_the_board_at_true_scale(tmp_path):
     length = int(re.search(rb"/Length (\d+) >>\nstream", data[data.index(b"/Subtype /Image") :])[1])
     pixels = np.frombuffer(zlib.decompress(data[start : start + length]), np.uint8)
     assert pixels.size == width * height and {0, 255} <= set(np.unique(pixels))
+
+
+def test_the_calibrate_commands_come_from_their_module():
+    """`capture.calibrate_cli` holds `arthromap calibrate` (and nothing else)."""
+    subparsers = argparse.ArgumentParser().add_subparsers()
+    calibrate_cli.register(subparsers)
+    assert list(subparsers.choices) == ["calibrate"]
+    assert "capture.calibrate_cli" in COMMAND_MODULES
 
 
 @pytest.mark.parametrize("command", ["stereo", "handeye", "board"])

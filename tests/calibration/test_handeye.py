@@ -9,6 +9,13 @@ from capture.calibration.commands import handeye_views
 from capture.calibration.handeye import HandEyeView, calibrate_hand_eye
 from capture.calibration.sim import camera_path, noisy, rotation_error_deg
 from capture.errors import CalibrationError
+from hw.sim.rig import RigConfig
+
+
+def test_the_calibration_simulator_mounts_the_sensor_as_the_simulated_rig(session):
+    """One default sensor mount: the calibration views' truth is the simulated rig's, so that
+    a hand-eye calibrated on them is the `T_sensor_cam` that `record --sim` uses."""
+    assert np.array_equal(session.T_sensor_cam, RigConfig().T_sensor_cam)
 
 
 def test_hand_eye_meets_the_quality_bar(session, board, outcome):

@@ -17,9 +17,9 @@ import numpy as np
 import pytest
 
 from arthromap.cli import build_parser, main
+from capture.calib_files import read_stereo_yaml
 from capture.calibration.commands import run_stereo
 from capture.calibration.detect import Detector
-from capture.calibration.files import read_stereo_yaml
 from capture.calibration.inputs import read_image_pairs
 from hw.endoscope.fake_v4l2 import FakeCamera, FakeFormat, FakeV4L2
 from hw.sim.camera import arthroscope_rig

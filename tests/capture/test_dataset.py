@@ -20,8 +20,6 @@ from capture.dataset import Session, StereoPairDataset, export_tum, session_info
 from capture.manifest import parse_manifest, read_manifest, write_manifest
 from capture.plot import plot_session
 from capture.session_errors import SessionFormatError, SessionUsageError
-from hw.endoscope.errors import EndoscopeReplayError
-from hw.endoscope.replay import read_frames_csv
 from tests.capture.support import T_world_cam, T_world_cam_true, calibration, record
 
 N = 24
@@ -87,10 +85,10 @@ def test_repair_cuts_torn_lines_and_indexes_frames_without_rows(session):
     sync = (session / "sync.csv").read_text().splitlines(keepends=True)
     (session / "frames.csv").write_text("".join(frames[:-5]) + frames[-5][:7])  # torn
     (session / "sync.csv").write_text("".join(sync[:-6]))
-    assert len(read_frames_csv(session)) == N - 5
+    assert len(layout.read_frames_csv(session)) == N - 5
     report = repair_session(session)
     assert report.frames_indexed == 5 and "frames.csv" in report.torn_lines_removed
-    assert len(read_frames_csv(session)) == N
+    assert len(layout.read_frames_csv(session)) == N
     result = check_session(session)
     assert result.ok, result.problems
 
@@ -141,8 +139,8 @@ def test_index_readers_take_garbage_without_crashing(tmp_path_factory, data):
                 layout.read_sync_csv(folder)
                 layout.read_tracker_csv(folder)
                 layout.read_checksums(folder)
-                read_frames_csv(folder)
-            except (SessionFormatError, EndoscopeReplayError):
+                layout.read_frames_csv(folder)
+            except SessionFormatError:
                 pass
             try:
                 layout.read_tum(folder / layout.GT_POSES_TUM)

@@ -1,8 +1,10 @@
-"""A session exported as a ROS 2 bag reads back with rosbags: counts, pixels, poses in metres."""
+"""A session exported as a ROS 2 bag reads back with rosbags: counts, pixels, poses in metres;
+an unfinished session is refused until repaired (or allowed), a link out of it never followed."""
 
 from __future__ import annotations
 
 import argparse
+import shutil
 
 import cv2
 import numpy as np
@@ -14,7 +16,8 @@ from capture import layout
 from capture.dataset import Session
 from capture.export_bag import export_ros2_bag
 from capture.export_cli import register
-from capture.session_errors import SessionExistsError, SessionUsageError
+from capture.manifest import read_manifest, write_manifest
+from capture.session_errors import SessionExistsError, SessionFormatError, SessionUsageError
 from tests.capture.support import T_world_cam, calibration, record
 
 N = 12
@@ -104,3 +107,24 @@ def test_cli_export_bag(recorded, tmp_path, capsys):
     assert "/arthroscope/pose" in capsys.readouterr().out
     assert args.handler(args) == 1
     assert "exists" in capsys.readouterr().err
+
+
+def test_an_unfinished_session_is_refused_unless_allowed_and_then_says_so(recorded, tmp_path):
+    session = tmp_path / "s"
+    shutil.copytree(recorded, session)
+    write_manifest(session, read_manifest(session).with_(state="recording", files={}))
+    with pytest.raises(SessionUsageError, match="not repaired"):
+        export_ros2_bag(session, tmp_path / "bag")
+    assert not (tmp_path / "bag").exists()
+    summary = export_ros2_bag(session, tmp_path / "bag", allow_interrupted=True)
+    assert summary.note.startswith("state recording") and summary.note in summary.summary()
+
+
+def test_a_symbolic_link_out_of_the_session_is_never_followed(recorded, tmp_path):
+    session = tmp_path / "s"
+    shutil.copytree(recorded, session)
+    (session / "tracker.csv").rename(tmp_path / "tracker.csv")
+    (session / "tracker.csv").symlink_to(tmp_path / "tracker.csv")
+    with pytest.raises(SessionFormatError, match=r"tracker\.csv: a symbolic link to"):
+        export_ros2_bag(session, tmp_path / "bag", allow_interrupted=True)
+    assert not (tmp_path / "bag").exists()

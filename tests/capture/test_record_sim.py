@@ -28,8 +28,8 @@ from capture.calib_files import write_rig_truth
 from capture.check import check_session
 from capture.dataset import Session, StereoPairDataset, relative_motion
 from capture.record_cli import run_record
-from capture.rig_record import SIM_AMPLITUDE_MAX_MM, record_simulated, sim_rig_config
 from capture.session import RecorderConfig
+from capture.sim_record import SIM_AMPLITUDE_MAX_MM, record_simulated, sim_rig_config
 from hw.ndi.sim_process import AuroraProcess
 from hw.sim.motion import SweepMotion
 from hw.sim.phantom import KNEE_VIEWPOINTS

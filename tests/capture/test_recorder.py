@@ -1,4 +1,5 @@
-"""The recorder: layout that ReplaySource plays, crash safety under SIGKILL, write failures."""
+"""The recorder: layout that ReplaySource plays, crash safety under SIGKILL, write failures, and
+how a stop signal's end is kept (complete, with the planned and recorded frames)."""
 
 from __future__ import annotations
 
@@ -17,11 +18,25 @@ import pytest
 from capture import layout
 from capture.check import check_session, repair_session
 from capture.diskio import DiskIO
-from capture.manifest import read_manifest
-from capture.session import RecorderConfig, format_status
-from capture.session_errors import DiskWriteError, SessionExistsError
-from hw.endoscope.replay import ReplaySource, read_frames_csv
-from tests.capture.support import T_world_cam, T_world_cam_true, calibration, frame, record
+from capture.layout import read_frames_csv
+from capture.manifest import read_manifest, write_manifest
+from capture.replay import ReplaySource
+from capture.session import (
+    RecorderConfig,
+    RecordingStop,
+    SessionRecorder,
+    format_status,
+    recording_stop,
+)
+from capture.session_errors import DiskWriteError, SessionExistsError, SessionFormatError
+from tests.capture.support import (
+    T_SENSOR_CAM,
+    T_world_cam,
+    T_world_cam_true,
+    calibration,
+    frame,
+    record,
+)
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -60,6 +75,61 @@ def test_never_overwrites(tmp_path):
     record(tmp_path / "s", 2).close()
     with pytest.raises(SessionExistsError):
         record(tmp_path / "s", 2)
+
+
+def test_never_writes_through_a_symbolic_link(tmp_path):
+    (tmp_path / "elsewhere").mkdir()
+    (tmp_path / "s").symlink_to(tmp_path / "elsewhere")
+    with pytest.raises(SessionExistsError, match="symbolic link"):
+        record(tmp_path / "s", 1)
+    assert not any((tmp_path / "elsewhere").iterdir())
+
+
+def recorder(path: Path, planned_frames: int | None) -> SessionRecorder:
+    return SessionRecorder(path, T_SENSOR_CAM, config=RecorderConfig(durable=False),
+                           planned_frames=planned_frames)  # fmt: skip
+
+
+def test_a_recording_stopped_by_a_signal_is_complete_and_says_how_far_it_got(tmp_path):
+    rec = recorder(tmp_path / "s", planned_frames=750).open()
+    for i in range(11):
+        rec.add_frame(frame(i), None, T_world_cam(i))
+    manifest = rec.close(stopped_by="SIGTERM")
+    assert manifest.state == "complete" and manifest.counts.frames == 11
+    assert manifest.reason == "stopped early by SIGTERM: 11 of 750 planned frames recorded"
+    assert manifest.settings["stopped"] == {"signal": "SIGTERM", "planned_frames": 750,
+                                            "recorded_frames": 11}  # fmt: skip
+    assert recording_stop(read_manifest(tmp_path / "s"), tmp_path / "s") == RecordingStop(
+        "SIGTERM", 750, 11
+    )
+    report = check_session(tmp_path / "s")
+    assert report.ok and report.notes == [f"{tmp_path / 's'}: {manifest.reason}"], report
+
+
+def test_ctrl_c_in_the_with_block_closes_the_session_complete(tmp_path):
+    with pytest.raises(KeyboardInterrupt), recorder(tmp_path / "s", None) as rec:
+        for i in range(3):
+            rec.add_frame(frame(i), None, T_world_cam(i))
+        raise KeyboardInterrupt
+    manifest = read_manifest(tmp_path / "s")
+    assert manifest.state == "complete" and manifest.counts.frames == 3
+    assert recording_stop(manifest, tmp_path / "s") == RecordingStop("SIGINT", None, 3)
+    assert manifest.reason == ("stopped by SIGINT after 3 frames (it was to record until "
+                               "stopped)")  # fmt: skip
+    report = check_session(tmp_path / "s")
+    assert report.ok and not report.notes  # stopping is how such a recording ends
+
+
+def test_a_stop_record_that_does_not_read_is_a_problem_naming_the_field(tmp_path):
+    rec = recorder(tmp_path / "s", planned_frames=5).open()
+    manifest = rec.close(stopped_by="SIGINT")
+    settings = {**manifest.settings, "stopped": {"signal": "SIGINT", "planned_frames": -1,
+                                                 "recorded_frames": 0}}  # fmt: skip
+    write_manifest(tmp_path / "s", manifest.with_(settings=settings))
+    with pytest.raises(SessionFormatError, match=r"settings\.stopped"):
+        recording_stop(read_manifest(tmp_path / "s"), tmp_path / "s")
+    report = check_session(tmp_path / "s")
+    assert any("session.json: field settings.stopped" in p for p in report.problems), report
 
 
 def test_a_recorder_never_closed_is_closed_when_the_program_exits(tmp_path):

@@ -20,13 +20,14 @@ from capture.record_cli import run_record
 from capture.rig_config import (
     CALIBRATION,
     FIRST,
-    RigConfigError,
+    RigFile,
+    RigFileError,
     default_values,
     load_rig_config,
 )
 from hw.endoscope.fake_v4l2 import FakeCamera, FakeFormat, FakeV4L2
 from hw.ndi.sim import SimulatedAurora
-from hw.sim.rig import SimulatedRig
+from hw.sim.rig import RigConfig, SimulatedRig
 from tests.capture.support import image
 
 EXAMPLE = Path(__file__).parents[2] / "capture" / "rigs" / "example.toml"
@@ -98,6 +99,8 @@ def test_omitted_keys_take_the_drivers_defaults(tmp_path):
 
 def test_the_example_file_loads_and_shows_the_defaults():
     rig = load_rig_config(EXAMPLE)
+    # a real rig's file, by a name of its own: the simulated rig's settings are RigConfig
+    assert type(rig) is RigFile and RigFile.__name__ != RigConfig.__name__
     for table, values in default_values().items():
         section = getattr(rig, table)
         for key, value in values.items():
@@ -131,7 +134,7 @@ def test_the_example_file_loads_and_shows_the_defaults():
 )
 def test_a_bad_file_is_refused_naming_the_file_and_the_key(tmp_path, text, words):
     path = write(tmp_path, text)
-    with pytest.raises(RigConfigError) as caught:
+    with pytest.raises(RigFileError) as caught:
         load_rig_config(path)
     message = str(caught.value)
     assert message.startswith(f"{path}:"), message
@@ -140,7 +143,7 @@ def test_a_bad_file_is_refused_naming_the_file_and_the_key(tmp_path, text, words
 
 
 def test_a_missing_file_is_an_error_naming_it(tmp_path):
-    with pytest.raises(RigConfigError, match=r"nowhere\.toml: rig config file not found"):
+    with pytest.raises(RigFileError, match=r"nowhere\.toml: rig config file not found"):
         load_rig_config(tmp_path / "nowhere.toml")
 
 

@@ -148,7 +148,6 @@ def test_cli_checks_one_output_of_two_before_writing_either(exported, tmp_path, 
 @pytest.mark.parametrize(
     ("out_name", "options", "message"),
     [
-        ("m.onnx", ["--opset", "16"], "--opset must be >= 17"),
         ("m.pt", [], "must end in .onnx"),
         ("m.onnx", ["--parity-session", "/nonexistent/session"], "/nonexistent/session"),
     ],

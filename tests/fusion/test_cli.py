@@ -78,8 +78,11 @@ def test_bad_sessions_and_outputs_are_one_line_errors(ball_session, tmp_path, ca
     code, err = fuse(str(ball_session), "--out", str(taken))
     assert code == 1 and "not empty (use --force" in err and len(err.splitlines()) == 1
     assert not (taken / ball_session.name).exists()
-    code, err = fuse(str(ball_session), "--out", str(taken), "--chunk", "0", "--force")
-    assert code == 1 and "max_frames must be >= 1" in err
+    with pytest.raises(SystemExit) as refused:  # argparse: before anything is read
+        fuse(str(ball_session), "--out", str(taken), "--chunk", "0", "--force")
+    assert refused.value.code == 2 and "--chunk: '0': must be an integer >= 1" in (
+        capsys.readouterr().err
+    )
     code, _ = fuse(str(ball_session), "--out", str(taken), "--force")
     assert code == 0 and (taken / "notes.txt").read_text() == "mine"
     assert (taken / ball_session.name / "chunk_000_mesh.ply").exists()

@@ -8,8 +8,8 @@ import pytest
 import torch
 
 from capture.calib_files import write_rig_truth
-from capture.rig_record import record_simulated, sim_rig_config
 from capture.session import RecorderConfig
+from capture.sim_record import record_simulated, sim_rig_config
 from hw.sim.rig import SimulatedRig
 
 FRAMES_S = 0.6  # 15 frames a session

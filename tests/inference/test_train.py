@@ -69,8 +69,9 @@ def test_losses_fall_when_fitting_a_few_pairs(printed_sessions, supervised):
     if supervised:  # the pose terms dominate the total
         assert history[-1]["total"] < 0.7 * history[0]["total"]
         assert history[-1]["translation"] < history[0]["translation"]
-    else:  # the total is the photometric + smoothness term alone
-        assert history[-1]["photometric"] < 0.95 * history[0]["photometric"]
+    else:  # the total is the photometric + smoothness term alone; its fall in 10 steps
+        # (3-6 %) varies with the recorded session, whose tracker timing is the host's
+        assert history[-1]["photometric"] < 0.97 * history[0]["photometric"]
         assert history[-1]["total"] < history[0]["total"]
 
 
@@ -174,8 +175,14 @@ def test_bad_input_is_refused_before_training(
         out.mkdir()
         (out / "keep.txt").write_text("mine")
         match = "not an empty folder"
-    elif case == "bad-value":
-        extra, match = ["--stride", "0"], "--stride must be >= 1, got 0"
+    elif case == "bad-value":  # argparse refuses it, before anything is read
+        with pytest.raises(SystemExit) as refused:
+            main(["train", "depth-pose", "--data", *map(str, sessions), "--out", str(out),
+                  "--stride", "0"])  # fmt: skip
+        assert refused.value.code == 2
+        assert "--stride: '0': must be an integer >= 1" in no_training(capsys)
+        assert not out.exists()
+        return
     elif case == "missing-session":
         sessions, match = [tmp_path / "nowhere"], "nowhere: cannot open"
     else:

@@ -12,6 +12,16 @@ import cv2
 import numpy as np
 from scipy.ndimage import gaussian_filter
 
+from hw.sim.motion import SweepMotion
+
+# The camera's sweep in the offset tests: ~30 mm/s across the plane, tilting a little.
+SWEEP = SweepMotion(
+    amplitude_mm=(14.0, 10.0, 2.0),
+    period_s=(2.4, 1.8, 3.6),
+    rotation_amplitude_rad=(0.05, 0.04, 0.1),
+    rotation_period_s=(2.8, 2.0, 3.2),
+)
+
 
 @dataclass
 class _Eye:

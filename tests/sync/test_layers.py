@@ -1,6 +1,7 @@
 """sync's maths modules do no I/O and start no threads (DESIGN §2, STYLE habit 10): importing
-them loads no simulator, driver or heavy library; their source imports none, even lazily; and
-only the command layer imports the modules that drive devices or read files."""
+them loads no simulator, driver or heavy library; their source imports none, even lazily; only
+the command layer imports the module that drives devices; and no module of sync imports capture
+(whose session files it never reads) or inference."""
 
 from __future__ import annotations
 
@@ -14,12 +15,11 @@ ROOT = Path(__file__).resolve().parents[2]
 MATHS = ("buffer", "check", "clock", "interpolate", "offset", "synchronizer", "temporal")
 # what a maths module must not load: simulators, device drivers, heavy libraries, upper layers
 DEVICE_CODE = ("hw.sim", "hw.ndi.tracker", "hw.ndi.sim", "hw.ndi.sim_process", "hw.ndi.console",
-               "hw.endoscope.sim", "hw.endoscope.v4l2", "hw.endoscope.replay", "serial",
-               "open3d", "torch", "onnxruntime", "capture", "inference", "sync.sim_runs",
-               "sync.sessions")  # fmt: skip
+               "hw.endoscope.sim", "hw.endoscope.v4l2", "serial", "open3d", "torch",
+               "onnxruntime", "capture", "inference", "sync.sim_runs")  # fmt: skip
 IO_AND_THREADS = ("threading", "time", "os", "pathlib", "csv", "subprocess", "multiprocessing",
                   "socket", "select", "queue")  # fmt: skip
-DRIVING_LAYER = ("sync.sim_runs", "sync.sessions")
+DRIVING_LAYER = ("sync.sim_runs",)
 
 
 def _under(name: str, prefixes: tuple[str, ...]) -> bool:
