@@ -16,7 +16,7 @@ $(STAMP): pyproject.toml $(CONSTRAINTS)
 	$(PY) -m pip install -q --upgrade pip
 	# The CPU build of torch first, from local disk, so nothing pulls a CUDA build.
 	$(PY) -m pip install -q torch==2.13.0
-	$(PY) -m pip install -q -c $(CONSTRAINTS) -e '.[train,dev]'
+	$(PY) -m pip install -q -c $(CONSTRAINTS) -e '.[train,dev,viewer]'
 	touch $(STAMP)
 
 # After changing the dependencies: record the versions now installed.

@@ -68,6 +68,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     live.add_argument("--force", action="store_true",
                       help="write into a non-empty --out (replaces only an earlier live run's "
                       "maps and report)")  # fmt: skip
+    outputs = live.add_argument_group("live outputs")
+    outputs.add_argument("--igtl", metavar="[HOST:]PORT", default=None,
+                         help="serve the run over OpenIGTLink (3D Slicer's OpenIGTLinkIF, "
+                         "PLUS): poses, images, depth, labels and chunk maps, on 127.0.0.1 "
+                         "unless HOST is given (Slicer's default port: 18944)")  # fmt: skip
+    outputs.add_argument("--viewer", metavar="FILE.rrd|serve[:[HOST:]PORT]", default=None,
+                         help="a live 3D view through rerun: into a recording (rerun FILE.rrd) "
+                         "or served to viewers that connect (default 127.0.0.1:9876); needs "
+                         "the extra: pip install -e '.[viewer]'. (--view N is the simulated "
+                         "rig's viewpoint)")  # fmt: skip
     sim = live.add_argument_group("simulated rig (--sim)")
     sim.add_argument(
         "--look",
@@ -109,7 +119,7 @@ def run_live_command(args: argparse.Namespace) -> int:
     from inference.errors import InferenceError
     from inference.fusion.chunks import ChunkPolicy
     from inference.live.pipeline import LiveConfig
-    from inference.live.run import DEFAULT_MODELS, run_live
+    from inference.live.run import DEFAULT_MODELS, live_outputs, run_live
 
     try:
         sim = None
@@ -127,10 +137,11 @@ def run_live_command(args: argparse.Namespace) -> int:
         config = LiveConfig(pose=args.pose, depth=args.depth,
                             seconds=None if args.sim else args.seconds,
                             policy=ChunkPolicy(max_frames=args.chunk))  # fmt: skip
-        figures = run_live(args.out, config, sim=sim, seconds=args.seconds or 10.0,
-                           rig_file=args.config, calibration_dir=args.calib,
-                           models=args.models or DEFAULT_MODELS, cache_root=args.cache,
-                           force=args.force)  # fmt: skip
+        with live_outputs(args.igtl, args.viewer, force=args.force) as outputs:
+            figures = run_live(args.out, config, sim=sim, seconds=args.seconds or 10.0,
+                               rig_file=args.config, calibration_dir=args.calib,
+                               models=args.models or DEFAULT_MODELS, cache_root=args.cache,
+                               force=args.force, outputs=outputs)  # fmt: skip
     except (InferenceError, CaptureError, NdiError, EndoscopeError, SimError, OptionError,
             cv2.error, OSError) as exc:  # fmt: skip
         print(f"error: {exc}", file=sys.stderr)
@@ -142,6 +153,13 @@ def run_live_command(args: argparse.Namespace) -> int:
     if "chamfer_mm" in s:
         line += f"; Chamfer {s['chamfer_mm']:.3f} mm, labels {s['label_acc']:.3f}"
     print(line)
+    igtl, viewer = figures["outputs"].get("igtl"), figures["outputs"].get("viewer")
+    if igtl is not None:
+        print(f"igtl: {igtl['clients']} clients, {igtl['messages_sent']} messages sent, "
+              f"{igtl['dropped']} not delivered (skipped for newer ones or lost)")  # fmt: skip
+    if viewer is not None:
+        print(f"viewer: {viewer['target']}: {viewer['frames']} frames, {viewer['chunks']} "
+              f"chunk maps, {viewer['view_ms']['mean']:.1f} ms a frame")  # fmt: skip
     print(f"report: {args.out / 'report.md'}")
     if figures["state"] == "failed":
         print(f"error: {figures['error']}", file=sys.stderr)

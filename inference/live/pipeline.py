@@ -31,11 +31,11 @@ fused in the rectified left camera: ``T_world_rect = T_world_cam · T_cam_rect``
 Outputs (`LiveOutput`: OpenIGTLink, a viewer) watch the run off the main path: each hook is
 called from the stage that has the data — `on_sample` from the synchroniser's thread for every
 tracker sample, `on_frame` from the fusion thread after each frame, `on_partial` from the fusion
-thread at most every `partial_every_s` with the open chunk's map so far (only when an output
-wants it; the time it takes is timed as ``partial_map``), `on_chunk` from the output thread
-with each closed chunk — and must return at once (queue the work, skip and count when behind),
-so that a slow output can never stall or drop frames from the pipeline. `close()` ends each
-one and gives its figures for the report (`LiveResult.outputs`).
+thread at most every `partial_every_s` with the open chunk's map so far (only while an output
+wants it, asked at each tick; the time it takes is timed as ``partial_map``), `on_chunk` from
+the output thread with each closed chunk — and must return at once (queue the work, skip and
+count when behind), so that a slow output can never stall or drop frames from the pipeline.
+`close()` ends each one and gives its figures for the report (`LiveResult.outputs`).
 
 Stopping: at the end of the camera's stream, after `seconds`, on `stop()` (Ctrl-C), or on a
 failure — a device that delivers nothing for `stall_s` (`DeviceStalledError`), a driver that
@@ -99,7 +99,7 @@ class LiveConfig:
     threads: int = 2
     onnx_threads: int = 2
     status_every_s: float = 1.0
-    partial_every_s: float = 5.0
+    partial_every_s: float = 10.0
 
     def __post_init__(self) -> None:
         if self.pose not in POSES:
@@ -368,6 +368,8 @@ class LivePipeline:
             raise NdiTimeoutError(f"the tracker on {tracker.port} delivered no sample within "
                                   f"{config.first_sample_timeout_s} s of TSTART")  # fmt: skip
         self._count_sample(first)
+        for output in self.outputs:
+            output.on_sample(first)
         synchronizer.on_sample(first)
         camera = self.devices.start_camera()
         readers = [threading.Thread(target=self._camera_reader, args=(camera,),
@@ -530,7 +532,6 @@ class LivePipeline:
         o3d.utility.set_max_threads(self.config.threads)
         fuser = ChunkFuser(self.config.volume, self.config.policy)
         self._fuser_skipped = fuser.skipped
-        partial = [output for output in self.outputs if output.wants_partial]
         last_partial = time.monotonic()
         try:
             while True:
@@ -553,6 +554,7 @@ class LivePipeline:
                 for chunk in closed:
                     self._to_output.put(chunk)
                 self._update_fusion_state(fuser)
+                partial = [output for output in self.outputs if output.wants_partial]
                 if partial and time.monotonic() - last_partial >= self.config.partial_every_s:
                     last_partial = time.monotonic()
                     mesh = fuser.partial_mesh()

@@ -82,6 +82,54 @@ def run_live(out: str | Path, config: LiveConfig, *, sim: Any = None, seconds: f
         return write_report(result, out, config, about=about)
 
 
+@contextlib.contextmanager
+def live_outputs(igtl: str | None = None, viewer: str | None = None, *, force: bool = False,
+                 partial_maps: bool = True,
+                 announce: TextIO | None = sys.stderr) -> Iterator[list[Any]]:  # fmt: skip
+    """The outputs of ``--igtl [HOST:]PORT`` (`inference.outputs.igtl.IgtlOutput`) and
+    ``--viewer FILE.rrd|serve[:[HOST:]PORT]`` (`inference.outputs.viewer.ViewerOutput`),
+    checked, started and announced on `announce`, for `run_live(outputs=...)` (`partial_maps`:
+    whether the OpenIGTLink clients get the open chunk's map too): a bad address,
+    a port in use, a recording that exists without `force` or the viewer's SDK missing is an
+    `inference.outputs.errors.OutputError` before any device is touched. The pipeline closes
+    them at the end of its run; on the way out they are closed again (a no-op then), so that a
+    run refused before it starts leaves no thread behind."""
+    from inference.outputs.address import parse_address
+    from inference.outputs.errors import OutputError
+    from inference.outputs.igtl import IgtlOutput
+    from inference.outputs.viewer import ViewerOutput, ViewerTarget, load_rerun
+
+    address = None if igtl is None else parse_address(igtl, "--igtl")
+    target = None if viewer is None else ViewerTarget.parse(viewer, force=force)
+    if target is not None:
+        load_rerun()
+    started: list[Any] = []
+    try:
+        if address is not None:
+            output = IgtlOutput(address, partial_maps=partial_maps).start()
+            started.append(output)
+            host, port = output.address
+            _say(announce, f"igtl: OpenIGTLink server on {host}:{port} (3D Slicer: "
+                           f"OpenIGTLinkIF, a client connector to {host} port {port})")  # fmt: skip
+        if target is not None:
+            # the open chunk's maps too when they are made for the OpenIGTLink clients anyway
+            shared = address is not None and partial_maps
+            started.append(ViewerOutput(target, partial_maps=shared).start())
+            how = (f"rerun {target.path}" if target.path is not None
+                   else f"rerun rerun+http://{target.address}/proxy")  # fmt: skip
+            _say(announce, f"viewer: {target} (open it with: {how})")
+        yield started
+    finally:
+        for output in started:
+            with contextlib.suppress(OutputError):  # already said by the run's report
+                output.close()
+
+
+def _say(stream: TextIO | None, line: str) -> None:
+    if stream is not None:
+        print(line, file=stream, flush=True)
+
+
 def yield_to_devices() -> int:
     """Lower this process's scheduling priority by `COMPUTE_NICE` (threads and processes it
     starts later inherit it): the networks and fusion then never starve the kernel's serial

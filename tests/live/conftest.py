@@ -1,5 +1,5 @@
 """The live tests' shared render cache: the simulated camera's frames of `SIM` (the default
-`arthromap live --sim` rig), rendered once per test session."""
+`arthromap live --sim` rig), rendered once per test session (tests/outputs uses it too)."""
 
 from __future__ import annotations
 
@@ -17,7 +17,9 @@ LONGEST_S = 4.0  # the longest simulated run of the tests
 
 @pytest.fixture(scope="session")
 def live_cache(tmp_path_factory):
-    root = tmp_path_factory.mktemp("render-cache")
+    # one folder per session (per xdist worker), whichever package's conftest asks first:
+    # tests/outputs imports this fixture, and `RenderCache.ensure` reuses what is there
+    root = tmp_path_factory.getbasetemp() / "render-cache"
     first = math.ceil(START_MARGIN_S * SIM.fps)
     RenderCache.ensure(SIM, first, round(LONGEST_S * SIM.fps), root, progress=None).close()
     return root
