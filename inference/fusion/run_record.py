@@ -159,14 +159,23 @@ def chunk_truth(chunk: WrittenChunk, record: RunRecord, truth: Any, K: np.ndarra
                 depth_max_mm: float, voxel_mm: float) -> np.ndarray | None:  # fmt: skip
     """The truth samples the chunk's frames saw (`inference.fusion.evaluate.seen_surface`),
     or None when the chunk cannot be scored (no mesh, no true depth and poses)."""
-    from inference.fusion.evaluate import seen_surface
-
     depth, poses = record.truth_of(chunk.frames)
     if not poses or not len(chunk.mesh) or chunk.mesh.triangles is None:
         return None
+    return truth_samples(truth, K, depth, poses, depth_max_mm, voxel_mm)
+
+
+def truth_samples(truth: Any, K: np.ndarray, depth_kept: Sequence[np.ndarray],
+                  T_world_cam: Sequence[np.ndarray], depth_max_mm: float,
+                  voxel_mm: float) -> np.ndarray | None:  # fmt: skip
+    """`seen_surface` of the true depth maps `RunRecord` keeps (every `TRUTH_STRIDE`-th pixel
+    of the full-size maps, whose rectified intrinsics are `K`), or None when nothing is seen."""
+    from inference.fusion.evaluate import seen_surface
+
     # the intrinsics of the depth maps kept every TRUTH_STRIDE-th pixel
     K_kept = np.diag([1 / TRUTH_STRIDE, 1 / TRUTH_STRIDE, 1.0]) @ np.asarray(K)
-    seen = seen_surface(truth, K_kept, depth, poses, depth_max_mm, stride=1, spacing_mm=voxel_mm)
+    seen = seen_surface(truth, K_kept, depth_kept, T_world_cam, depth_max_mm, stride=1,
+                        spacing_mm=voxel_mm)  # fmt: skip
     return seen if len(seen) else None
 
 

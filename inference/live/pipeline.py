@@ -55,6 +55,7 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Protocol, TextIO
 
 import numpy as np
@@ -64,8 +65,7 @@ from hw.endoscope.source import StereoSource
 from hw.ndi.errors import NdiTimeoutError
 from hw.ndi.sample import ToolSample
 from inference.fusion.chunks import ChunkFuser, ChunkPolicy
-from inference.fusion.evaluate import PooledScores, score_map
-from inference.fusion.run_record import RunRecord, WrittenChunk, chunk_truth
+from inference.fusion.run_record import RunRecord, WrittenChunk
 from inference.fusion.types import ChunkMap, LabelledGeometry, Prediction, RectifiedFrame
 from inference.fusion.volume import VolumeConfig
 from inference.live.devices import Devices
@@ -176,7 +176,7 @@ class LiveResult:
     memory_mb: list[tuple[float, float]]
     tracker: dict[str, Any]
     skipped: dict[str, list[int]]
-    evaluation: dict[str, Any] | None
+    truth_files: dict[int, Path]
     outputs: dict[str, dict[str, Any]] = field(default_factory=dict)
 
 
@@ -210,11 +210,12 @@ class LivePipeline:
     """One live run over `devices` with `config`; `run()` does it (see the module docstring).
     `nets` is a `inference.runtime.frame_nets.FrameNets` when the config needs the networks;
     `chunk_written(chunk_map)` is the output stage's callback (it writes the chunk's files and
-    returns the `WrittenChunk`)."""
+    returns the `WrittenChunk`); `truth_dir`, a folder for the simulated frames' truth of each
+    chunk (`LiveResult.truth_files`), scored after the run."""
 
     def __init__(self, devices: Devices, config: LiveConfig, *, nets: Any = None,
                  rectifier: Any, chunk_written: Callable[[ChunkMap], WrittenChunk],
-                 outputs: Sequence[LiveOutput] = (),
+                 outputs: Sequence[LiveOutput] = (), truth_dir: Path | None = None,
                  status: TextIO | None = None) -> None:  # fmt: skip
         if config.needs_nets and nets is None:
             raise LiveUsageError(f"--depth {config.depth} --pose {config.pose} needs the models")
@@ -224,6 +225,7 @@ class LivePipeline:
         self.rectifier = rectifier
         self.chunk_written = chunk_written
         self.outputs = tuple(outputs)
+        self.truth_dir = truth_dir if devices.truth is not None else None
         self.status = status
         T_cam_rect = np.eye(4)
         T_cam_rect[:3, :3] = np.asarray(rectifier.R1).T
@@ -260,9 +262,8 @@ class LivePipeline:
         self._truths: dict[int, Any] = {}  # simulator truth of the frames in the synchroniser
         self._fuser_skipped: dict[str, list[int]] = {}
         self._chain: np.ndarray | None = None  # the network pose chain's current pose
-        self._truth: Any = None  # the simulator's true surface, to score chunks as they close
         self._last_sensor_sample = time.monotonic()  # for the status line: a silent tracker
-        self._scores = PooledScores()
+        self._truth_files: dict[int, Path] = {}  # chunk index → its frames' truth, for scoring
 
     def stop(self) -> None:
         """Finish the run: no new frames; what is past the skip point is still fused."""
@@ -283,8 +284,6 @@ class LivePipeline:
         readers: list[threading.Thread] = []
         started = time.monotonic()
         try:
-            if self.devices.truth_surface is not None:
-                self._truth = self.devices.truth_surface()
             self._warm_up()
             synchronizer, camera, readers = self._start_devices()
             started = time.monotonic()
@@ -319,7 +318,7 @@ class LivePipeline:
         return LiveResult(
             state=state, error=error, record=self._record, chunks=self._chunks,
             counters=self.counters, timings=dict(self.timings), memory_mb=self._memory,
-            tracker=tracker_stats, skipped=self._fuser_skipped, evaluation=self._evaluation(),
+            tracker=tracker_stats, skipped=self._fuser_skipped, truth_files=self._truth_files,
             outputs=outputs,
         )  # fmt: skip
 
@@ -570,35 +569,27 @@ class LivePipeline:
             self._to_output.put(None)
 
     def _output_loop(self) -> None:
-        """Each closed chunk: its files (`chunk_written`), its scores against the truth (a
-        simulated run), then its mesh and its frames' true depth are let go, so that a long
-        run's memory stays flat."""
-        volume = self.config.volume
+        """Each closed chunk: its files (`chunk_written`: the PLY maps, cheap), the outputs'
+        `on_chunk`, and for a simulated run its frames' true depth and poses spilled to
+        `truth_dir` for scoring after the run; then its mesh and that depth are let go, so
+        that a long run's memory stays flat. Pictures and scores wait for the end of the run:
+        Open3D's ray casting holds the interpreter lock for hundreds of ms, which would stall
+        every stage (and the simulated camera) if done now."""
         while (chunk := self._to_output.get()) is not None:
             written = self.chunk_written(chunk)
             for output in self.outputs:
                 output.on_chunk(chunk)
-            if self._truth is not None:
-                seen = chunk_truth(written, self._record, self._truth, self._K,
-                                   volume.depth_max_mm, volume.voxel_mm)  # fmt: skip
-                if seen is not None:
-                    scores = score_map(written.mesh, self._truth, seen)
-                    written.summary["scores"] = scores.as_dict()
-                    self._scores.add(scores)
+            if self.truth_dir is not None:
+                depth, poses = self._record.truth_of(chunk.frames)
+                if poses:
+                    path = self.truth_dir / f"chunk_{chunk.index:03d}.npz"
+                    np.savez(path, depth_mm=np.stack(depth), T_world_cam=np.stack(poses))
+                    self._truth_files[chunk.index] = path
             self._record.forget_depth(chunk.frames)
             written.mesh = _NO_MESH
             self._chunks.append(written)
             with self._lock:
                 self.counters["chunks"] = len(self._chunks)
-
-    def _evaluation(self) -> dict[str, Any] | None:
-        if self._truth is None:
-            return None
-        overall = self._scores.result()
-        if overall is None:
-            return {"skipped": "no chunk with true poses and a mesh"}
-        return {"overall": overall.as_dict(), "chunks_scored": self._scores.maps,
-                "pooled": "each chunk's truth samples against its own map"}  # fmt: skip
 
     def _infer(self, job: _Job) -> _Fused:
         """Rectify, predict and pose one frame."""

@@ -1,9 +1,9 @@
 """The report folder of a live run, written when it ends however it ended.
 
 In the run's output folder, beside the chunk maps the run wrote as each closed
-(`inference.fusion.run_record`: ``chunk_NNN_mesh.ply``, ``chunk_NNN_points.ply`` and
-``chunk_NNN.png``, the map from a few viewpoints in the class colours)::
+(`inference.fusion.run_record`: ``chunk_NNN_mesh.ply``, ``chunk_NNN_points.ply``)::
 
+    chunk_NNN.png      each map from a few viewpoints, in the class colours (`finish_chunks`)
     trajectory.png     the camera centres used, by chunk, skipped frames by reason, truth beneath
     report.md          what happened, the headline figures and the per-stage timing table
     figures.json       every figure of the run (`summary` holds the headline ones)
@@ -15,7 +15,7 @@ by the device, ``camera_queue`` by its source queue, ``tracker`` frames the trac
 and this process never received), ``tracker_lost``, ``peak_mb`` (peak resident memory),
 ``rss_growth_mb`` (resident memory at the end minus after the first quarter of the run), and
 for a simulated run the maps' ``chamfer_mm``, ``fscore`` at 0.5 and 1 mm and ``label_acc``,
-pooled over the chunks as they closed (`inference.fusion.evaluate.PooledScores`: each chunk's
+pooled over the chunks (`finish_chunks`, `inference.fusion.evaluate.PooledScores`: each chunk's
 truth samples against its own map).
 """
 
@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from inference.fusion.run_record import timing_stats
+from inference.fusion.run_record import timing_stats, truth_samples, write_picture
 from inference.live.pipeline import LiveConfig, LiveResult
 
 FIGURES_JSON = "figures.json"
@@ -38,10 +38,46 @@ REPORT_FILES = (FIGURES_JSON, REPORT_MD, TRAJECTORY_PNG)
 STAGES = ("sync_wait", "rectify", "depth", "seg", "pose", "fusion", "partial_map", "latency")
 
 
-def write_report(result: LiveResult, out: Path, config: LiveConfig, *,
-                 about: dict[str, Any]) -> dict[str, Any]:  # fmt: skip
-    """Write the report of `result` into `out` (see the module docstring); its figures.
-    `about`: what ran (devices, models, command) for the record."""
+def finish_chunks(result: LiveResult, out: Path, truth: Any, K: np.ndarray, volume: Any,
+                  view_px: int = 320) -> dict[str, Any] | None:  # fmt: skip
+    """After the run, one chunk at a time: its picture (``chunk_NNN.png``, from its PLY read
+    back) and, with `truth` (an `inference.fusion.evaluate.TruthSurface`), its scores from the
+    true depth and poses the run spilled (`LiveResult.truth_files`, removed once read), pooled
+    over the chunks (`PooledScores`: each chunk's truth samples against its own map). The
+    evaluation for the figures; None without truth."""
+    from inference.fusion.evaluate import PooledScores, score_map
+    from inference.fusion.ply import read_ply
+
+    pooled = PooledScores()
+    for chunk in result.chunks:
+        mesh, chunk.mesh = chunk.mesh, read_ply(out / chunk.summary["files"][0])
+        write_picture(chunk, out, "class", view_px)
+        path = result.truth_files.get(chunk.summary["index"])
+        if truth is not None and path is not None and len(chunk.mesh):
+            with np.load(path) as saved:
+                depth, poses = list(saved["depth_mm"]), list(saved["T_world_cam"])
+            seen = truth_samples(truth, K, depth, poses, volume.depth_max_mm, volume.voxel_mm)
+            if seen is not None and chunk.mesh.triangles is not None:
+                scores = score_map(chunk.mesh, truth, seen)
+                chunk.summary["scores"] = scores.as_dict()
+                pooled.add(scores)
+        if path is not None:
+            path.unlink(missing_ok=True)
+        chunk.mesh = mesh  # let the map go again
+    if truth is None:
+        return None
+    overall = pooled.result()
+    if overall is None:
+        return {"skipped": "no chunk with true poses and a mesh"}
+    return {"overall": overall.as_dict(), "chunks_scored": pooled.maps,
+            "pooled": "each chunk's truth samples against its own map"}  # fmt: skip
+
+
+def write_report(result: LiveResult, out: Path, config: LiveConfig, *, about: dict[str, Any],
+                 evaluation: dict[str, Any] | None) -> dict[str, Any]:  # fmt: skip
+    """Write the report of `result` into `out` (see the module docstring), with the maps'
+    `evaluation` (`finish_chunks`); its figures. `about`: what ran (devices, models, command)
+    for the record."""
     from inference.fusion.plots import plot_trajectory
 
     record = result.record
@@ -51,7 +87,6 @@ def write_report(result: LiveResult, out: Path, config: LiveConfig, *,
                  f"{c['frames_received']} frames fused ({config.pose} poses)")  # fmt: skip
         plot_trajectory(out / TRAJECTORY_PNG, record.t_s(), record.positions(), record.status,
                         record.true_positions(), title=title)  # fmt: skip
-    evaluation = result.evaluation
     timing = {name: timing_stats(result.timings.get(name, [])) for name in STAGES}
     summary = _summary(result, timing, evaluation)
     figures = {

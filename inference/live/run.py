@@ -20,11 +20,12 @@ from typing import Any, TextIO
 from inference.fusion.run_record import CHUNK_PATTERNS, write_chunk
 from inference.live.errors import LiveOutputExistsError, LiveUsageError
 from inference.live.pipeline import LiveConfig, LivePipeline
-from inference.live.report import REPORT_FILES, write_report
+from inference.live.report import REPORT_FILES, finish_chunks, write_report
 
 DEFAULT_MODELS = Path(__file__).resolve().parents[2] / "models"
 NET_KINDS = ("depth", "seg", "pose")
 CALIBRATION_FILES = ("stereo.yaml", "handeye.yaml", "time_offset.yaml")  # of `sim` runs
+TRUTH_DIR = ".truth"  # a simulated run's spilled truth, while it runs (removed once scored)
 COMPUTE_NICE = 5  # the pipeline's nice value: below the kernel's tty work (see yield_to_devices)
 
 
@@ -70,16 +71,26 @@ def run_live(out: str | Path, config: LiveConfig, *, sim: Any = None, seconds: f
 
             check_rig(nets.depth, rectifier.K, rectifier.baseline_mm)
         n_classes = config.volume.n_classes
+        truth_dir = out / TRUTH_DIR if devices.truth is not None else None
+        if truth_dir is not None:
+            truth_dir.mkdir(exist_ok=True)
         pipeline = LivePipeline(
             devices, config, nets=nets, rectifier=rectifier, status=status, outputs=outputs,
-            chunk_written=lambda chunk: write_chunk(chunk, out, "class", view_px, n_classes),
+            truth_dir=truth_dir,
+            chunk_written=lambda chunk: write_chunk(chunk, out, "class", view_px, n_classes,
+                                                    picture=False),
         )  # fmt: skip
         with _stop_on_interrupt(pipeline):
             result = pipeline.run()
+        truth = devices.truth_surface() if devices.truth_surface is not None else None
+        evaluation = finish_chunks(result, out, truth, rectifier.K, config.volume, view_px)
+        if truth_dir is not None:
+            with contextlib.suppress(OSError):  # its files are removed once scored
+                truth_dir.rmdir()
         about = {"devices": devices.description, "out": str(out),
                  "models": None if nets is None else {k: str(getattr(nets, k).source)
                                                       for k in NET_KINDS}}  # fmt: skip
-        return write_report(result, out, config, about=about)
+        return write_report(result, out, config, about=about, evaluation=evaluation)
 
 
 @contextlib.contextmanager
@@ -160,6 +171,8 @@ def prepare_output(out: Path, force: bool, calibration_dir: Path | None) -> None
     for pattern in (*CHUNK_PATTERNS, *REPORT_FILES):
         for stale in out.glob(pattern):
             stale.unlink()
+    for stale in (out / TRUTH_DIR).glob("chunk_*.npz"):  # a run killed before scoring
+        stale.unlink()
     calibration = out / "calibration"
     if calibration.is_dir():
         for name in CALIBRATION_FILES:
