@@ -31,15 +31,14 @@ import contextlib
 import os
 import queue
 import signal
-import socket
 import subprocess
 import sys
 import threading
 import time
 from multiprocessing.connection import Connection
-from pathlib import Path
 from typing import Any
 
+from hw.ndi.child import spawn_child
 from hw.ndi.errors import NdiConnectionError, NdiError, NdiTimeoutError, NdiUsageError
 from hw.ndi.sample import ToolSample
 from hw.ndi.tracker import ToolDescription, Tracker, TrackerConfig, TrackerStats
@@ -179,22 +178,7 @@ class TrackerProcess:
         """Start the child and connect the device (the whole `Tracker.connect` flow)."""
         if self._process is not None:
             raise NdiUsageError(f"{self.port}: the tracker process is already started")
-        ours, theirs = socket.socketpair()
-        root = str(Path(__file__).resolve().parents[2])  # the checkout holding `hw`
-        env = dict(os.environ)
-        env["PYTHONPATH"] = os.pathsep.join(filter(None, (root, env.get("PYTHONPATH"))))
-        try:
-            self._process = subprocess.Popen(
-                [sys.executable, "-m", "hw.ndi.driver_process", str(theirs.fileno())],
-                pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL, env=env,
-                start_new_session=True,
-            )  # fmt: skip
-        except BaseException:
-            ours.close()
-            raise
-        finally:
-            theirs.close()  # only the child holds that end now: its EOF means we are gone
-        self._conn = Connection(ours.detach())
+        self._process, self._conn = spawn_child("hw.ndi.driver_process")
         try:
             self._conn.send((self.port, self.config))
             message = self._receive(CONNECT_TIMEOUT_S, "connect")

@@ -30,18 +30,17 @@ closes the driver cleanly while the device is still there.
 from __future__ import annotations
 
 import contextlib
-import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
 import time
 import weakref
 from multiprocessing.connection import Connection
-from pathlib import Path
 from typing import Any
 
+from hw.ndi.child import spawn_child
+from hw.ndi.errors import NdiError
 from hw.ndi.sim import FaultRates, SimulatedAurora
 from hw.ndi.sim_model import AuroraModel, FrameTruth, ModelConfig
 
@@ -50,7 +49,7 @@ REPLY_TIMEOUT_S = 15.0
 FORWARDED = ("inject", "stall", "unplug", "replug", "reset", "serial_break")
 
 
-class AuroraProcessError(RuntimeError):
+class AuroraProcessError(NdiError, RuntimeError):
     """The simulator process did not start, did not answer, or died."""
 
 
@@ -159,22 +158,7 @@ class AuroraProcess:
     def start(self) -> AuroraProcess:
         if self._process is not None:
             raise RuntimeError("the simulator process is already started")
-        ours, theirs = socket.socketpair()
-        root = str(Path(__file__).resolve().parents[2])  # the checkout holding `hw`
-        env = dict(os.environ)
-        env["PYTHONPATH"] = os.pathsep.join(filter(None, (root, env.get("PYTHONPATH"))))
-        try:
-            process = subprocess.Popen(
-                [sys.executable, "-m", "hw.ndi.sim_process", str(theirs.fileno())],
-                pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL, env=env,
-                start_new_session=True,
-            )  # fmt: skip
-        except BaseException:
-            ours.close()
-            raise
-        finally:
-            theirs.close()  # only the child holds that end now: its EOF means we are gone
-        conn = Connection(ours.detach())
+        process, conn = spawn_child("hw.ndi.sim_process")
         self._process, self._conn = process, conn
         self._finalizer = weakref.finalize(self, _shutdown, process, conn)
         try:
