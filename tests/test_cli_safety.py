@@ -182,6 +182,9 @@ BAD_VALUES = [
       for option, value in (("--chunk", "0"), ("--voxel-mm", "0"), ("--voxel-mm", "nan"),
                             ("--voxel-mm", "-0.25"), ("--jobs", "0"), ("--threads", "0"),
                             ("--threads", "two"))],
+    *[(["live", "--sim", "--out", "{w}/new", option, value], option, value)
+      for option, value in (("--seconds", "0"), ("--seconds", "-1"), ("--seconds", "inf"),
+                            ("--chunk", "0"), ("--pose", "imu"), ("--depth", "stereo"))],
 ]  # fmt: skip
 
 
@@ -234,6 +237,9 @@ NO_OVERWRITE = [
     ("export onto a model file", ["export", "{w}/run/best.pt", "--out", "{w}/existing.onnx"],
      "existing.onnx"),
     ("fuse into a non-empty folder", ["fuse", "{w}/session", "--out", "{w}/calib"], "calib"),
+    # refused before the render cache or any device (a cache elsewhere would be rendered)
+    ("live into a non-empty folder", ["live", "--sim", "--cache", "{w}/cache", "--out",
+                                      "{w}/calib"], "calib"),
 ]  # fmt: skip
 
 
