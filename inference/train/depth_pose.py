@@ -15,7 +15,7 @@ import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TextIO
 
 import torch
 from torch import nn
@@ -171,10 +171,11 @@ def train_depth_pose(
     out: Path,
     *,
     resume: dict[str, Any] | None = None,
-    log=sys.stderr,
+    log: TextIO | None = None,
 ) -> list[dict[str, Any]]:
     """Train on `sessions` into the run folder `out` (made ready by the caller, see
     `inference.train.run`); `resume`: the run's loaded checkpoint. Returns the history."""
+    log = sys.stderr if log is None else log  # the stderr of now, not of import time
     from inference.train.data import DepthPoseData, sessions_for_training, split_pairs
     from inference.train.distributed import Distributed
     from inference.train.loop import start_run

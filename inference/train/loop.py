@@ -18,7 +18,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Protocol, TextIO
 
 import torch
 from torch import nn
@@ -98,10 +98,11 @@ def run_loop(
     header: dict[str, Any],
     resume: dict[str, Any] | None = None,
     collate: Callable | None = None,
-    log=sys.stderr,
+    log: TextIO | None = None,
 ) -> list[dict[str, Any]]:
     """Train to ``settings.epochs``; returns the history (one dict per epoch). `header`: the
     checkpoint's ``config``, ``run_id`` and ``data`` entries. `resume`: a loaded checkpoint."""
+    log = sys.stderr if log is None else log  # the stderr of now, not of import time
     from tqdm import tqdm
 
     history: list[dict[str, Any]] = []
@@ -214,12 +215,13 @@ def start_run(
     dist: Distributed,
     resume: dict[str, Any] | None,
     header: dict[str, Any] | None = None,
-    log=sys.stderr,
+    log: TextIO | None = None,
 ) -> list[dict[str, Any]]:
     """What both trainers share around `run_loop`: the step-decay schedule (×0.1 every
     ``config.lr_step_epochs``), the checkpoint header (config, run id, the sessions' digests,
     and `header`'s extra entries), the run folder's provenance files on a new run (rank 0), and
     leaving the process group at the end."""
+    log = sys.stderr if log is None else log  # the stderr of now, not of import time
     from inference.train.run import new_run_id, session_digest, write_provenance
 
     try:

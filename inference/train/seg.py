@@ -11,7 +11,7 @@ import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TextIO
 
 import torch
 import torch.nn.functional as F
@@ -91,9 +91,10 @@ def train_seg(
     out: Path,
     *,
     resume: dict[str, Any] | None = None,
-    log=sys.stderr,
+    log: TextIO | None = None,
 ) -> list[dict[str, Any]]:
     """Train on `sessions` (with ground-truth labels) into the run folder `out`."""
+    log = sys.stderr if log is None else log  # the stderr of now, not of import time
     from inference.train.data import SegData, sessions_for_training, split_pairs
     from inference.train.distributed import Distributed
     from inference.train.loop import start_run
