@@ -22,7 +22,6 @@ from __future__ import annotations
 import enum
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from sync.errors import InterpolationError
 
@@ -209,6 +208,8 @@ def pose_error(T_est: np.ndarray, T_true: np.ndarray) -> tuple[np.ndarray, np.nd
     T_est = np.asarray(T_est, dtype=float).reshape(-1, 4, 4)
     T_true = np.asarray(T_true, dtype=float).reshape(-1, 4, 4)
     trans = np.linalg.norm(T_est[:, :3, 3] - T_true[:, :3, 3], axis=1)
+    from scipy.spatial.transform import Rotation  # scoring only: recording never loads scipy
+
     R_rel = np.einsum("nji,njk->nik", T_true[:, :3, :3], T_est[:, :3, :3])
     return trans, Rotation.from_matrix(R_rel).magnitude()
 

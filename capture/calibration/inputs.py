@@ -18,7 +18,6 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from scipy.spatial.transform import Rotation, Slerp
 
 from capture import layout
 from capture.calibration.detect import Detection, Detector, Rejection, ViewFilter
@@ -234,6 +233,8 @@ class ToolTrack:
         t0, t1 = self.t_ns[i - 1], self.t_ns[i]
         if t1 - t0 > 2 * max_gap_ns or min(t_ns - t0, t1 - t_ns) > max_gap_ns:
             return None
+        from scipy.spatial.transform import Rotation, Slerp  # calibration only, not recording
+
         a = (t_ns - t0) / (t1 - t0)
         rotations = Rotation.from_matrix(self.T_world_sensor[i - 1 : i + 1, :3, :3])
         pose = np.eye(4)

@@ -1,7 +1,7 @@
 """A recording from real devices never loads the simulated rig (`hw.sim.rig`, the knee phantom,
-Open3D) nor torch: importing `capture.rig_record`, ``arthromap record --config X --help`` and
-the start of a ``record --config`` recording are checked in a fresh interpreter by the modules
-it has loaded (what makes them start in well under a second), not by a clock."""
+Open3D), torch nor scipy.spatial: importing `capture.rig_record`, ``arthromap record --config X
+--help`` and the start of a ``record --config`` recording are checked in a fresh interpreter by
+the modules it has loaded (what makes them start in well under a second), not by a clock."""
 
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ from hw.sim.rig import SimulatedRig
 
 ROOT = Path(__file__).resolve().parents[2]
 HEAVY = ("open3d", "hw.sim.rig", "hw.sim.phantom", "hw.sim.render", "capture.sim_record",
-         "torch")  # fmt: skip
+         "torch", "scipy.spatial")  # fmt: skip
 
 
 def heavy_loaded(code: str) -> list[str]:
