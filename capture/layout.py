@@ -504,11 +504,18 @@ def _chunk(kind: bytes, data: bytes) -> bytes:
     return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", crc)
 
 
-def encode_png(image: np.ndarray, level: int = 1, text: str | None = None) -> bytes:
+PNG_STRATEGIES = {"default": zlib.Z_DEFAULT_STRATEGY, "huffman": zlib.Z_HUFFMAN_ONLY,
+                  "rle": zlib.Z_RLE}  # fmt: skip
+"""zlib's strategies for the PNG data: "huffman" (Huffman coding only, no string matching)
+is 2-3× cheaper than "default" at level 1 on Sub-filtered endoscope images, and as small."""
+
+
+def encode_png(image: np.ndarray, level: int = 1, text: str | None = None,
+               strategy: str = "default") -> bytes:  # fmt: skip
     """A lossless PNG of a uint8 BGR (H, W, 3) or grey (H, W) image: filter "Sub" on every row
-    (numpy) and zlib at `level`, which releases the GIL, so writer threads scale with cores
-    (OpenCV's encoder holds it). `text` goes into our tEXt chunk. `cv2.imread` reads it back
-    as the same BGR array."""
+    (numpy) and zlib at `level` with `strategy` (`PNG_STRATEGIES`), which releases the GIL, so
+    writer threads scale with cores (OpenCV's encoder holds it). `text` goes into our tEXt
+    chunk. `cv2.imread` reads it back as the same BGR array."""
     if image.dtype != np.uint8 or image.ndim not in (2, 3):
         raise ValueError(f"encode_png: uint8 (H, W[, 3]) expected, got {image.dtype} {image.shape}")
     channels = 1 if image.ndim == 2 else image.shape[2]
@@ -523,7 +530,8 @@ def encode_png(image: np.ndarray, level: int = 1, text: str | None = None) -> by
     colour_type = 0 if channels == 1 else 2
     out = b"\x89PNG\r\n\x1a\n" + _chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, colour_type,
                                                               0, 0, 0))  # fmt: skip
-    out += _chunk(b"IDAT", zlib.compress(raw.tobytes(), level))
+    deflate = zlib.compressobj(level, zlib.DEFLATED, zlib.MAX_WBITS, 8, PNG_STRATEGIES[strategy])
+    out += _chunk(b"IDAT", deflate.compress(raw.tobytes()) + deflate.flush())
     if text is not None:
         out += _chunk(b"tEXt", PNG_KEYWORD + b"\0" + text.encode("latin-1"))
     return out + _chunk(b"IEND", b"")

@@ -94,18 +94,21 @@ class RecorderConfig:
 
     `writer_threads` encode and write frames; `queue_frames` frames may wait for them;
     `add_frame` waits up to `block_s` on a full queue before refusing (`RecorderBehindError`).
-    `png_compression` 0-9 (1: fast, ~2× smaller than raw). `durable`: fsync files and folders
-    (power-loss safety); index files are fsynced every `sync_interval_s`, the manifest rewritten
-    every `manifest_interval_s`. The recording stops when less than `min_free_bytes` are free.
-    Ground truth is kept for `gt_eyes`, depth as uint16 PNG in 1/`depth_units_per_mm` mm (a
-    depth beyond that range is written as 0, invalid). `close()` waits up to `close_timeout_s`
-    for the writers to finish the queued frames before it reports them stuck.
+    `png_compression` 0-9 (1: fast, ~2× smaller than raw) and zlib's `png_strategy`
+    (`capture.layout.PNG_STRATEGIES`; "huffman": as small as "default" at 2-3× less CPU on
+    endoscope images, the capture headroom of `bench/capture.py`). `durable`: fsync files and
+    folders (power-loss safety); index files are fsynced every `sync_interval_s`, the manifest
+    rewritten every `manifest_interval_s`. The recording stops when less than `min_free_bytes`
+    are free. Ground truth is kept for `gt_eyes`, depth as uint16 PNG in 1/`depth_units_per_mm`
+    mm (a depth beyond that range is written as 0, invalid). `close()` waits up to
+    `close_timeout_s` for the writers to finish the queued frames before it reports them stuck.
     """
 
     writer_threads: int = 2
     queue_frames: int = 32
     block_s: float = 1.0
     png_compression: int = 1
+    png_strategy: str = "huffman"
     durable: bool = True
     sync_interval_s: float = 1.0
     manifest_interval_s: float = 2.0
@@ -120,6 +123,7 @@ class RecorderConfig:
             "queue_frames": self.queue_frames >= 1,
             "block_s": self.block_s >= 0,
             "png_compression": 0 <= self.png_compression <= 9,
+            "png_strategy": self.png_strategy in layout.PNG_STRATEGIES,
             "sync_interval_s": self.sync_interval_s >= 0,
             "manifest_interval_s": self.manifest_interval_s >= 0,
             "min_free_bytes": self.min_free_bytes >= 0,
@@ -421,7 +425,7 @@ class SessionRecorder:
             started_utc=_utc_now(),
             t_start_ns=now,
             image={"format": "png", "png_compression": self.config.png_compression,
-                   "color": "bgr8"},
+                   "png_strategy": self.config.png_strategy, "color": "bgr8"},
             gt=None,
         )  # fmt: skip
         self._last_manifest_ns = self._last_sync_ns = self._last_tracker_sync_ns = now
@@ -726,7 +730,9 @@ class SessionRecorder:
         text = json.dumps(meta, separators=(",", ":"))
         level = self.config.png_compression
         for eye, image in (("left", frame.left), ("right", frame.right)):
-            png = layout.encode_png(np.ascontiguousarray(image), level, text)
+            png = layout.encode_png(
+                np.ascontiguousarray(image), level, text, self.config.png_strategy
+            )
             blobs.append((f"{eye}/{job.index:06d}.png", png))
         if job.gt is not None:
             scale = self.config.depth_units_per_mm
@@ -737,7 +743,11 @@ class SessionRecorder:
                     blobs.append((f"gt/{eye}/depth/{job.index:06d}.png", self._encode(units)))
                 labels = job.gt.labels.get(eye)
                 if labels is not None:
-                    labels_png = layout.encode_png(np.ascontiguousarray(labels, np.uint8), level)
+                    labels_png = layout.encode_png(
+                        np.ascontiguousarray(labels, np.uint8),
+                        level,
+                        strategy=self.config.png_strategy,
+                    )
                     blobs.append((f"gt/{eye}/labels/{job.index:06d}.png", labels_png))
         out = []
         for rel, data in blobs:

@@ -212,14 +212,20 @@ def test_info_plot_and_tum_export(recorded, tmp_path):
     assert np.allclose([float(v) for v in first[1:4]], T_world_cam(0)[:3, 3], atol=1e-6)
 
 
-@given(st.integers(1, 9), st.integers(1, 9), st.sampled_from([1, 3]), st.integers(0, 2**32 - 1))
+@given(
+    st.integers(1, 9),
+    st.integers(1, 9),
+    st.sampled_from([1, 3]),
+    st.integers(0, 2**32 - 1),
+    st.sampled_from(sorted(layout.PNG_STRATEGIES)),
+)
 @settings(max_examples=60, deadline=None)
-def test_our_png_encoder_is_lossless_as_opencv_reads_it(h, w, channels, seed):
+def test_our_png_encoder_is_lossless_as_opencv_reads_it(h, w, channels, seed, strategy):
     import cv2
 
     shape = (h, w) if channels == 1 else (h, w, 3)
     image = np.random.default_rng(seed).integers(0, 256, shape, dtype=np.uint8)
-    png = layout.encode_png(image, 1, "x")
+    png = layout.encode_png(image, 1, "x", strategy)
     assert np.array_equal(cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_UNCHANGED), image)
     assert layout.png_text(png) == "x"
 
