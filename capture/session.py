@@ -104,7 +104,7 @@ class RecorderConfig:
     `close_timeout_s` for the writers to finish the queued frames before it reports them stuck.
     """
 
-    writer_threads: int = 2
+    writer_threads: int = 3  # two cores encode while a third waits on its fsync
     queue_frames: int = 32
     block_s: float = 1.0
     png_compression: int = 1
