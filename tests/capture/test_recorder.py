@@ -6,6 +6,7 @@ from __future__ import annotations
 import errno
 import os
 import random
+import shutil
 import signal
 import subprocess
 import sys
@@ -57,7 +58,17 @@ def test_a_closed_session_replays_checks_and_says_complete(tmp_path):
     assert manifest.gt["poses"] is True and manifest.gt["pose_frames"] == 30  # refused too
     assert layout.GT_POSES_TUM in manifest.files
     assert set(manifest.calibration) == {"stereo.yaml", "handeye.yaml", "time_offset.yaml"}
-    assert "queue" in format_status(status) and "disk" in format_status(status)
+    # the status before close: every frame accepted is committed, waiting, or in a writer's hands
+    in_flight = 30 - status.frames - status.queue_depth
+    assert 0 <= in_flight <= RecorderConfig().writer_threads and status.failure is None
+    assert status.queue_capacity == RecorderConfig().queue_frames and not status.behind
+    assert status.refused == 4 and status.dropped == 2
+    free = shutil.disk_usage(tmp_path).free
+    assert status.disk_free_bytes is not None and abs(status.disk_free_bytes - free) < 2**30
+    line = format_status(status)  # and the line says those numbers
+    assert f"frames {status.frames} " in line and f"refused {status.refused} " in line
+    assert f"queue {status.queue_depth}/{status.queue_capacity} " in line
+    assert f"disk {status.disk_free_bytes / 2**30:.1f} GiB free" in line
     frames = replay_all(tmp_path / "s")
     assert [f.sequence for f in frames] == [frame(i).sequence for i in range(30)]
     assert np.array_equal(frames[5].left, frame(5).left)  # lossless
