@@ -42,13 +42,13 @@ from pathlib import Path
 from types import FrameType, TracebackType
 from typing import Any, TextIO
 
+from capture.arrivals import Arrival, forward_frames, forward_samples
 from capture.calib_files import TIME_OFFSET_YAML, load_calibration
 from capture.manifest import Manifest
 from capture.rig_config import CALIBRATION
 from capture.rig_config import RigFile as DeviceRigConfig
 from capture.session import GroundTruth, RecorderConfig, SessionRecorder, format_status
 from capture.session_errors import RecordingStopped, SessionFormatError
-from hw.endoscope.errors import EndoscopeEndOfStream, EndoscopeTimeoutError
 from hw.endoscope.source import StereoFrame, StereoSource
 from hw.endoscope.syscalls import Syscalls
 from hw.endoscope.v4l2 import V4L2StereoSource
@@ -182,34 +182,11 @@ def record_loop(
     synchroniser. Returns the name of that signal (None: the recording ran its course), for the
     owner to close the recorder with. `truth(camera, frame)`: ground truth to store beside each
     frame. The tracker is closed on the way out."""
-    events: queue.Queue[tuple[str, Any, Any]] = queue.Queue()
+    events: queue.Queue[Arrival] = queue.Queue()
     done = threading.Event()
 
     def stop_asked() -> str | None:
         return None if stop is None else stop.signal
-
-    def camera_reader(camera: StereoSource) -> None:
-        try:
-            while not done.is_set():
-                try:
-                    frame = camera.read(timeout=0.2)
-                except EndoscopeTimeoutError:
-                    continue
-                except EndoscopeEndOfStream:
-                    break
-                events.put(("frame", frame, None if truth is None else truth(camera, frame)))
-            events.put(("end", None, None))
-        except BaseException as exc:
-            events.put(("error", exc, None))
-
-    def tracker_reader() -> None:
-        try:
-            while not done.is_set():
-                sample = tracker.get(timeout=0.1)
-                if sample is not None:
-                    events.put(("sample", sample, None))
-        except BaseException as exc:
-            events.put(("error", exc, None))
 
     threads: list[threading.Thread] = []
     truths: dict[int, GroundTruth | None] = {}
@@ -230,9 +207,10 @@ def record_loop(
             synchronizer.on_sample(first)  # no frame is pending yet: nothing to release
             camera = start_camera()
             end_s = None if seconds is None else time.monotonic() + seconds
-            threads = [threading.Thread(target=camera_reader, args=(camera,),
+            threads = [threading.Thread(target=forward_frames, args=(camera, events, done, truth),
                                         name="record-camera"),
-                       threading.Thread(target=tracker_reader, name="record-tracker")]  # fmt: skip
+                       threading.Thread(target=forward_samples, args=(tracker, events, done),
+                                        name="record-tracker")]  # fmt: skip
             for thread in threads:
                 thread.start()
             last_status = time.monotonic()

@@ -6,7 +6,7 @@ never re-imports the parent's main script), in its own session (Ctrl-C reaches o
 parent), with the checkout on its path; FD is its end of the socket pair, which only the child
 holds once it has started, so that its end-of-file means the parent is gone (even after a
 SIGKILL). The parent gets the process and its end as a `multiprocessing.connection.Connection`
-(pickled messages).
+(pickled messages). `reap` ends one that was asked to stop.
 """
 
 from __future__ import annotations
@@ -37,3 +37,16 @@ def spawn_child(module: str) -> tuple[subprocess.Popen[bytes], Connection]:
     finally:
         theirs.close()  # only the child holds that end now: its EOF means we are gone
     return process, Connection(ours.detach())
+
+
+def reap(process: subprocess.Popen[bytes], timeout_s: float) -> None:
+    """Wait up to `timeout_s` for the child to end (it was asked to), then SIGTERM it, then
+    SIGKILL it, waiting as long after each; it is reaped either way."""
+    for stop in (None, process.terminate, process.kill):
+        if stop is not None:
+            stop()
+        try:
+            process.wait(timeout_s)
+            return
+        except subprocess.TimeoutExpired:
+            continue

@@ -38,7 +38,7 @@ import time
 from multiprocessing.connection import Connection
 from typing import Any
 
-from hw.ndi.child import spawn_child
+from hw.ndi.child import reap, spawn_child
 from hw.ndi.errors import NdiConnectionError, NdiError, NdiTimeoutError, NdiUsageError
 from hw.ndi.sample import ToolSample
 from hw.ndi.tracker import ToolDescription, Tracker, TrackerConfig, TrackerStats
@@ -225,14 +225,7 @@ class TrackerProcess:
             with contextlib.suppress(OSError, EOFError):
                 while conn.poll(CLOSE_TIMEOUT_S) and conn.recv()[0] != "closed":
                     pass
-        for stop in (None, process.terminate, process.kill):
-            if stop is not None:
-                stop()
-            try:
-                process.wait(CLOSE_TIMEOUT_S)
-                break
-            except subprocess.TimeoutExpired:
-                continue
+        reap(process, CLOSE_TIMEOUT_S)
         conn.close()
         self._process, self.state = None, "closed"
 

@@ -39,7 +39,7 @@ import weakref
 from multiprocessing.connection import Connection
 from typing import Any
 
-from hw.ndi.child import spawn_child
+from hw.ndi.child import reap, spawn_child
 from hw.ndi.errors import NdiError
 from hw.ndi.sim import FaultRates, SimulatedAurora
 from hw.ndi.sim_model import AuroraModel, FrameTruth, ModelConfig
@@ -117,14 +117,7 @@ def _shutdown(process: subprocess.Popen[bytes], conn: Connection, timeout_s: flo
     if process.poll() is None:
         with contextlib.suppress(OSError, ValueError):
             conn.send(("stop", ()))
-        for stop in (None, process.terminate, process.kill):
-            if stop is not None:
-                stop()
-            try:
-                process.wait(timeout_s)
-                break
-            except subprocess.TimeoutExpired:
-                continue
+        reap(process, timeout_s)
     conn.close()
 
 

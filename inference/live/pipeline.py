@@ -60,7 +60,7 @@ from typing import Any, Protocol, TextIO
 
 import numpy as np
 
-from hw.endoscope.errors import EndoscopeEndOfStream, EndoscopeTimeoutError
+from capture.arrivals import Arrival, forward_frames, forward_samples
 from hw.endoscope.source import StereoSource
 from hw.ndi.errors import NdiTimeoutError
 from hw.ndi.sample import ToolSample
@@ -240,7 +240,7 @@ class LivePipeline:
         self._slot = _Slot()
         self._to_fusion: queue.Queue[_Fused | None] = queue.Queue(config.fusion_queue)
         self._to_output: queue.Queue[ChunkMap | None] = queue.Queue()
-        self._arrivals: queue.Queue[tuple[str, Any, Any]] = queue.Queue()
+        self._arrivals: queue.Queue[Arrival] = queue.Queue()
         self._failures: list[BaseException] = []
         self._lock = threading.Lock()
         self.counters: dict[str, Any] = {
@@ -371,10 +371,11 @@ class LivePipeline:
             output.on_sample(first)
         synchronizer.on_sample(first)
         camera = self.devices.start_camera()
-        readers = [threading.Thread(target=self._camera_reader, args=(camera,),
-                                    name="live-camera", daemon=True),
-                   threading.Thread(target=self._tracker_reader, name="live-tracker",
-                                    daemon=True)]  # fmt: skip
+        arrivals, stop = self._arrivals, self._stop
+        readers = [threading.Thread(target=forward_frames, name="live-camera", daemon=True,
+                                    args=(camera, arrivals, stop, self.devices.truth)),
+                   threading.Thread(target=forward_samples, name="live-tracker", daemon=True,
+                                    args=(self.devices.tracker, arrivals, stop))]  # fmt: skip
         for reader in readers:
             reader.start()
         return synchronizer, camera, readers
@@ -455,33 +456,6 @@ class LivePipeline:
         return self._slot.waiting
 
     # ------------------------------------------------------------------------ arrivals
-    def _camera_reader(self, camera: StereoSource) -> None:
-        truth = self.devices.truth
-        try:
-            while not self._stop.is_set():
-                try:
-                    frame = camera.read(timeout=0.2)
-                except EndoscopeTimeoutError:
-                    continue
-                except EndoscopeEndOfStream:
-                    break
-                self._arrivals.put(
-                    ("frame", frame, None if truth is None else truth(camera, frame))
-                )
-            self._arrivals.put(("end", None, None))
-        except BaseException as exc:
-            self._arrivals.put(("error", exc, None))
-
-    def _tracker_reader(self) -> None:
-        tracker = self.devices.tracker
-        try:
-            while not self._stop.is_set():
-                sample = tracker.get(timeout=0.1)
-                if sample is not None:
-                    self._arrivals.put(("sample", sample, None))
-        except BaseException as exc:
-            self._arrivals.put(("error", exc, None))
-
     def _count_sample(self, sample: Any) -> None:
         """Frames the tracker measured and this process never received: gaps in each tool's
         frame numbers, end to end (driver, process boundary and queues)."""

@@ -17,6 +17,7 @@ from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any, TextIO
 
+from capture.calib_files import HANDEYE_YAML, STEREO_YAML, TIME_OFFSET_YAML
 from inference.fusion.run_record import CHUNK_PATTERNS, write_chunk
 from inference.live.errors import LiveOutputExistsError, LiveUsageError
 from inference.live.pipeline import LiveConfig, LivePipeline
@@ -24,7 +25,8 @@ from inference.live.report import REPORT_FILES, finish_chunks, write_report
 
 DEFAULT_MODELS = Path(__file__).resolve().parents[2] / "models"
 NET_KINDS = ("depth", "seg", "pose")
-CALIBRATION_FILES = ("stereo.yaml", "handeye.yaml", "time_offset.yaml")  # of `sim` runs
+# what a simulated run writes into OUT/calibration (`capture.calib_files.write_rig_truth`)
+CALIBRATION_FILES = (STEREO_YAML, HANDEYE_YAML, TIME_OFFSET_YAML)
 TRUTH_DIR = ".truth"  # a simulated run's spilled truth, while it runs (removed once scored)
 COMPUTE_NICE = 5  # the pipeline's nice value: below the kernel's tty work (see yield_to_devices)
 
