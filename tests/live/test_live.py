@@ -183,7 +183,10 @@ def test_a_stalled_camera_is_reported_and_the_run_ends(tmp_path):
     assert figures["error"] == "the camera delivered no frame for 1.0 s (stalled or unplugged)"
     dropped = figures["dropped"]
     received = figures["frames"]["frames_received"]
-    assert received + dropped.get("camera", 0) + dropped.get("camera_queue", 0) == 20
+    # the frames the camera sent before it stopped, each received or counted as dropped (those
+    # lost after the last received one have no later frame to count them: at most 20 in all)
+    counted = received + dropped.get("camera", 0) + dropped.get("camera_queue", 0)
+    assert 0 < received <= counted <= 20
     accounting_holds(figures)
     assert (tmp_path / "run" / "report.md").is_file()
 
@@ -201,7 +204,10 @@ def test_an_unplugged_camera_is_reported_with_the_drivers_error(tmp_path):
     assert "/dev/video0" in figures["error"] and "Disconnect" in figures["error"]
     dropped = figures["dropped"]
     received = figures["frames"]["frames_received"]
-    assert received + dropped.get("camera", 0) + dropped.get("camera_queue", 0) == 15
+    # the frames the camera sent before it stopped, each received or counted as dropped (those
+    # lost after the last received one have no later frame to count them: at most 15 in all)
+    counted = received + dropped.get("camera", 0) + dropped.get("camera_queue", 0)
+    assert 0 < received <= counted <= 15
     accounting_holds(figures)
 
 
