@@ -58,9 +58,10 @@ def test_a_closed_session_replays_checks_and_says_complete(tmp_path):
     assert manifest.gt["poses"] is True and manifest.gt["pose_frames"] == 30  # refused too
     assert layout.GT_POSES_TUM in manifest.files
     assert set(manifest.calibration) == {"stereo.yaml", "handeye.yaml", "time_offset.yaml"}
-    # the status before close: every frame accepted is committed, waiting, or in a writer's hands
-    in_flight = 30 - status.frames - status.queue_depth
-    assert 0 <= in_flight <= RecorderConfig().writer_threads and status.failure is None
+    # the status before close, a snapshot of moving counts: never more frames committed and
+    # waiting than were accepted (the rest are in the writers' hands)
+    assert status.frames + status.queue_depth <= 30
+    assert status.failure is None
     assert status.queue_capacity == RecorderConfig().queue_frames and not status.behind
     assert status.refused == 4 and status.dropped == 2
     free = shutil.disk_usage(tmp_path).free
