@@ -65,14 +65,17 @@ def test_losses_fall_when_fitting_a_few_pairs(printed_sessions, supervised):
     data = DepthPoseData(
         StereoPairDataset(printed_sessions[:1], stride=3), pose_filter_s=0.2, stereo=True
     )
-    history = fit(data, DepthPoseConfig(jitter_p=0.0, supervised=supervised), 10)
+    history = fit(data, DepthPoseConfig(jitter_p=0.0, supervised=supervised), 20)
     if supervised:  # the pose terms dominate the total
         assert history[-1]["total"] < 0.7 * history[0]["total"]
         assert history[-1]["translation"] < history[0]["translation"]
-    else:  # the total is the photometric + smoothness term alone; its fall in 10 steps
-        # (3-6 %) varies with the recorded session, whose tracker timing is the host's
-        assert history[-1]["photometric"] < 0.97 * history[0]["photometric"]
-        assert history[-1]["total"] < history[0]["total"]
+    else:  # the total is the photometric + smoothness term alone. Step to step it swings
+        # by up to 40 % at this learning rate, and its fall varies with the recorded pairs
+        # (2-25 % in 10 steps; after 20, the best of the last 10 steps fell 20-35 % over 18
+        # sessions, strides and offsets), so the test bounds the best of the last 10 steps
+        photometric = [h["photometric"] for h in history]
+        assert min(photometric[-10:]) < 0.9 * photometric[0]
+        assert min(h["total"] for h in history[-10:]) < history[0]["total"]
 
 
 @pytest.mark.slow
