@@ -1,7 +1,8 @@
 """Capture bench: one JSON line with `write_fps` (384×384 stereo frames/s the recorder sustains,
 as fast as possible), `realtime_factor` (write_fps / 25) and `dropped_at_25fps` (frames a
 25 fps camera source lost because the recorder fell behind, over a paced session with 40 Hz
-tracker samples; must be 0).
+tracker samples; must be 0). `mjpg_write_fps` and `mjpg_realtime_factor`: the same fast
+run with frames as two MJPG devices give them (each eye's JPEG kept as sent, no encoding).
 
     python bench/capture.py [--seconds 60] [--fast-frames 300] [--no-fsync] [--dir DIR]
 
@@ -20,6 +21,7 @@ import threading
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -42,9 +44,17 @@ def textures(n: int = 16, size: int = 384) -> list[np.ndarray]:
     return out
 
 
-def stereo(images: list[np.ndarray], k: int, t_ns: int, dropped: int = 0) -> StereoFrame:
-    return StereoFrame(images[k % len(images)], images[(k + 1) % len(images)], t_ns=t_ns,
-                       t_device_ns=t_ns, sequence=k, dropped_before=dropped)  # fmt: skip
+def stereo(images: list[np.ndarray], k: int, t_ns: int, dropped: int = 0,
+           jpegs: list[bytes] | None = None) -> StereoFrame:  # fmt: skip
+    a, b = k % len(images), (k + 1) % len(images)
+    return StereoFrame(images[a], images[b], t_ns=t_ns, t_device_ns=t_ns, sequence=k,
+                       dropped_before=dropped,
+                       encoded=None if jpegs is None else (jpegs[a], jpegs[b]))  # fmt: skip
+
+
+def as_mjpg(images: list[np.ndarray]) -> list[bytes]:
+    """Each image as a UVC camera's MJPG payload (quality 95, as `FakeV4L2` sends it)."""
+    return [cv2.imencode(".jpg", im, [cv2.IMWRITE_JPEG_QUALITY, 95])[1].tobytes() for im in images]
 
 
 def sample(j: int, t_ns: int) -> ToolSample:
@@ -76,12 +86,13 @@ class PacedSource(StereoSource):
         return frame
 
 
-def fast(out: Path, images: list[np.ndarray], n: int, config: RecorderConfig) -> float:
+def fast(out: Path, images: list[np.ndarray], n: int, config: RecorderConfig,
+         jpegs: list[bytes] | None = None) -> float:  # fmt: skip
     T = np.eye(4)
     start = time.perf_counter()
     with SessionRecorder(out, np.eye(4), config=config) as rec:
         for k in range(n):
-            rec.add_frame(stereo(images, k, k * 40_000_000), None, T)
+            rec.add_frame(stereo(images, k, k * 40_000_000, jpegs=jpegs), None, T)
     return n / (time.perf_counter() - start)
 
 
@@ -126,13 +137,18 @@ def main() -> None:
     root = Path(tempfile.mkdtemp(prefix="bench-capture-", dir=args.dir))
     try:
         write_fps = fast(root / "fast", images, args.fast_frames, config)
+        mjpg_fps = fast(root / "mjpg", images, args.fast_frames, config, as_mjpg(images))
         result = paced(root / "paced", images, args.seconds, config)
         bytes_per_frame = sum(p.stat().st_size for p in (root / "fast").rglob("*.png"))
         bytes_per_frame /= args.fast_frames
+        mjpg_bytes = sum(p.stat().st_size for p in (root / "mjpg").rglob("*.jpg"))
     finally:
         shutil.rmtree(root, ignore_errors=True)
     print(json.dumps({"write_fps": round(write_fps, 1), "realtime_factor": round(write_fps / 25, 2),
                       **result, "mb_per_frame": round(bytes_per_frame / 1e6, 3),
+                      "mjpg_write_fps": round(mjpg_fps, 1),
+                      "mjpg_realtime_factor": round(mjpg_fps / 25, 2),
+                      "mjpg_mb_per_frame": round(mjpg_bytes / args.fast_frames / 1e6, 3),
                       "durable": config.durable, "writer_threads": config.writer_threads,
                       "seconds": args.seconds}))  # fmt: skip
 

@@ -22,12 +22,13 @@ then carries is a note saying so.
 
 `repair_session` rebuilds what a crash can leave unfinished, from the data on disk: torn last
 lines are cut, complete frames that never got their index row are indexed from the row each
-left PNG carries (in order, up to the first frame that is not complete), missing sync rows and
-checksums are added, poses.tum is rebuilt from sync.csv, gt/poses.tum gets the rows of the
-frames after its last row whose left PNG carries a true pose (and loses rows past the indexed
-frames), temporary files are removed, and the manifest is rewritten (interrupted, with the
-counts found and what was repaired). Repair only appends to the index files (poses.tum and
-gt/poses.tum are replaced atomically); it never rewrites a frame.
+left frame file (PNG or JPEG) carries (in order, up to the first frame that is not complete),
+missing sync rows and checksums are added, poses.tum is rebuilt from sync.csv, gt/poses.tum
+gets the rows of the frames after its last row whose left frame file carries a true pose (and
+loses rows past the indexed frames), temporary files are removed, and the manifest is
+rewritten (interrupted, with the counts found and what was repaired). Repair only appends to
+the index files (poses.tum and gt/poses.tum are replaced atomically); it never rewrites a
+frame.
 
 A damaged manifest (`capture.manifest.salvage_manifest`) is rewritten keeping every field that
 reads, and the original is kept beside it (``session.json.orig-<n>``); a closed session keeps
@@ -216,7 +217,8 @@ def check_session(path: str | Path) -> CheckReport:
 
     gt_eyes = (manifest.gt or {}).get("eyes", []) if manifest else []
     for record in records:
-        images = [verify(f"{eye}/{record.index:06d}.png") for eye in layout.EYES]
+        images = [verify(_frame_rel(session, eye, record.index, checksums))
+                  for eye in layout.EYES]  # fmt: skip
         if images[0] is not None and images[1] is not None and images[0].shape != images[1].shape:
             problem(f"{session}: frame {record.index}: left {images[0].shape} and right "
                     f"{images[1].shape} differ")  # fmt: skip
@@ -227,7 +229,7 @@ def check_session(path: str | Path) -> CheckReport:
                     verify(rel)
     indexed = {r.index for r in records}
     orphans = sorted(
-        p.name for p in (session / "left").glob("[0-9]*.png") if int(p.stem) not in indexed
+        p.name for i, p in layout.frame_indices(session / "left").items() if i not in indexed
     ) if (session / "left").is_dir() and indexed_records is not None else []  # fmt: skip
     if orphans:
         note(f"{session / 'left'}: {len(orphans)} frames on disk not indexed ({orphans[0]} ...)")
@@ -422,7 +424,7 @@ class RepairPlan:
     records: list[FrameRecord]
     sync_rows: list[layout.SyncRow]
     checksums: dict[str, layout.ChecksumRow]
-    missing_sync: list[dict]  # the PNG rows of indexed frames without a sync row
+    missing_sync: list[dict]  # the left frame files' rows of indexed frames without a sync row
 
     @property
     def manifest_only(self) -> bool:
@@ -490,11 +492,11 @@ def plan_repair(path: str | Path) -> RepairPlan:
     missing_sync = []
     for record in records:
         if record.index not in sync_ids:
-            png = layout.image_path(session, "left", record.index)
-            meta = _frame_meta(png.read_bytes()) if png.is_file() else None
+            file = layout.image_path(session, "left", record.index)
+            meta = _frame_meta(file.read_bytes()) if file.is_file() else None
             if meta is None:
                 raise SessionFormatError(f"cannot repair: {session}: frame {record.index} has no "
-                                         f"sync row and {png} carries no frame row")  # fmt: skip
+                                         f"sync row and {file} carries no frame row")  # fmt: skip
             missing_sync.append(meta)
     return RepairPlan(session, manifest, salvage, records, sync_rows, checksums, missing_sync)
 
@@ -540,8 +542,19 @@ def _cut_torn_line(path: Path) -> bool:
     return True
 
 
-def _frame_meta(png: bytes) -> dict | None:
-    text = layout.png_text(png)
+def _frame_rel(session: Path, eye: str, index: int, checksums: dict) -> str:
+    """The relative path of a frame's file: the one `checksums.csv` names or that exists, of
+    its PNG and its JPEG (the PNG's name when neither: the check then says it is missing)."""
+    for suffix in layout.FRAME_SUFFIXES:
+        rel = layout.frame_relpath(eye, index, suffix)
+        if rel in checksums or (session / rel).exists():
+            return rel
+    return layout.frame_relpath(eye, index)
+
+
+def _frame_meta(data: bytes) -> dict | None:
+    """The frame row a frame file (PNG or JPEG) carries, or None."""
+    text = layout.frame_text(data)
     if text is None:
         return None
     try:
@@ -574,12 +587,11 @@ def repair_session(path: str | Path, disk: DiskIO | None = None) -> RepairReport
     records, checksums = plan.records, plan.checksums
     indexed = {r.index for r in records}
     last = records[-1].index if records else -1
-    candidates = sorted(int(p.stem) for p in (session / "left").glob("[0-9]*.png")
-                        if p.stem.isdigit() and int(p.stem) > last)  # fmt: skip
+    candidates = sorted(i for i in layout.frame_indices(session / "left") if i > last)
     new_frames: list[dict] = []
     new_checksums: list[str] = []
     for index in candidates:
-        files = {eye: session / eye / f"{index:06d}.png" for eye in layout.EYES}
+        files = {eye: layout.image_path(session, eye, index) for eye in layout.EYES}
         if not all(f.exists() for f in files.values()):
             report.stopped_at = f"frame {index}: an eye is missing"
             break
@@ -595,7 +607,7 @@ def repair_session(path: str | Path, disk: DiskIO | None = None) -> RepairReport
         ):
             report.stopped_at = f"frame {index}: not complete or not readable"
             break
-        for rel in [f"{eye}/{index:06d}.png" for eye in layout.EYES] + [
+        for rel in [f.relative_to(session).as_posix() for f in files.values()] + [
             p.relative_to(session).as_posix() for p in (session / layout.GT_DIR).glob(
                 f"*/*/{index:06d}.png")
         ]:  # fmt: skip
@@ -637,9 +649,9 @@ def repair_session(path: str | Path, disk: DiskIO | None = None) -> RepairReport
 def _repair_gt_poses(session: Path, metas: dict[int, dict], report: RepairReport,
                      disk: DiskIO) -> None:  # fmt: skip
     """Finish gt/poses.tum (when the session has one): drop rows of no indexed frame, and add
-    the true pose each left PNG carries for the frames after the last row, in order, up to the
-    first frame without one (the recorder writes a frame's row after its sync row, so only
-    the last frames can have lost theirs). `metas`: the PNG rows already read, by index."""
+    the true pose each left frame file carries for the frames after the last row, in order, up
+    to the first frame without one (the recorder writes a frame's row after its sync row, so only
+    the last frames can have lost theirs). `metas`: the frame rows already read, by index."""
     path = session / layout.GT_POSES_TUM
     if not path.exists():
         return
@@ -656,7 +668,7 @@ def _repair_gt_poses(session: Path, metas: dict[int, dict], report: RepairReport
         meta = metas.get(row.index)
         if meta is None:
             try:
-                meta = _frame_meta((session / "left" / f"{row.index:06d}.png").read_bytes())
+                meta = _frame_meta(layout.image_path(session, "left", row.index).read_bytes())
             except OSError:
                 meta = None
         pose = None if meta is None else meta.get("gt_pose")

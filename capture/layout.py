@@ -10,6 +10,9 @@ the one module that defines, writes (a row at a time) and reads each of them.
                         time, the device's timestamp and sequence number, the drops before it
       left/NNNNNN.png   right/NNNNNN.png     raw BGR frames, lossless; each PNG carries its own
                         frame row in a tEXt chunk, so that `repair` can re-index it
+      left/NNNNNN.jpg   right/NNNNNN.jpg     or, from an MJPG camera, the JPEG each eye's
+                        device sent, kept as it came (its lossless record), the frame row in a
+                        COM segment after SOI; a frame is one or the other, never both
       sync.csv          index,t_ns,reason,tx_mm,ty_mm,tz_mm,qx,qy,qz,qw — the synchronised
                         T_world_cam of each frame at its common-clock time t_ns; empty pose
                         fields when refused, `reason` says why (sync.interpolate.Refusal)
@@ -72,12 +75,36 @@ FRAME_COLUMNS = ("index", "t_ns", "t_device_ns", "sequence", "dropped_before")
 TRACKER_COLUMNS = sample_csv.COLUMNS
 SYNC_COLUMNS = ("index", "t_ns", "reason", "tx_mm", "ty_mm", "tz_mm", "qx", "qy", "qz", "qw")
 CHECKSUM_COLUMNS = ("path", "bytes", "sha256")
-PNG_KEYWORD = b"arthromap-frame"
+FRAME_KEYWORD = b"arthromap-frame"  # names our text in a frame file (PNG tEXt, JPEG COM)
+
+
+FRAME_SUFFIXES = (".png", ".jpg")
+"""How a raw frame is stored: PNG (encoded here) or JPEG (an MJPG camera's bytes, as sent)."""
+
+
+def frame_relpath(eye: str, index: int, suffix: str = ".png") -> str:
+    """``<eye>/NNNNNN<suffix>``, relative to the session (as `checksums.csv` names it)."""
+    return f"{eye}/{index:06d}{suffix}"
 
 
 def image_path(session: Path, eye: str, index: int) -> Path:
-    """``<eye>/NNNNNN.png``: the raw frame `index` of one eye (uint8 BGR, lossless)."""
-    return Path(session) / eye / f"{index:06d}.png"
+    """The file of the raw frame `index` of one eye: its PNG or its JPEG, whichever exists
+    (the PNG's path when neither does, for the message that says it is missing)."""
+    for suffix in FRAME_SUFFIXES[1:]:
+        path = Path(session) / frame_relpath(eye, index, suffix)
+        if path.is_file():
+            return path
+    return Path(session) / frame_relpath(eye, index)
+
+
+def frame_indices(folder: Path) -> dict[int, Path]:
+    """The frame files in one eye's `folder` by index (``NNNNNN.png`` or ``NNNNNN.jpg``)."""
+    found = {}
+    for suffix in FRAME_SUFFIXES:
+        for path in Path(folder).glob(f"[0-9]*{suffix}"):
+            if path.stem.isdigit():
+                found[int(path.stem)] = path
+    return found
 
 
 def read_frame_image(session: Path, eye: str, index: int) -> np.ndarray:
@@ -468,10 +495,10 @@ def check_relative(source: Path, rel: str, where: str) -> None:
 
 # -- self-describing PNGs -----------------------------------------------------------------------
 def png_with_text(png: bytes, text: str) -> bytes:
-    """`png` with a tEXt chunk (keyword `PNG_KEYWORD`) inserted before IEND."""
+    """`png` with a tEXt chunk (keyword `FRAME_KEYWORD`) inserted before IEND."""
     if png[-12:-8] != b"\0\0\0\0" or png[-8:-4] != b"IEND":
         raise ValueError("not a PNG ending in IEND")
-    data = PNG_KEYWORD + b"\0" + text.encode("latin-1")
+    data = FRAME_KEYWORD + b"\0" + text.encode("latin-1")
     chunk = struct.pack(">I", len(data)) + b"tEXt" + data
     chunk += struct.pack(">I", zlib.crc32(b"tEXt" + data) & 0xFFFFFFFF)
     return png[:-12] + chunk + png[-12:]
@@ -488,15 +515,55 @@ def png_text(png: bytes) -> str | None:
         data = png[pos + 8 : pos + 8 + length]
         if len(data) != length:
             return None
-        if kind == b"tEXt" and data.startswith(PNG_KEYWORD + b"\0"):
+        if kind == b"tEXt" and data.startswith(FRAME_KEYWORD + b"\0"):
             (crc,) = struct.unpack(">I", png[pos + 8 + length : pos + 12 + length])
             if crc != zlib.crc32(kind + data) & 0xFFFFFFFF:
                 return None
-            return data[len(PNG_KEYWORD) + 1 :].decode("latin-1")
+            return data[len(FRAME_KEYWORD) + 1 :].decode("latin-1")
         if kind == b"IEND":
             return None
         pos += 12 + length
     return None
+
+
+# -- self-describing JPEGs ----------------------------------------------------------------------
+_SOI, _COM = b"\xff\xd8", b"\xff\xfe"
+
+
+def jpeg_with_text(jpeg: bytes, text: str) -> bytes:
+    """`jpeg` with a COM segment holding `FRAME_KEYWORD`, NUL, `text` right after its SOI marker.
+    The entropy-coded data is untouched: the image decodes to the same pixels. A `ValueError`
+    for bytes that do not start with SOI or a text too long for one segment."""
+    if not jpeg.startswith(_SOI):
+        raise ValueError("not a JPEG starting with SOI")
+    data = FRAME_KEYWORD + b"\0" + text.encode("latin-1")
+    if len(data) > 0xFFFF - 2:
+        raise ValueError(f"frame text of {len(data)} bytes does not fit one COM segment")
+    return _SOI + _COM + struct.pack(">H", len(data) + 2) + data + jpeg[2:]
+
+
+def jpeg_text(jpeg: bytes) -> str | None:
+    """The text of our COM segment in `jpeg` (among the segments before its scan), or None."""
+    if not jpeg.startswith(_SOI):
+        return None
+    pos = 2
+    while pos + 4 <= len(jpeg) and jpeg[pos] == 0xFF:
+        marker = jpeg[pos + 1]
+        if marker == 0xDA:  # SOS: the scan starts, no more header segments
+            return None
+        (length,) = struct.unpack(">H", jpeg[pos + 2 : pos + 4])
+        data = jpeg[pos + 4 : pos + 2 + length]
+        if length < 2 or len(data) != length - 2:
+            return None
+        if marker == 0xFE and data.startswith(FRAME_KEYWORD + b"\0"):
+            return data[len(FRAME_KEYWORD) + 1 :].decode("latin-1")
+        pos += 2 + length
+    return None
+
+
+def frame_text(data: bytes) -> str | None:
+    """The frame row a raw frame file carries (PNG tEXt or JPEG COM), or None."""
+    return jpeg_text(data) if data.startswith(_SOI) else png_text(data)
 
 
 def _chunk(kind: bytes, data: bytes) -> bytes:
@@ -533,5 +600,5 @@ def encode_png(image: np.ndarray, level: int = 1, text: str | None = None,
     deflate = zlib.compressobj(level, zlib.DEFLATED, zlib.MAX_WBITS, 8, PNG_STRATEGIES[strategy])
     out += _chunk(b"IDAT", deflate.compress(raw.tobytes()) + deflate.flush())
     if text is not None:
-        out += _chunk(b"tEXt", PNG_KEYWORD + b"\0" + text.encode("latin-1"))
+        out += _chunk(b"tEXt", FRAME_KEYWORD + b"\0" + text.encode("latin-1"))
     return out + _chunk(b"IEND", b"")

@@ -425,7 +425,8 @@ class SessionRecorder:
             started_utc=_utc_now(),
             t_start_ns=now,
             image={"format": "png", "png_compression": self.config.png_compression,
-                   "png_strategy": self.config.png_strategy, "color": "bgr8"},
+                   "png_strategy": self.config.png_strategy, "color": "bgr8",
+                   "mjpg": "kept as sent (.jpg)"},
             gt=None,
         )  # fmt: skip
         self._last_manifest_ns = self._last_sync_ns = self._last_tracker_sync_ns = now
@@ -614,7 +615,8 @@ class SessionRecorder:
         (None: the frame's receipt time) or None with the refusal `reason`; its index. The
         arrays are checked here (`SessionUsageError` naming the field, its shape and dtype):
         uint8 BGR eyes (H, W, 3) of one shape, a finite 4×4 pose, and ground truth (H, W) of
-        the frame's size, depth floating-point mm and labels uint8."""
+        the frame's size, depth floating-point mm and labels uint8. A frame with `encoded`
+        JPEGs (two MJPG devices) is stored as those bytes (``.jpg``), any other as PNG."""
         self._check_recording()
         _check_arrays(frame, T_world_sensor, gt)
         reason_name = getattr(reason, "name", str(reason))
@@ -729,11 +731,16 @@ class SessionRecorder:
         blobs: list[tuple[str, bytes]] = []
         text = json.dumps(meta, separators=(",", ":"))
         level = self.config.png_compression
-        for eye, image in (("left", frame.left), ("right", frame.right)):
-            png = layout.encode_png(
-                np.ascontiguousarray(image), level, text, self.config.png_strategy
-            )
-            blobs.append((f"{eye}/{job.index:06d}.png", png))
+        if frame.encoded is not None:  # an MJPG camera's own bytes: kept as they came
+            for eye, jpeg in zip(layout.EYES, frame.encoded, strict=True):
+                blobs.append((layout.frame_relpath(eye, job.index, ".jpg"),
+                              layout.jpeg_with_text(bytes(jpeg), text)))  # fmt: skip
+        else:
+            for eye, image in (("left", frame.left), ("right", frame.right)):
+                png = layout.encode_png(
+                    np.ascontiguousarray(image), level, text, self.config.png_strategy
+                )
+                blobs.append((layout.frame_relpath(eye, job.index), png))
         if job.gt is not None:
             scale = self.config.depth_units_per_mm
             for eye in self.config.gt_eyes:
@@ -860,6 +867,15 @@ def _check_arrays(frame: StereoFrame, T_world_sensor: np.ndarray | None,
     if right.dtype != np.uint8 or right.shape != left.shape:
         raise SessionUsageError(f"add_frame: frame.right must match frame.left, {left.shape} "
                                 f"uint8, got {_described(right)}")  # fmt: skip
+    if frame.encoded is not None:
+        encoded = tuple(frame.encoded)
+        if len(encoded) != 2 or not all(
+            isinstance(b, (bytes, bytearray)) and b[:2] == b"\xff\xd8" for b in encoded
+        ):
+            heads = [bytes(b[:4]) if isinstance(b, (bytes, bytearray)) else type(b).__name__
+                     for b in encoded]  # fmt: skip
+            raise SessionUsageError("add_frame: frame.encoded must be the (left, right) JPEG "
+                                    f"bytes as the devices sent them, got {heads!r}")  # fmt: skip
     if T_world_sensor is not None:
         T = np.asarray(T_world_sensor)
         if (T.shape != (4, 4) or not np.issubdtype(T.dtype, np.number)

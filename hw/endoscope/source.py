@@ -51,7 +51,9 @@ class StereoFrame:
     CLOCK_MONOTONIC; simulator: its drifting device clock). `sequence`: the device's frame
     counter. `dropped_before`: frames missing between the previous delivered frame and this one
     (device drops plus queue drops). `eye_skew_ns`: right eye's timestamp minus left's, for two
-    separate devices (0 for a single side-by-side device).
+    separate devices (0 for a single side-by-side device). `encoded`: the (left, right) JPEG
+    bytes as two MJPG devices sent them, which `left` and `right` decode (the lossless record
+    of such a camera, which a recorder keeps as it came), or None.
     """
 
     left: np.ndarray
@@ -61,6 +63,7 @@ class StereoFrame:
     sequence: int
     dropped_before: int = 0
     eye_skew_ns: int = 0
+    encoded: tuple[bytes, bytes] | None = None
 
 
 @dataclass(frozen=True)

@@ -40,7 +40,10 @@ uvcvideo would have flagged as an error), means the format is not what was negot
 Two devices are read by one thread selecting on both; frames are paired when their timestamps
 differ by at most `max_skew_ns` (default: half a frame period); a frame whose partner cannot
 come any more (the other eye has a later frame) is discarded and counted as unpaired. The pair
-carries the left eye's sequence and timestamp and `eye_skew_ns = t_right - t_left`.
+carries the left eye's sequence and timestamp and `eye_skew_ns = t_right - t_left`. From two
+MJPG devices the pair also carries each eye's JPEG as it came (`StereoFrame.encoded`), which a
+recorder keeps instead of encoding the decoded image again. A single side-by-side device's
+JPEG holds both eyes, so its frames carry only the decoded halves.
 """
 
 from __future__ import annotations
@@ -704,6 +707,7 @@ class V4L2StereoSource(StereoSource):
                             self.eye_stats[eye].unpaired += 1
                     continue
                 gap = self._gap_since_emitted(left.sequence)
+                as_sent = all(d.format and d.format.pixel_format == "MJPG" for d in self.devices)
                 return StereoFrame(
                     left=images[0],
                     right=images[1],
@@ -712,6 +716,7 @@ class V4L2StereoSource(StereoSource):
                     sequence=left.sequence,
                     dropped_before=gap,
                     eye_skew_ns=skew,
+                    encoded=(left.data, right.data) if as_sent else None,
                 )
             eye = 0 if skew > 0 else 1  # the older head can no longer find a partner
             self._pending[eye].popleft()
