@@ -217,8 +217,14 @@ def check_session(path: str | Path) -> CheckReport:
 
     gt_eyes = (manifest.gt or {}).get("eyes", []) if manifest else []
     for record in records:
-        images = [verify(_frame_rel(session, eye, record.index, checksums))
-                  for eye in layout.EYES]  # fmt: skip
+        files = layout.frame_files(session, record.index, checksums)
+        images = [verify(rel) for rel in files]
+        if len(files) == 1 and images[0] is not None:  # one JPEG holding both eyes
+            try:
+                images = list(layout.read_frame_pair(session, record.index))
+            except SessionFormatError as exc:
+                problem(str(exc))
+                images = [None, None]
         if images[0] is not None and images[1] is not None and images[0].shape != images[1].shape:
             problem(f"{session}: frame {record.index}: left {images[0].shape} and right "
                     f"{images[1].shape} differ")  # fmt: skip
@@ -229,10 +235,10 @@ def check_session(path: str | Path) -> CheckReport:
                     verify(rel)
     indexed = {r.index for r in records}
     orphans = sorted(
-        p.name for i, p in layout.frame_indices(session / "left").items() if i not in indexed
-    ) if (session / "left").is_dir() and indexed_records is not None else []  # fmt: skip
+        files[0] for i, files in layout.stored_frames(session).items() if i not in indexed
+    ) if indexed_records is not None else []  # fmt: skip
     if orphans:
-        note(f"{session / 'left'}: {len(orphans)} frames on disk not indexed ({orphans[0]} ...)")
+        note(f"{session}: {len(orphans)} frames on disk not indexed ({orphans[0]} ...)")
     temps = list(session.rglob(".*.tmp"))
     if temps:
         note(f"{session}: {len(temps)} temporary files left by a crash ({temps[0]})")
@@ -492,7 +498,7 @@ def plan_repair(path: str | Path) -> RepairPlan:
     missing_sync = []
     for record in records:
         if record.index not in sync_ids:
-            file = layout.image_path(session, "left", record.index)
+            file = session / layout.frame_files(session, record.index)[0]
             meta = _frame_meta(file.read_bytes()) if file.is_file() else None
             if meta is None:
                 raise SessionFormatError(f"cannot repair: {session}: frame {record.index} has no "
@@ -542,16 +548,6 @@ def _cut_torn_line(path: Path) -> bool:
     return True
 
 
-def _frame_rel(session: Path, eye: str, index: int, checksums: dict) -> str:
-    """The relative path of a frame's file: the one `checksums.csv` names or that exists, of
-    its PNG and its JPEG (the PNG's name when neither: the check then says it is missing)."""
-    for suffix in layout.FRAME_SUFFIXES:
-        rel = layout.frame_relpath(eye, index, suffix)
-        if rel in checksums or (session / rel).exists():
-            return rel
-    return layout.frame_relpath(eye, index)
-
-
 def _frame_meta(data: bytes) -> dict | None:
     """The frame row a frame file (PNG or JPEG) carries, or None."""
     text = layout.frame_text(data)
@@ -587,16 +583,16 @@ def repair_session(path: str | Path, disk: DiskIO | None = None) -> RepairReport
     records, checksums = plan.records, plan.checksums
     indexed = {r.index for r in records}
     last = records[-1].index if records else -1
-    candidates = sorted(i for i in layout.frame_indices(session / "left") if i > last)
+    candidates = [i for i in layout.stored_frames(session) if i > last]
     new_frames: list[dict] = []
     new_checksums: list[str] = []
     for index in candidates:
-        files = {eye: layout.image_path(session, eye, index) for eye in layout.EYES}
+        files = {rel: session / rel for rel in layout.frame_files(session, index)}
         if not all(f.exists() for f in files.values()):
             report.stopped_at = f"frame {index}: an eye is missing"
             break
-        data = {eye: f.read_bytes() for eye, f in files.items()}
-        meta = _frame_meta(data["left"])
+        data = {rel: f.read_bytes() for rel, f in files.items()}
+        meta = _frame_meta(next(iter(data.values())))
         if (
             meta is None
             or meta["index"] != index
@@ -607,7 +603,7 @@ def repair_session(path: str | Path, disk: DiskIO | None = None) -> RepairReport
         ):
             report.stopped_at = f"frame {index}: not complete or not readable"
             break
-        for rel in [f.relative_to(session).as_posix() for f in files.values()] + [
+        for rel in list(files) + [
             p.relative_to(session).as_posix() for p in (session / layout.GT_DIR).glob(
                 f"*/*/{index:06d}.png")
         ]:  # fmt: skip
@@ -668,7 +664,8 @@ def _repair_gt_poses(session: Path, metas: dict[int, dict], report: RepairReport
         meta = metas.get(row.index)
         if meta is None:
             try:
-                meta = _frame_meta(layout.image_path(session, "left", row.index).read_bytes())
+                first = layout.frame_files(session, row.index)[0]
+                meta = _frame_meta((session / first).read_bytes())
             except OSError:
                 meta = None
         pose = None if meta is None else meta.get("gt_pose")

@@ -10,9 +10,12 @@ the one module that defines, writes (a row at a time) and reads each of them.
                         time, the device's timestamp and sequence number, the drops before it
       left/NNNNNN.png   right/NNNNNN.png     raw BGR frames, lossless; each PNG carries its own
                         frame row in a tEXt chunk, so that `repair` can re-index it
-      left/NNNNNN.jpg   right/NNNNNN.jpg     or, from an MJPG camera, the JPEG each eye's
+      left/NNNNNN.jpg   right/NNNNNN.jpg     or, from two MJPG devices, the JPEG each eye's
                         device sent, kept as it came (its lossless record), the frame row in a
-                        COM segment after SOI; a frame is one or the other, never both
+                        COM segment after SOI
+      stereo/NNNNNN.jpg or, from one MJPG device whose frames hold both eyes, its JPEG as it
+                        came; the frame row's "layout" says how the eyes are packed. A frame
+                        has one of these three forms
       sync.csv          index,t_ns,reason,tx_mm,ty_mm,tz_mm,qx,qy,qz,qw — the synchronised
                         T_world_cam of each frame at its common-clock time t_ns; empty pose
                         fields when refused, `reason` says why (sync.interpolate.Refusal)
@@ -45,9 +48,11 @@ from __future__ import annotations
 import bisect
 import csv
 import io
+import json
 import math
 import struct
 import zlib
+from collections.abc import Container
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -55,6 +60,7 @@ import cv2
 import numpy as np
 
 from capture.session_errors import SessionFormatError
+from hw.endoscope.source import split_packed
 from hw.ndi import sample_csv
 from hw.ndi.sample import ToolSample
 
@@ -80,37 +86,84 @@ FRAME_KEYWORD = b"arthromap-frame"  # names our text in a frame file (PNG tEXt, 
 
 FRAME_SUFFIXES = (".png", ".jpg")
 """How a raw frame is stored: PNG (encoded here) or JPEG (an MJPG camera's bytes, as sent)."""
+PACKED_DIR = "stereo"
+"""``stereo/NNNNNN.jpg``: the JPEG of a single MJPG device whose frames hold both eyes."""
+PACKINGS = ("side-by-side", "top-bottom")
 
 
-def frame_relpath(eye: str, index: int, suffix: str = ".png") -> str:
-    """``<eye>/NNNNNN<suffix>``, relative to the session (as `checksums.csv` names it)."""
-    return f"{eye}/{index:06d}{suffix}"
+def frame_relpath(folder: str, index: int, suffix: str = ".png") -> str:
+    """``<folder>/NNNNNN<suffix>`` (folder: an eye or `PACKED_DIR`), relative to the session,
+    as `checksums.csv` names it."""
+    return f"{folder}/{index:06d}{suffix}"
+
+
+def frame_files(session: Path, index: int, known: Container[str] = ()) -> tuple[str, ...]:
+    """The files of frame `index`, relative to the session: its packed JPEG alone when it
+    exists or `known` (the checksummed paths) names it, else (left, right), each eye's JPEG
+    or PNG, whichever exists or is known (the PNG's name when neither is: it is missing)."""
+    session = Path(session)
+    packed = frame_relpath(PACKED_DIR, index, ".jpg")
+    if packed in known or (session / packed).is_file():
+        return (packed,)
+    return tuple(_eye_file(session, eye, index, known) for eye in EYES)
+
+
+def _eye_file(session: Path, eye: str, index: int, known: Container[str]) -> str:
+    for suffix in reversed(FRAME_SUFFIXES):
+        rel = frame_relpath(eye, index, suffix)
+        if rel in known or (session / rel).is_file():
+            return rel
+    return frame_relpath(eye, index)
 
 
 def image_path(session: Path, eye: str, index: int) -> Path:
-    """The file of the raw frame `index` of one eye: its PNG or its JPEG, whichever exists
-    (the PNG's path when neither does, for the message that says it is missing)."""
-    for suffix in FRAME_SUFFIXES[1:]:
-        path = Path(session) / frame_relpath(eye, index, suffix)
-        if path.is_file():
-            return path
-    return Path(session) / frame_relpath(eye, index)
+    """The file of one eye's raw frame `index`, PNG or JPEG (the PNG's path when neither
+    exists); a packed frame has none (`frame_files`)."""
+    return Path(session) / _eye_file(Path(session), eye, index, ())
 
 
-def frame_indices(folder: Path) -> dict[int, Path]:
-    """The frame files in one eye's `folder` by index (``NNNNNN.png`` or ``NNNNNN.jpg``)."""
-    found = {}
-    for suffix in FRAME_SUFFIXES:
-        for path in Path(folder).glob(f"[0-9]*{suffix}"):
-            if path.stem.isdigit():
-                found[int(path.stem)] = path
-    return found
+def stored_frames(session: Path) -> dict[int, tuple[str, ...]]:
+    """Every frame on disk, indexed or not, by index: the files `frame_files` names for it,
+    for each index with a left-eye or a packed file."""
+    session = Path(session)
+    found = set()
+    for folder, suffixes in (("left", FRAME_SUFFIXES), (PACKED_DIR, (".jpg",))):
+        for suffix in suffixes:
+            found.update(int(p.stem) for p in (session / folder).glob(f"[0-9]*{suffix}")
+                         if p.stem.isdigit())  # fmt: skip
+    return {index: frame_files(session, index) for index in sorted(found)}
 
 
 def read_frame_image(session: Path, eye: str, index: int) -> np.ndarray:
     """The raw frame `index` of `eye` (uint8 BGR (H, W, 3)), or a `SessionFormatError` naming
     the file."""
-    path = image_path(session, eye, index)
+    files = frame_files(session, index)
+    if len(files) == 1:
+        return read_frame_pair(session, index)[EYES.index(eye)]
+    return _read_bgr(Path(session) / files[EYES.index(eye)])
+
+
+def read_frame_pair(session: Path, index: int) -> tuple[np.ndarray, np.ndarray]:
+    """Both eyes of frame `index` (uint8 BGR (H, W, 3) each). A packed JPEG is decoded once
+    and split as the ``layout`` of the frame row it carries says."""
+    files = frame_files(session, index)
+    if len(files) == 2:
+        left, right = (_read_bgr(Path(session) / rel) for rel in files)
+        return left, right
+    path = Path(session) / files[0]
+    image = _read_bgr(path)
+    try:
+        packing = json.loads(jpeg_text(path.read_bytes()) or "{}").get("layout")
+    except (OSError, ValueError, AttributeError):
+        packing = None
+    if packing not in PACKINGS:
+        raise SessionFormatError(f"{path}: its frame row names no stereo layout "
+                                 f"(one of {PACKINGS}), got {packing!r}")  # fmt: skip
+    left, right = split_packed(image, packing)
+    return np.ascontiguousarray(left), np.ascontiguousarray(right)
+
+
+def _read_bgr(path: Path) -> np.ndarray:
     if not path.is_file():
         raise SessionFormatError(f"{path}: missing")
     image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)

@@ -391,7 +391,7 @@ class SessionRecorder:
     def _create(self) -> None:
         path = self.path
         path.mkdir(parents=True, exist_ok=True)
-        self._dirs = [path / eye for eye in layout.EYES]
+        self._dirs = [path / eye for eye in layout.EYES] + [path / layout.PACKED_DIR]
         for eye in self.config.gt_eyes:
             self._dirs += [
                 path / layout.GT_DIR / eye / "depth",
@@ -616,7 +616,7 @@ class SessionRecorder:
         arrays are checked here (`SessionUsageError` naming the field, its shape and dtype):
         uint8 BGR eyes (H, W, 3) of one shape, a finite 4×4 pose, and ground truth (H, W) of
         the frame's size, depth floating-point mm and labels uint8. A frame with `encoded`
-        JPEGs (two MJPG devices) is stored as those bytes (``.jpg``), any other as PNG."""
+        JPEGs (an MJPG camera's) is stored as those bytes (``.jpg``), any other as PNG."""
         self._check_recording()
         _check_arrays(frame, T_world_sensor, gt)
         reason_name = getattr(reason, "name", str(reason))
@@ -728,10 +728,15 @@ class SessionRecorder:
             "gt_pose": None if job.gt is None or job.gt.T_world_cam is None
             else list(layout.pose_fields(job.gt.T_world_cam)),
         }  # fmt: skip
+        if frame.encoded is not None and len(frame.encoded) == 1:
+            meta["layout"] = frame.layout
         blobs: list[tuple[str, bytes]] = []
         text = json.dumps(meta, separators=(",", ":"))
         level = self.config.png_compression
-        if frame.encoded is not None:  # an MJPG camera's own bytes: kept as they came
+        if frame.encoded is not None and len(frame.encoded) == 1:  # one device, both eyes
+            blobs.append((layout.frame_relpath(layout.PACKED_DIR, job.index, ".jpg"),
+                          layout.jpeg_with_text(bytes(frame.encoded[0]), text)))  # fmt: skip
+        elif frame.encoded is not None:  # an MJPG camera's own bytes: kept as they came
             for eye, jpeg in zip(layout.EYES, frame.encoded, strict=True):
                 blobs.append((layout.frame_relpath(eye, job.index, ".jpg"),
                               layout.jpeg_with_text(bytes(jpeg), text)))  # fmt: skip
@@ -869,13 +874,19 @@ def _check_arrays(frame: StereoFrame, T_world_sensor: np.ndarray | None,
                                 f"uint8, got {_described(right)}")  # fmt: skip
     if frame.encoded is not None:
         encoded = tuple(frame.encoded)
-        if len(encoded) != 2 or not all(
+        if len(encoded) not in (1, 2) or not all(
             isinstance(b, (bytes, bytearray)) and b[:2] == b"\xff\xd8" for b in encoded
         ):
             heads = [bytes(b[:4]) if isinstance(b, (bytes, bytearray)) else type(b).__name__
                      for b in encoded]  # fmt: skip
-            raise SessionUsageError("add_frame: frame.encoded must be the (left, right) JPEG "
-                                    f"bytes as the devices sent them, got {heads!r}")  # fmt: skip
+            raise SessionUsageError("add_frame: frame.encoded must be the JPEG bytes as the "
+                                    "camera sent them, (left, right) or (both eyes,), got "
+                                    f"{heads!r}")  # fmt: skip
+        if len(encoded) == 1 and frame.layout not in layout.PACKINGS:
+            raise SessionUsageError(
+                f"add_frame: frame.layout must say how the one JPEG packs the eyes "
+                f"{layout.PACKINGS}, got {frame.layout!r}"
+            )
     if T_world_sensor is not None:
         T = np.asarray(T_world_sensor)
         if (T.shape != (4, 4) or not np.issubdtype(T.dtype, np.number)

@@ -51,9 +51,10 @@ class StereoFrame:
     CLOCK_MONOTONIC; simulator: its drifting device clock). `sequence`: the device's frame
     counter. `dropped_before`: frames missing between the previous delivered frame and this one
     (device drops plus queue drops). `eye_skew_ns`: right eye's timestamp minus left's, for two
-    separate devices (0 for a single side-by-side device). `encoded`: the (left, right) JPEG
-    bytes as two MJPG devices sent them, which `left` and `right` decode (the lossless record
-    of such a camera, which a recorder keeps as it came), or None.
+    separate devices (0 for a single side-by-side device). `encoded`: the JPEG bytes as an
+    MJPG camera sent them, which `left` and `right` decode (the lossless record of such a
+    camera, which a recorder keeps as it came): (left, right) from two devices, or (one JPEG,)
+    holding both eyes as `layout` says ("side-by-side" or "top-bottom"); None from a raw source.
     """
 
     left: np.ndarray
@@ -63,7 +64,8 @@ class StereoFrame:
     sequence: int
     dropped_before: int = 0
     eye_skew_ns: int = 0
-    encoded: tuple[bytes, bytes] | None = None
+    encoded: tuple[bytes, ...] | None = None
+    layout: str | None = None
 
 
 @dataclass(frozen=True)

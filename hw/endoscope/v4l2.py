@@ -42,8 +42,8 @@ differ by at most `max_skew_ns` (default: half a frame period); a frame whose pa
 come any more (the other eye has a later frame) is discarded and counted as unpaired. The pair
 carries the left eye's sequence and timestamp and `eye_skew_ns = t_right - t_left`. From two
 MJPG devices the pair also carries each eye's JPEG as it came (`StereoFrame.encoded`), which a
-recorder keeps instead of encoding the decoded image again. A single side-by-side device's
-JPEG holds both eyes, so its frames carry only the decoded halves.
+recorder keeps instead of encoding the decoded image again; a single MJPG device's frame
+carries its one JPEG, which holds both eyes, and the layout that packs them.
 """
 
 from __future__ import annotations
@@ -726,6 +726,7 @@ class V4L2StereoSource(StereoSource):
     def _single(self, raw: RawFrame, image: np.ndarray) -> StereoFrame:
         """The frame of a single stereo device, split into its eyes by `layout`."""
         left, right = split_packed(image, self.layout)
+        as_sent = self.devices[0].format.pixel_format == "MJPG"  # type: ignore[union-attr]
         return StereoFrame(
             left=np.ascontiguousarray(left),
             right=np.ascontiguousarray(right),
@@ -733,4 +734,6 @@ class V4L2StereoSource(StereoSource):
             t_device_ns=raw.t_device_ns,
             sequence=raw.sequence,
             dropped_before=self._gap_since_emitted(raw.sequence),
+            encoded=(raw.data,) if as_sent else None,
+            layout=self.layout if as_sent else None,
         )

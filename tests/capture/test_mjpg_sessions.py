@@ -13,7 +13,7 @@ from capture.check import check_session, repair_session
 from capture.dataset import StereoPairDataset
 from capture.replay import ReplaySource
 from capture.session import RecorderConfig, SessionRecorder
-from capture.session_errors import SessionUsageError
+from capture.session_errors import SessionFormatError, SessionUsageError
 from hw.endoscope.fake_v4l2 import FakeCamera, FakeFormat, FakeV4L2
 from hw.endoscope.v4l2 import CaptureFormat, V4L2StereoSource
 from tests.capture.support import T_SENSOR_CAM, T_world_cam
@@ -68,12 +68,59 @@ def test_two_mjpg_devices_give_each_eyes_jpeg_beside_the_image_it_decodes_to(mjp
     assert all(f.encoded is None for f in read_frames("YUYV", 2))
 
 
-def test_a_single_side_by_side_mjpg_device_gives_only_the_decoded_halves():
-    kernel = FakeV4L2([camera("/dev/video0", size=(768, 384))])
-    with V4L2StereoSource("/dev/video0", fmt=CaptureFormat("MJPG", 768, 384),
-                          syscalls=kernel) as source:  # fmt: skip
-        f = source.read(5.0)
-    assert f.encoded is None and f.left.shape == (384, 384, 3)
+def read_packed(packing: str, n: int = N) -> list:
+    size = (768, 384) if packing == "side-by-side" else (384, 768)
+    kernel = FakeV4L2([camera("/dev/video0", size=size)])
+    with V4L2StereoSource("/dev/video0", fmt=CaptureFormat("MJPG", *size), layout=packing,
+                          syscalls=kernel, queue_size=32) as source:  # fmt: skip
+        return [source.read(5.0) for _ in range(n)]
+
+
+@pytest.mark.parametrize("packing", ["side-by-side", "top-bottom"])
+def test_one_mjpg_device_holding_both_eyes_is_kept_as_one_jpeg_and_read_as_two_eyes(
+    tmp_path, packing
+):
+    frames = read_packed(packing)
+    for f in frames:
+        assert len(f.encoded) == 1 and f.layout == packing and f.left.shape == (384, 384, 3)
+        whole = decoded(f.encoded[0])
+        halves = (whole[:, :384], whole[:, 384:]) if packing == "side-by-side" else (
+            whole[:384], whole[384:])  # fmt: skip
+        np.testing.assert_array_equal(halves[0], f.left)
+        np.testing.assert_array_equal(halves[1], f.right)
+    session = tmp_path / "s"
+    record_frames(session, frames)
+    stored = (session / layout.frame_relpath(layout.PACKED_DIR, 5, ".jpg")).read_bytes()
+    assert stored == layout.jpeg_with_text(frames[5].encoded[0], layout.frame_text(stored))
+    assert not any((session / "left").iterdir()) and not any((session / "right").iterdir())
+    report = check_session(session)
+    assert report.ok and report.frames == N, report.problems
+    with ReplaySource(session, realtime=False, queue_size=100) as source:
+        replayed = list(source)
+    for r, f in zip(replayed, frames, strict=True):
+        np.testing.assert_array_equal(r.left, f.left)
+        np.testing.assert_array_equal(r.right, f.right)
+    np.testing.assert_array_equal(layout.read_frame_image(session, "right", 2), frames[2].right)
+    # a crash before the last rows: repair indexes the packed frames from their own rows
+    (session / "session.json").write_text(
+        (session / "session.json").read_text().replace('"complete"', '"recording"')
+    )
+    for name, cut in (("frames.csv", 2), ("sync.csv", 3)):
+        rows = (session / name).read_text().splitlines(keepends=True)
+        (session / name).write_text("".join(rows[:-cut]))
+    assert repair_session(session).frames_indexed == 2
+    assert check_session(session).ok
+
+
+def test_a_packed_jpeg_whose_row_names_no_layout_is_an_error_naming_the_file(tmp_path):
+    frames = read_packed("side-by-side", 2)
+    session = tmp_path / "s"
+    record_frames(session, frames)
+    path = session / layout.frame_relpath(layout.PACKED_DIR, 1, ".jpg")
+    path.write_bytes(layout.jpeg_with_text(frames[1].encoded[0], '{"index":1}'))
+    with pytest.raises(SessionFormatError, match=rf"{path}: .*no stereo layout"):
+        layout.read_frame_image(session, "left", 1)
+    assert any("no stereo layout" in p for p in check_session(session).problems)
 
 
 def test_the_recorder_keeps_the_bytes_the_camera_sent_and_every_reader_reads_them(
@@ -149,10 +196,13 @@ def test_encoded_bytes_that_are_not_two_jpegs_are_refused_naming_the_field(tmp_p
 
     with SessionRecorder(tmp_path / "s", T_SENSOR_CAM,
                          config=RecorderConfig(durable=False)) as rec:  # fmt: skip
-        for bad in ((b"\x89PNG", mjpg_frames[0].encoded[1]), (mjpg_frames[0].encoded[0],)):
+        for bad in ((b"\x89PNG", mjpg_frames[0].encoded[1]), (b"\xff\xd8",) * 3):
             f = dataclasses.replace(mjpg_frames[0], encoded=bad)
             with pytest.raises(SessionUsageError, match=r"frame\.encoded"):
                 rec.add_frame(f, f.t_ns, np.eye(4))
+        packed = dataclasses.replace(mjpg_frames[0], encoded=mjpg_frames[0].encoded[:1])
+        with pytest.raises(SessionUsageError, match=r"frame\.layout .* got None"):
+            rec.add_frame(packed, packed.t_ns, np.eye(4))
 
 
 def test_the_frame_row_in_a_jpeg_survives_and_garbage_reads_as_none(mjpg_frames):
