@@ -145,12 +145,13 @@ def check_export(session: str | Path, manifest: Manifest, *, allow_interrupted: 
     return note
 
 
-def refuse_links_outside(session: str | Path) -> None:
+def refuse_links_outside(session: str | Path, reader: str = "an export") -> None:
     """A `SessionFormatError` naming the first symbolic link of `session` that leads outside
-    it (`links_outside`): an export never follows one."""
+    it (`links_outside`): `reader` (an export, the dataset reader) never follows one, so that
+    what it reads is the session's own data, which its checksums and digests cover."""
     links = links_outside(session)
     if links:
-        raise SessionFormatError(f"{_link_outside(*links[0])}; an export never follows one "
+        raise SessionFormatError(f"{_link_outside(*links[0])}; {reader} never follows one "
                                  "(copy what it points to into the session instead)")  # fmt: skip
 
 

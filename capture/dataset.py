@@ -37,6 +37,7 @@ from scipy.spatial.transform import Rotation
 
 from capture import layout
 from capture.calib_files import RECT_SIZE, RemapRectifier, StereoRectifier, load_calibration
+from capture.check import refuse_links_outside
 from capture.manifest import Manifest, read_manifest
 from capture.session_errors import SessionFormatError, SessionUsageError
 
@@ -55,11 +56,13 @@ class Session:
     (n, 4, 4) float64 the synchronised raw-left-camera pose (mm; NaN when refused) and
     `has_pose`; `T_world_cam_gt` the true pose at the frame's exposure (gt/poses.tum; NaN where
     there is none, as in every session recorded before the truth was kept, or from real
-    devices) and `has_pose_gt` (bool (n,)).
+    devices) and `has_pose_gt` (bool (n,)). A session holding a symbolic link that leads out
+    of it is refused (`SessionFormatError` naming the link).
     """
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
+        refuse_links_outside(self.path, "the dataset reader")
         self.manifest: Manifest = read_manifest(self.path)
         self.frames: list[layout.FrameRecord] = layout.read_frames_csv(self.path)
         sync_rows = layout.read_sync_csv(self.path)

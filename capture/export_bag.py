@@ -45,6 +45,7 @@ from typing import Any
 import numpy as np
 
 from capture import layout
+from capture.calib_files import RigCalibration
 from capture.check import check_export, refuse_links_outside
 from capture.dataset import Session
 from capture.session_errors import SessionExistsError, SessionFormatError, SessionUsageError
@@ -142,17 +143,12 @@ def _distortion_model(model: str, n: int) -> str:
     return "rational_polynomial" if n >= 8 else "plumb_bob"
 
 
-def camera_infos(calibration: Any) -> dict[str, dict[str, Any]]:
+def camera_infos(calibration: RigCalibration) -> dict[str, dict[str, Any]]:
     """The CameraInfo fields of each eye (see the module docstring), translations in metres."""
     from capture.calibration.rectify import rectify
-    from capture.calibration.stereo import StereoCalibration
 
     c = calibration
-    zeros, nan = np.zeros((3, 3)), float("nan")
-    stereo = StereoCalibration(model=c.model, image_size=tuple(c.image_size), K1=c.K1, D1=c.D1,
-                               K2=c.K2, D2=c.D2, R=c.R, T=c.T, E=zeros, F=zeros, rms_px=nan,
-                               mono_rms_px=(nan, nan))  # fmt: skip
-    rect = rectify(stereo, tuple(c.image_size))
+    rect = rectify(c.stereo, tuple(c.image_size))
     w, h = (int(v) for v in c.image_size)
     out = {}
     for eye, K, D, R, P in (("left", c.K1, c.D1, rect.R1, rect.P1),

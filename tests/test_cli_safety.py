@@ -144,6 +144,8 @@ BAD_VALUES = [
     (["tracker", "--sim", "--tools", "100"], "--tools", "100"),
     (["tracker", "--sim", "--seconds", "-1"], "--seconds", "-1"),
     (["tracker", "--sim", "--print-every", "-1"], "--print-every", "-1"),
+    *[(["tracker", "--sim", "--csv", "{w}/new.csv", "--igtl", value], "--igtl", value)
+      for value in ("slicer", "70000", "[::1", "host:")],
     (["sim", "tracker", "--tools", "9"], "--tools", "9"),
     (["sim", "tracker", "--noise-mm", "-1"], "--noise-mm", "-1"),
     (["record", "--sim", "--seconds", "0", "--calib", "{w}/calib", "--out", "{w}/new"],
@@ -477,6 +479,12 @@ ONE_LINE = [
     ("export-bag of a session whose left folder links outside", _left_folder_outside,
      ["dataset", "export-bag", "{w}/session", "--out", "{w}/new"],
      ("session/left: a symbolic link to", "outside/left", "never follows")),
+    ("info of a session whose left folder links outside", _left_folder_outside,
+     ["dataset", "info", "{w}/session"],
+     ("session/left: a symbolic link to", "outside/left", "the dataset reader never follows")),
+    ("train on a session whose left folder links outside", _left_folder_outside,
+     ["train", "seg", "--data", "{w}/session", "--out", "{w}/new"],
+     ("session/left: a symbolic link to", "the dataset reader never follows")),
     # the inference commands: checkpoints and sessions that are not what they should be
     ("train on a missing session", None,
      ["train", "depth-pose", "--data", "{w}/nowhere", "--out", "{w}/new"],

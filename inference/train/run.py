@@ -21,13 +21,14 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from capture import layout
 from inference.errors import InferenceUsageError
 
 CHECKPOINT = "checkpoint.pt"
 BEST = "best.pt"
 HISTORY = "history.json"
 CURVES = "loss_curves.png"
-INDEX_FILES = ("session.json", "frames.csv", "sync.csv", "gt/poses.tum")
+INDEX_FILES = (layout.MANIFEST, layout.FRAMES_CSV, layout.SYNC_CSV, layout.GT_POSES_TUM)
 
 
 def new_run_id() -> str:
