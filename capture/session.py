@@ -426,7 +426,7 @@ class SessionRecorder:
             t_start_ns=now,
             image={"format": "png", "png_compression": self.config.png_compression,
                    "png_strategy": self.config.png_strategy, "color": "bgr8",
-                   "mjpg": "kept as sent (.jpg)"},
+                   "mjpg": "kept as sent: <eye>/NNNNNN.jpg, or stereo/NNNNNN.jpg from one device"},
             gt=None,
         )  # fmt: skip
         self._last_manifest_ns = self._last_sync_ns = self._last_tracker_sync_ns = now
