@@ -44,6 +44,7 @@ COMMAND_MODULES: tuple[str, ...] = (
 # in `sys.modules` only: an error of a module that was never imported cannot have been raised.
 ERROR_ROOTS: tuple[tuple[str, str], ...] = (
     ("hw.ndi.errors", "NdiError"),
+    ("hw.igtl.errors", "IgtlError"),
     ("hw.endoscope.errors", "EndoscopeError"),
     ("hw.sim.errors", "SimError"),
     ("sync.errors", "SyncError"),

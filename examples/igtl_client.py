@@ -3,6 +3,11 @@
     arthromap live --sim --igtl 18944 --out build/live          # in one terminal
     .venv/bin/python examples/igtl_client.py --save build/igtl  # in another
 
+or the tracker alone (its tools' poses, TRANSFORM ``Tool<handle>``):
+
+    arthromap tracker --sim --quiet --igtl 18944                # in one terminal
+    .venv/bin/python examples/igtl_client.py                    # in another
+
 Prints a line for each message it receives (device, type, host time, what it holds), and at
 the end how many of each it got. With ``--save DIR``, writes the last of each into DIR:
 ``LeftRectified.png`` (RGB), ``Depth.npy`` (float32 mm), ``Labels.png`` (the class ids as grey
@@ -10,7 +15,8 @@ levels, lossless) and ``MapChunk<N>.ply`` for each chunk map (world mm, class co
 class as the vertex property ``label``). Stops when the server has sent nothing for
 ``--idle-s`` after its first message (the run ended), after ``--seconds``, or on Ctrl-C.
 
-The device names and message types: `inference.outputs.igtl_messages`. pyigtl 0.3.4 does not
+The device names and message types: `inference.outputs.igtl_messages` (TRANSFORM and IMAGE
+are built by `hw.igtl.messages`, the server is `hw.igtl.server`). pyigtl 0.3.4 does not
 decode POLYDATA: `register_polydata` adds our decoder to it.
 """
 

@@ -1,6 +1,7 @@
-"""`arthromap tracker` (stream from an NDI tracker) and `arthromap sim tracker` (serve a
-simulated Aurora on a pseudo-terminal). Only argparse is imported here; the handlers import
-the driver and the simulator when they run."""
+"""`arthromap tracker` (stream from an NDI tracker, optionally over OpenIGTLink) and
+`arthromap sim tracker` (serve a simulated Aurora on a pseudo-terminal). Only argparse is
+imported here; the handlers import the driver, the simulator and the OpenIGTLink server
+(`hw.igtl`, pyigtl) when they run."""
 
 from __future__ import annotations
 
@@ -22,7 +23,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="connect to an NDI Aurora, list its tools and stream their poses",
         description="Connect to an NDI Aurora (real, or simulated with --sim), list the tools "
         "(handle, type, serial) and stream samples until --seconds pass or Ctrl-C; print the "
-        "rate and the error counts on exit.",
+        "rate and the error counts on exit; with --igtl, serve the poses over OpenIGTLink while "
+        "tracking.",
     )
     source = tracker.add_mutually_exclusive_group(required=True)
     source.add_argument("--port", help="serial device or pyserial URL, e.g. /dev/ttyUSB0")
@@ -48,6 +50,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         metavar="SECONDS",
         help="print at most one sample line per tool this often",
     )
+    tracker.add_argument("--igtl", metavar="[HOST:]PORT", default=None,
+                         help="serve the poses over OpenIGTLink (3D Slicer's OpenIGTLinkIF, "
+                         "PLUS): TRANSFORM Tool<handle> per tool, on 127.0.0.1 unless HOST is "
+                         "given (Slicer's default port: 18944)")  # fmt: skip
     tracker.add_argument("--tools", type=SIM_TOOLS, default=4,
                          help="with --sim: number of tools, 1 to 8 (4)")  # fmt: skip
     tracker.add_argument("--faults", default="", help="with --sim: e.g. crc=0.01,split=0.1")

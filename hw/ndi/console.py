@@ -1,24 +1,31 @@
-"""The programs behind `arthromap tracker` and `arthromap sim tracker`."""
+"""The programs behind `arthromap tracker` and `arthromap sim tracker`. With ``--igtl``, the
+tracker's samples also go to an OpenIGTLink server (`hw.igtl.server`, imported only then)."""
 
 from __future__ import annotations
 
 import argparse
 import collections
+import contextlib
 import signal
 import sys
 import threading
 import time
 from contextlib import ExitStack
-from typing import TextIO
+from typing import TYPE_CHECKING, Any, TextIO
 
 import numpy as np
 
+from hw.igtl.address import format_address, parse_address
+from hw.igtl.errors import IgtlError
 from hw.ndi.errors import NdiError
 from hw.ndi.sample import ToolSample
 from hw.ndi.sample_csv import HEADER, format_row
 from hw.ndi.sim import FaultRates, SimulatedAurora
 from hw.ndi.sim_model import ModelConfig, default_tools
 from hw.ndi.tracker import Tracker, TrackerConfig, list_tools
+
+if TYPE_CHECKING:
+    from hw.igtl.server import IgtlServer
 
 
 def serve_simulator(args: argparse.Namespace) -> int:
@@ -90,12 +97,14 @@ def _describe(sample: ToolSample, t0_ns: int) -> str:
 
 
 def stream_tracker(args: argparse.Namespace, out: TextIO | None = None) -> int:
-    """Connect, list tools, stream; always close and print the summary."""
+    """Connect, list tools, stream (and serve the poses with ``--igtl``); always close and
+    print the summary."""
     out = out or sys.stdout
     try:
         config = TrackerConfig(baud=args.baud, mode=args.mode, rom_files=tuple(args.rom))
         faults = FaultRates.parse(args.faults)
-    except (NdiError, ValueError) as error:
+        igtl = None if args.igtl is None else parse_address(args.igtl, "--igtl")
+    except (NdiError, IgtlError, ValueError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     per_tool: collections.Counter[int] = collections.Counter()
@@ -103,6 +112,14 @@ def stream_tracker(args: argparse.Namespace, out: TextIO | None = None) -> int:
     status = 0
     started_ns = time.monotonic_ns()
     with ExitStack() as stack:
+        server = None
+        if igtl is not None:  # before the tracker is touched: a port in use stops us here
+            try:
+                server = _start_igtl(igtl, stack, out)
+            except IgtlError as error:
+                print(f"error: {error}", file=sys.stderr)
+                return 1
+            from hw.igtl.messages import tool_device
         sim = None
         if args.sim:
             sim = stack.enter_context(SimulatedAurora(
@@ -128,6 +145,8 @@ def stream_tracker(args: argparse.Namespace, out: TextIO | None = None) -> int:
                 per_tool[sample.handle] += 1
                 if log:
                     log.write(format_row(sample))
+                if server is not None and (T := sample.T_world_sensor) is not None:
+                    server.post_transform(tool_device(sample.handle), T, sample.t_ns)
                 if score:
                     score.add(sample)
                 if args.quiet:
@@ -143,6 +162,13 @@ def stream_tracker(args: argparse.Namespace, out: TextIO | None = None) -> int:
         finally:
             ended_ns = time.monotonic_ns()
             tracker.close()
+        igtl_figures = None
+        if server is not None:  # the clients get what waits (up to 2 s), then it closes
+            try:
+                igtl_figures = server.close()
+            except IgtlError as error:
+                print(f"error: {error}", file=sys.stderr)
+                status, igtl_figures = 1, server.figures()
         elapsed = (ended_ns - started_ns) / 1e9
         print(f"\n{elapsed:.2f} s of tracking", file=out)
         for handle, count in sorted(per_tool.items()):
@@ -158,4 +184,33 @@ def stream_tracker(args: argparse.Namespace, out: TextIO | None = None) -> int:
               f"{stats.queue_dropped}; {stats.polls} polls", file=out)  # fmt: skip
         if score:
             print(f"  {score.summary()}", file=out)
+        if igtl_figures is not None:
+            print(f"  {_igtl_summary(igtl_figures)}", file=out)
     return status
+
+
+def _start_igtl(address: tuple[str, int], stack: ExitStack, out: TextIO) -> IgtlServer:
+    """The ``--igtl`` server, started and announced; `stack` closes it on a way out that did
+    not (where its error is not the one to report)."""
+    from hw.igtl.server import IgtlServer
+
+    server = IgtlServer(address, name="--igtl").start()
+
+    def close_quietly() -> None:
+        with contextlib.suppress(IgtlError):
+            server.close()
+
+    stack.callback(close_quietly)
+    host, port = server.address
+    print(f"igtl: OpenIGTLink server on {format_address(host, port)} (3D Slicer: "
+          f"OpenIGTLinkIF, a client connector to {host} port {port})", file=out)  # fmt: skip
+    return server
+
+
+def _igtl_summary(figures: dict[str, Any]) -> str:
+    """The server's figures in one line: clients, messages, and those a client never got."""
+    dropped_clients = ", ".join(f"{why} {n}" for why, n in figures["clients_dropped"].items())
+    return (f"igtl {figures['address']}: {figures['clients']} clients, "
+            f"{figures['messages_sent']} messages sent, {figures['skipped']} skipped for newer "
+            f"ones, {figures['dropped']} not delivered in all (skipped, lost with a dropped "
+            f"client or replaced before sending); clients dropped: {dropped_clients}")  # fmt: skip

@@ -1,35 +1,22 @@
 """``[HOST:]PORT`` as the live outputs' options take it: a listener on 127.0.0.1 unless a host
-is given (DESIGN.md §10)."""
+is given (DESIGN.md §10). The reading is the lab endpoint's (`hw.igtl.address`); this module
+only gives its refusal as this package's `OutputUsageError`."""
 
 from __future__ import annotations
 
+from hw.igtl import address as _address
+from hw.igtl.address import LOCAL_HOST, format_address
+from hw.igtl.errors import IgtlUsageError
 from inference.outputs.errors import OutputUsageError
 
-LOCAL_HOST = "127.0.0.1"
+__all__ = ["LOCAL_HOST", "format_address", "parse_address"]
 
 
 def parse_address(text: str, option: str) -> tuple[str, int]:
-    """``PORT`` or ``HOST:PORT`` (an IPv6 host in brackets: ``[::1]:PORT``) as (host, port);
-    the host is `LOCAL_HOST` when none is given, the port 0 … 65535 (0: any free one).
-    `option` names the option in the error."""
-    if text.startswith("["):
-        host, sep, port_text = text[1:].partition("]:")
-    elif ":" in text:
-        host, sep, port_text = text.rpartition(":")
-        sep = "" if ":" in host else sep  # an IPv6 host needs its brackets
-    else:
-        host, sep, port_text = LOCAL_HOST, ":", text
-    if not host or not sep:
-        raise OutputUsageError(f"{option} {text!r}: expected [HOST:]PORT")
+    """``PORT`` or ``HOST:PORT`` (an IPv6 host in brackets: ``[::1]:PORT``) as (host, port)
+    (`hw.igtl.address.parse_address`); `OutputUsageError`, naming `option` and `text`, when
+    it is not one."""
     try:
-        port = int(port_text)
-    except ValueError:
-        raise OutputUsageError(f"{option} {text!r}: the port must be an integer") from None
-    if not 0 <= port <= 65535:
-        raise OutputUsageError(f"{option} {text!r}: the port must be 0 … 65535, got {port}")
-    return host, port
-
-
-def format_address(host: str, port: int) -> str:
-    """The inverse of `parse_address`: ``HOST:PORT`` (``[HOST]:PORT`` for IPv6)."""
-    return f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
+        return _address.parse_address(text, option)
+    except IgtlUsageError as exc:
+        raise OutputUsageError(str(exc)) from exc

@@ -3,7 +3,11 @@ cannot be used as given (`OutputUsageError`, also a `ValueError`: a bad ``[HOST:
 recording that exists without ``--force``), an address that cannot be listened on
 (`OutputAddressError`, also an `OSError`), the viewer's SDK missing
 (`ViewerUnavailableError`, also an `ImportError`) and an output that failed while it ran
-(`OutputFailedError`). Messages name the option, address or file and the value."""
+(`OutputFailedError`). Messages name the option, address or file and the value.
+
+The OpenIGTLink transport below (`hw.igtl`) has a tree of its own (`hw.igtl.errors`); the
+outputs raise its errors as these, chained to them (``raise ... from``), so that a caller
+catches one hierarchy: this one."""
 
 from __future__ import annotations
 

@@ -1,5 +1,7 @@
 """The OpenIGTLink messages of a live run, built on pyigtl's message classes (its wire format,
-header and CRC-64), with the device names a 3D Slicer user maps to nodes:
+header and CRC-64), with the device names a 3D Slicer user maps to nodes. TRANSFORM and IMAGE
+are the lab endpoint's (`hw.igtl.messages`: `transform_message`, `image_message`, the tools'
+`tool_device`); POLYDATA, which carries a `LabelledGeometry`, is this module's:
 
 ============================  =========  =====================================================
 device                        type       content
@@ -22,6 +24,7 @@ images, the tool sample's for a tool, the last fused frame's for a map.
 
 TRANSFORM is float32 on the wire (the protocol's), so a pose arrives as the float32 rounding
 of the float64 one: exact to 1e-6 mm below 8 mm, to about 1e-5 mm at 100 mm.
+``arthromap tracker --igtl`` sends the same ``Tool<handle>`` messages, without a live run.
 
 POLYDATA follows the OpenIGTLink library's layout (``igtl_polydata.c``), which Slicer's
 OpenIGTLinkIF decodes: the ten-field header, big-endian float32 points, polygons as
@@ -40,47 +43,23 @@ import numpy as np
 import pyigtl
 import pyigtl.messages
 
+from hw.igtl.messages import igtl_seconds
 from inference.fusion.types import LabelledGeometry
 
 CAMERA_DEVICE = "CameraToTracker"
 LEFT_DEVICE = "LeftRectified"
 DEPTH_DEVICE = "Depth"
 LABELS_DEVICE = "Labels"
+CHUNK_PREFIX = "MapChunk"  # the chunk maps' devices: MapChunk<N>
 LABELS_ATTRIBUTE = "Labels"
 _POLY_HEADER = struct.Struct(">10I")
 _ATTRIBUTE_HEADER = struct.Struct(">BBI")  # type, components, count
 _POINT_SCALARS = 0x00
 
 
-def tool_device(handle: int) -> str:
-    """The device name of the tool on NDI port handle `handle`: ``Tool0A`` for 0x0A."""
-    return f"Tool{handle:02X}"
-
-
 def chunk_device(index: int) -> str:
     """The device name of chunk map `index`: ``MapChunk3``."""
-    return f"MapChunk{index}"
-
-
-def igtl_seconds(t_ns: int) -> float:
-    """A host time in ns as an OpenIGTLink timestamp (seconds)."""
-    return t_ns / 1e9
-
-
-def transform_message(device: str, T: np.ndarray, t_ns: int) -> pyigtl.TransformMessage:
-    """TRANSFORM `device`: the 4×4 `T` (mm) at host time `t_ns`."""
-    return pyigtl.TransformMessage(np.asarray(T, np.float64), timestamp=igtl_seconds(t_ns),
-                                   device_name=device)  # fmt: skip
-
-
-def image_message(device: str, image: np.ndarray, t_ns: int) -> pyigtl.ImageMessage:
-    """IMAGE `device`: a (H, W) scalar or (H, W, C) vector image, one slice, pixel spacing 1,
-    at host time `t_ns`. The values are sent as they are (dtype and all)."""
-    image = np.asarray(image)
-    if image.ndim not in (2, 3):
-        raise ValueError(f"{device}: an image must be (H, W) or (H, W, C), got {image.shape}")
-    return pyigtl.ImageMessage(image[np.newaxis], timestamp=igtl_seconds(t_ns),
-                               device_name=device)  # fmt: skip
+    return f"{CHUNK_PREFIX}{index}"
 
 
 def mesh_message(device: str, mesh: LabelledGeometry, t_ns: int) -> LabelledPolyDataMessage:

@@ -16,7 +16,7 @@ import pytest
 
 from inference.outputs.address import parse_address
 from inference.outputs.errors import OutputAddressError, OutputUsageError
-from inference.outputs.igtl import IgtlOutput, serve_samples
+from inference.outputs.igtl import IgtlOutput
 from inference.outputs.igtl_messages import (
     LabelledPolyDataMessage,
     mesh_message,
@@ -219,20 +219,18 @@ def test_a_slow_client_and_a_killed_one_leave_the_others_stream_whole(output, cl
     assert figures["dropped"] == sum(c["skipped"] + c["lost"] for c in figures["per_client"])
 
 
-def test_serve_samples_streams_a_trackers_tools():
+def test_the_tools_samples_of_a_live_run_go_out_as_their_poses():
     port = free_port()
     client = pyigtl.OpenIGTLinkClient("127.0.0.1", port)
     received = []
-
-    def samples():
-        yield tool_sample(0x0A, 0)
-        received.append(receive(client, "Tool0A"))  # the server runs while we wait
-        yield tool_sample(0x0A, 1, valid=False)
-        yield tool_sample(0x0C, 2)
-        received.append(receive(client, "Tool0C"))
-
     try:
-        figures = serve_samples(samples(), ("127.0.0.1", port), linger_s=0.2)
+        with IgtlOutput(("127.0.0.1", port), linger_s=0.2) as output:
+            output.on_sample(tool_sample(0x0A, 0))
+            received.append(receive(client, "Tool0A"))
+            output.on_sample(tool_sample(0x0A, 1, valid=False))
+            output.on_sample(tool_sample(0x0C, 2))
+            received.append(receive(client, "Tool0C"))
+        figures = output.figures()
     finally:
         client.stop()
     np.testing.assert_array_equal(received[0].matrix, pose(0).astype(np.float32))
