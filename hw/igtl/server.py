@@ -148,6 +148,11 @@ class IgtlServer:
         """The (host, port) listened on (the real port when 0 was asked for)."""
         return self._bound
 
+    @property
+    def clients_now(self) -> int:
+        """How many clients are connected now (a snapshot, from any thread)."""
+        return len(self._clients)
+
     def close(self) -> dict[str, Any]:
         """Stop: clients get up to `linger_s` for what waits, then every socket closes. The
         figures (see `figures`); `IgtlServerError` if the server thread failed (once: the

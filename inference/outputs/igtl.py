@@ -75,7 +75,7 @@ class IgtlOutput:
         except IgtlUsageError as exc:
             raise OutputUsageError(str(exc)) from exc
         self._image_period_ns = 0 if image_hz is None else round(1e9 / image_hz)
-        self.wants_partial = partial_maps
+        self._partial_maps = partial_maps
         self._last_image_ns: int | None = None
         self._last_frame_ns = 0
         self._lock = threading.Lock()
@@ -96,6 +96,13 @@ class IgtlOutput:
     def address(self) -> tuple[str, int]:
         """The (host, port) listened on (the real port when 0 was asked for)."""
         return self._server.address
+
+    @property
+    def wants_partial(self) -> bool:
+        """Whether the pipeline should make the open chunk's map for it now: with
+        `partial_maps`, while a client is connected (the map costs the fusion thread; a
+        client that connects later gets the closed maps at once, the open one's next)."""
+        return self._partial_maps and self._server.clients_now > 0
 
     def close(self) -> dict[str, Any]:
         """Stop: clients get up to `linger_s` for what waits, then every socket closes. The

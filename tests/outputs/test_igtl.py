@@ -251,3 +251,17 @@ def test_an_address_in_use_or_malformed_is_one_clear_error():
     for text in ("slicer", "host:", ":5", "::1:5", "70000"):
         with pytest.raises(OutputUsageError, match=f"--igtl '{text}'"):
             parse_address(text, "--igtl")
+
+
+def test_the_open_chunks_map_is_wanted_only_while_a_client_watches():
+    port = free_port()
+    with IgtlOutput(("127.0.0.1", port), linger_s=0.2) as output, \
+            IgtlOutput(("127.0.0.1", 0), partial_maps=False) as without:  # fmt: skip
+        assert not output.wants_partial  # nobody to send it to: the fusion thread is spared
+        client = pyigtl.OpenIGTLinkClient("127.0.0.1", port)
+        try:
+            output.on_sample(tool_sample(0x0A, 0))
+            receive(client, "Tool0A")  # connected
+            assert output.wants_partial and not without.wants_partial
+        finally:
+            client.stop()
