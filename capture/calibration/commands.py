@@ -69,6 +69,10 @@ STEREO_OUTPUTS = (
     Output("report.png"),
     Output("summary.txt", mark="stereo ("),
 )
+# views.csv: one row per pair; *_detector says which detector found that eye's board (sb,
+# classic or charuco; empty where it was not found)
+VIEWS_CSV_HEADER = ("view", "used", "left_rms_px", "right_rms_px", "left_detector",
+                    "right_detector", "reason")  # fmt: skip
 LIVE_VIEWS = Output("views", holds=("left*.png", "right*.png", FRAME_TIMES_CSV))
 HANDEYE_OUTPUTS = (
     Output(HANDEYE_YAML, mark="T_world_board"),
@@ -121,6 +125,12 @@ def stereo_from_pairs(
     vertical = vertical_misalignment(rectifier, check_views)
     epipolar = epipolar_error_px(calibration, views)
     used = len(calibration.views)
+    by_name = {v.name: v for v in views}
+    classic = sum(
+        isinstance(d, Detection) and d.detector == "classic"
+        for name in calibration.views
+        for d in (by_name[name].left, by_name[name].right)
+    )
     vrms = float(np.sqrt(np.mean(vertical**2))) if len(vertical) else float("nan")
     vmax = float(np.abs(vertical).max()) if len(vertical) else float("nan")
     summary = (
@@ -128,6 +138,11 @@ def stereo_from_pairs(
         f"epipolar {epipolar:.3f} px, baseline {calibration.baseline_mm:.3f} mm, rectified "
         f"{rect_size[0]}x{rect_size[1]} vertical {vrms:.3f} px RMS / {vmax:.2f} px max ({on})"
     )
+    if classic:
+        summary += (
+            f"; {classic} of the {2 * used} eye views used were found by the classic detector "
+            "(SB found no board)"
+        )
     return StereoOutcome(
         calibration, rectification, rectifier, views, epipolar, vertical, on, summary
     )
@@ -147,14 +162,17 @@ def _write_views_csv(path: Path, outcome: StereoOutcome) -> None:
     errors = dict(zip(outcome.calibration.views, outcome.calibration.view_errors_px, strict=True))
     with path.open("w", newline="") as handle:
         writer = csv.writer(handle)
-        writer.writerow(["view", "used", "left_rms_px", "right_rms_px", "reason"])
+        writer.writerow(VIEWS_CSV_HEADER)
         for view in outcome.views:
+            found_by = [
+                d.detector if isinstance(d, Detection) else "" for d in (view.left, view.right)
+            ]
             if view.name in errors:
                 e = errors[view.name]
-                writer.writerow([view.name, 1, f"{e[0]:.4f}", f"{e[1]:.4f}", ""])
+                writer.writerow([view.name, 1, f"{e[0]:.4f}", f"{e[1]:.4f}", *found_by, ""])
             else:
                 reason = outcome.calibration.dropped.get(view.name, view.reason or "")
-                writer.writerow([view.name, 0, "", "", reason])
+                writer.writerow([view.name, 0, "", "", *found_by, reason])
 
 
 def save_sim_folder(folder: Path, session: SimSession, handle: int = 0x0A) -> None:

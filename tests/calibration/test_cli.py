@@ -57,6 +57,9 @@ def test_stereo_then_handeye_from_folders(tmp_path, sim_folder, session, capsys)
         "summary.txt",
         "views.csv",
     ]
+    header, *rows = (out / "views.csv").read_text().splitlines()
+    assert header == "view,used,left_rms_px,right_rms_px,left_detector,right_detector,reason"
+    assert [row.split(",")[4:6] for row in rows] == [["sb", "sb"]] * 30  # no fallback needed
     calibration, rect = read_stereo_yaml(out / "stereo.yaml")
     assert calibration.K1.shape == (3, 3) and rect.size == (256, 256)
     assert abs(calibration.baseline_mm - session.rig.baseline_mm) < 0.015

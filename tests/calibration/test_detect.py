@@ -5,12 +5,24 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
-from capture.calibration.detect import Detection, Detector, Rejection, ViewFilter, coverage
+from capture.calibration.detect import (
+    SB_FLAGS,
+    Detection,
+    Detector,
+    Rejection,
+    ViewFilter,
+    classic_corners,
+    coverage,
+    grid_residuals_px,
+    in_board_order,
+)
 from capture.calibration.inputs import detect_pairs
 from capture.calibration.targets import BoardConfig, board_image, load_board
 from capture.errors import CalibrationError
-from hw.sim.motion import look_at
+from hw.sim.camera import arthroscope_rig
+from hw.sim.motion import look_at, make_pose
 from tests.calibration.conftest import CHARUCO
 
 
@@ -38,6 +50,73 @@ def test_checkerboard_out_of_view_is_not_found(session, board):
     view = board.sim_target().render(session.rig.left, T_cam_board)
     result = Detector(board).detect(view.bgr)
     assert isinstance(result, Rejection) and "no complete checkerboard" in result.reason
+
+
+def _board_view(board, distance_mm, tilt_x_deg, tilt_y_deg, roll_deg):
+    """The checkerboard through the simulated left eye (lens distortion, vignetting, blur and
+    noise), its corner grid's centre `distance_mm` ahead on the optical axis, turned by
+    `tilt_x_deg` and `tilt_y_deg` about the board's x and y axes and rolled by `roll_deg`."""
+    turn = Rotation.from_euler("zyx", [roll_deg, tilt_y_deg, tilt_x_deg], degrees=True)
+    centre = board.object_points().mean(axis=0)
+    T_cam_board = make_pose(turn, [0.0, 0.0, distance_mm] - turn.as_matrix() @ centre)
+    view = board.sim_target().render(arthroscope_rig().left, T_cam_board)
+    assert view.visible.all()
+    return view
+
+
+def _max_error_px(detection, view):
+    return float(
+        np.linalg.norm(detection.corners_px - view.corners_px[detection.ids], axis=1).max()
+    )
+
+
+def test_board_that_sb_misses_is_found_by_the_classic_detector(board):
+    # 40 mm away and turned 35° and 40°: squares of 4-7 px, which SB does not find
+    view = _board_view(board, 40.0, 35.0, 40.0, 25.0)
+    grey = cv2.cvtColor(view.bgr, cv2.COLOR_BGR2GRAY)
+    assert not cv2.findChessboardCornersSB(grey, board.pattern_size, flags=SB_FLAGS)[0]
+    result = Detector(board).detect(view.bgr)
+    assert isinstance(result, Detection), result
+    assert result.detector == "classic"
+    assert np.array_equal(result.ids, np.arange(board.n_corners))
+    assert _max_error_px(result, view) < 0.3
+
+
+def test_board_that_sb_finds_says_sb_and_the_classic_detector_numbers_it_alike(board):
+    view = _board_view(board, 22.0, -20.0, 15.0, 200.0)  # nearly upside down
+    result = Detector(board).detect(view.bgr)
+    assert isinstance(result, Detection) and result.detector == "sb"
+    assert np.array_equal(result.ids, np.arange(board.n_corners))
+    assert _max_error_px(result, view) < 0.3
+    classic = classic_corners(cv2.cvtColor(view.bgr, cv2.COLOR_BGR2GRAY), board)
+    assert isinstance(classic, np.ndarray)
+    assert np.linalg.norm(classic - result.corners_px, axis=1).max() < 0.5  # id by id
+
+
+def test_classic_corners_are_put_in_the_boards_order_however_they_come(board):
+    view = _board_view(board, 22.0, -20.0, 15.0, 200.0)
+    grey = cv2.cvtColor(view.bgr, cv2.COLOR_BGR2GRAY)
+    truth = view.corners_px.reshape(board.inner_rows, board.inner_cols, 2)
+    numberings = {
+        "as is": truth,
+        "half turn": truth[::-1, ::-1],
+        "rows mirrored": truth[::-1],
+        "columns mirrored": truth[:, ::-1],
+    }
+    for name, grid in numberings.items():
+        assert np.array_equal(in_board_order(grey, grid), truth), name
+
+
+def test_classic_corner_off_the_grid_is_refused(board):
+    view = _board_view(board, 40.0, 35.0, 40.0, 25.0)
+    grid = view.corners_px.reshape(board.inner_rows, board.inner_cols, 2).copy()
+    assert grid_residuals_px(grid).max() < 0.05  # a true grid: a homography near each corner
+    grid[2, 4] += (1.5, -0.8)
+    residuals = grid_residuals_px(grid)
+    assert residuals.argmax() == 2 * board.inner_cols + 4 and residuals.max() > 1.2
+    grey = cv2.cvtColor(view.bgr, cv2.COLOR_BGR2GRAY)
+    refused = classic_corners(grey, board, max_grid_px=0.01)
+    assert isinstance(refused, Rejection) and refused.reason.startswith("inconsistent corners:")
 
 
 def test_repeated_views_are_duplicates(session, board):
