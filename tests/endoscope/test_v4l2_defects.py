@@ -10,6 +10,8 @@ from __future__ import annotations
 import errno
 import itertools
 import os
+import threading
+import time
 
 import pytest
 
@@ -174,3 +176,59 @@ def test_raw_frames_count_error_buffers_in_their_dropped_before():
     assert [r.sequence for r in raws] == [0, 1, 2, 5, 7, 8]
     assert [r.dropped_before for r in raws] == [0, 0, 0, 2, 1, 0]
     assert (device.frames, device.dropped, device.error_buffers) == (6, 1, 2)
+
+
+# -- 4. frames that arrive together, and frames discarded unpaired -------------------------------
+class CountingKernel(FakeV4L2):
+    """The fake kernel, counting the application's waits (`select` calls)."""
+
+    waits = 0
+
+    def select(self, fds, timeout_s):
+        self.waits += 1
+        return super().select(fds, timeout_s)
+
+
+def test_frames_drained_at_one_wake_up_go_out_before_the_next_wait():
+    kernel = CountingKernel([sbs_camera()], realtime=True)
+    source = V4L2StereoSource("/dev/video0", fmt=SBS_YUYV, syscalls=kernel, buffers=4)
+    source._open()  # the capture hook alone, as the source's thread runs it, late
+    try:
+        time.sleep(0.3)  # 7 frame periods: the driver's 4 buffers are full when it looks
+        frames = [source._capture(threading.Event()) for _ in range(4)]
+    finally:
+        source._close()
+    assert kernel.waits == 1  # one wake-up, four frames out at once (not one per wake-up)
+    assert [f.sequence for f in frames] == [0, 1, 2, 3]
+
+
+def test_a_long_gap_of_one_eye_is_in_the_next_pairs_gap():
+    # the right eye sends nothing for 12 frames (480 ms): the left eye's frames pile up past
+    # the pending limit (8) and are discarded, then the rest once the right eye is back
+    lost = frozenset(range(3, 15))
+    kernel = FakeV4L2([eye_camera("/dev/video0"), eye_camera("/dev/video2", lost_frames=lost)],
+                      realtime=True)  # fmt: skip
+    with V4L2StereoSource("/dev/video0", "/dev/video2", fmt=EYE_YUYV, syscalls=kernel,
+                          queue_size=32) as source:  # fmt: skip
+        frames = read_n(source, 5)
+        left = source.eye_stats[0]
+    assert len(lost) > V4L2StereoSource._PENDING_MAX
+    after = frames[3]
+    assert frames[2].sequence == 2 and after.sequence >= 15
+    assert after.dropped_before == after.sequence - 3  # every left frame in between counted
+    assert left.unpaired + left.sequence_gaps >= len(lost)  # discarded here or by the driver
+
+
+def test_frames_discarded_past_the_pending_limit_are_in_the_next_frames_gap():
+    kernel = FakeV4L2([sbs_camera()], realtime=True)
+    source = V4L2StereoSource("/dev/video0", fmt=SBS_YUYV, syscalls=kernel, buffers=12)
+    source._open()
+    try:
+        time.sleep(0.6)  # 15 frame periods: 12 frames wait in the driver's buffers
+        first = source._capture(threading.Event())
+    finally:
+        source._close()
+    drained = V4L2StereoSource._PENDING_MAX + source.eye_stats[0].unpaired
+    assert source.eye_stats[0].unpaired >= 4  # 12 drained at once, 8 kept
+    assert first.sequence == drained - V4L2StereoSource._PENDING_MAX
+    assert first.dropped_before == first.sequence  # the discarded ones, counted
