@@ -60,7 +60,7 @@ import cv2
 import numpy as np
 
 from capture.session_errors import SessionFormatError
-from hw.endoscope.source import split_packed
+from hw.endoscope.source import LAYOUTS, split_packed
 from hw.ndi import sample_csv
 from hw.ndi.sample import ToolSample
 
@@ -88,7 +88,6 @@ FRAME_SUFFIXES = (".png", ".jpg")
 """How a raw frame is stored: PNG (encoded here) or JPEG (an MJPG camera's bytes, as sent)."""
 PACKED_DIR = "stereo"
 """``stereo/NNNNNN.jpg``: the JPEG of a single MJPG device whose frames hold both eyes."""
-PACKINGS = ("side-by-side", "top-bottom")
 
 
 def frame_relpath(folder: str, index: int, suffix: str = ".png") -> str:
@@ -156,9 +155,9 @@ def read_frame_pair(session: Path, index: int) -> tuple[np.ndarray, np.ndarray]:
         packing = json.loads(jpeg_text(path.read_bytes()) or "{}").get("layout")
     except (OSError, ValueError, AttributeError):
         packing = None
-    if packing not in PACKINGS:
+    if packing not in LAYOUTS:
         raise SessionFormatError(f"{path}: its frame row names no stereo layout "
-                                 f"(one of {PACKINGS}), got {packing!r}")  # fmt: skip
+                                 f"(one of {LAYOUTS}), got {packing!r}")  # fmt: skip
     left, right = split_packed(image, packing)
     return np.ascontiguousarray(left), np.ascontiguousarray(right)
 

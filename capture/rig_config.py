@@ -23,7 +23,8 @@ from typing import Any
 import tomllib
 
 from capture.errors import CaptureError
-from hw.endoscope.v4l2 import LAYOUTS, SUPPORTED_FORMATS, CaptureFormat
+from hw.endoscope.source import LAYOUTS
+from hw.endoscope.v4l2 import SUPPORTED_FORMATS, CaptureFormat
 from hw.ndi.protocol import BAUD_CODES
 from hw.ndi.tracker import TrackerConfig
 from sync.synchronizer import Synchronizer

@@ -81,7 +81,7 @@ from capture.session_errors import (
     WriterStuckError,
     stop_signal,
 )
-from hw.endoscope.source import StereoFrame
+from hw.endoscope.source import LAYOUTS, StereoFrame
 from hw.ndi.sample import ToolSample
 
 _NOT_CLOSED = "the program exited without closing the recorder"
@@ -882,10 +882,10 @@ def _check_arrays(frame: StereoFrame, T_world_sensor: np.ndarray | None,
             raise SessionUsageError("add_frame: frame.encoded must be the JPEG bytes as the "
                                     "camera sent them, (left, right) or (both eyes,), got "
                                     f"{heads!r}")  # fmt: skip
-        if len(encoded) == 1 and frame.layout not in layout.PACKINGS:
+        if len(encoded) == 1 and frame.layout not in LAYOUTS:
             raise SessionUsageError(
                 f"add_frame: frame.layout must say how the one JPEG packs the eyes "
-                f"{layout.PACKINGS}, got {frame.layout!r}"
+                f"{LAYOUTS}, got {frame.layout!r}"
             )
     if T_world_sensor is not None:
         T = np.asarray(T_world_sensor)

@@ -17,8 +17,7 @@ import time
 import numpy as np
 
 from hw.endoscope.errors import EndoscopeDeviceError, EndoscopeFormatError, EndoscopeUsageError
-from hw.endoscope.source import StereoFrame, StereoSource, split_packed
-from hw.endoscope.v4l2 import LAYOUTS
+from hw.endoscope.source import LAYOUTS, StereoFrame, StereoSource, split_packed
 
 
 def inferred_drops(previous_ns: int | None, current_ns: int, period_ns: int) -> int:

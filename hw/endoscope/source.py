@@ -255,6 +255,10 @@ class StereoSource:
         pass
 
 
+LAYOUTS = ("side-by-side", "top-bottom")
+"""How one device's frame can pack both eyes (`split_packed`)."""
+
+
 def split_packed(image: np.ndarray, layout: str) -> tuple[np.ndarray, np.ndarray]:
     """The two eyes of one packed stereo image: ``side-by-side`` (left half, right half) or
     ``top-bottom`` (top half, bottom half)."""

@@ -69,11 +69,10 @@ from hw.endoscope.errors import (
     EndoscopeTimeoutError,
     EndoscopeUsageError,
 )
-from hw.endoscope.source import StereoFrame, StereoSource, split_packed
+from hw.endoscope.source import LAYOUTS, StereoFrame, StereoSource, split_packed
 from hw.endoscope.syscalls import LinuxSyscalls, Syscalls, errno_name
 
 SUPPORTED_FORMATS = ("MJPG", "YUYV")
-LAYOUTS = ("side-by-side", "top-bottom")
 _SEQ_MOD = 1 << 32
 _GONE = (errno.ENODEV, errno.ENXIO)  # not EIO: see the module docstring
 
