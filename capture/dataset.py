@@ -97,6 +97,10 @@ class Session:
         """The raw frame of `row` (uint8 BGR)."""
         return layout.read_frame_image(self.path, eye, self.frames[row].index)
 
+    def images(self, row: int) -> tuple[np.ndarray, np.ndarray]:
+        """The raw (left, right) frames of `row` (uint8 BGR; one decode for a packed JPEG)."""
+        return layout.read_frame_pair(self.path, self.frames[row].index)
+
     def gt_depth_mm(self, row: int, eye: str = "left") -> np.ndarray | None:
         path = layout.gt_path(self.path, eye, "depth", self.frames[row].index)
         if self.manifest.gt is None or not path.exists():
@@ -229,7 +233,7 @@ class StereoPairDataset:
         session, rectifier = self.sessions[k], self.rectifier(k)
 
         def make() -> tuple[np.ndarray, np.ndarray]:
-            return rectifier.apply(session.image(row, "left"), session.image(row, "right"))
+            return rectifier.apply(*session.images(row))
 
         if self.cache is None:
             return make()

@@ -55,8 +55,7 @@ class ReplaySource(StereoSource):
             return None
         record = self.records[self._next]
         self._next += 1
-        left = layout.read_frame_image(self.session, "left", record.index)
-        right = layout.read_frame_image(self.session, "right", record.index)
+        left, right = layout.read_frame_pair(self.session, record.index)
         if left.shape != right.shape:
             raise SessionFormatError(
                 f"{self.session}: frame {record.index}: left {left.shape} and right "

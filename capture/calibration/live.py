@@ -140,6 +140,9 @@ def capture_views(
                     left, right = (np.ascontiguousarray(i) for i in (frame.left, frame.right))
                     pairs.append(ImagePair(name, left, right, frame.t_ns))
                     verdict = f"accepted as view {len(pairs)}/{n_views}"
+                    found_by = {view.left.detector, view.right.detector} - {"sb", "charuco"}
+                    if found_by:  # the fallback found a board SB missed: say so
+                        verdict += f" (left {view.left.detector}, right {view.right.detector})"
                 else:
                     reason = _reason(view)
                     rejections[_kind(reason)] += 1

@@ -98,7 +98,7 @@ def rectified_frames(session: Any, rectifier: Any) -> Iterator[RectifiedFrame]:
     T_cam_rect = np.eye(4)
     T_cam_rect[:3, :3] = np.asarray(rectifier.R1).T
     for row in range(len(session)):
-        left, right = rectifier.apply(session.image(row, "left"), session.image(row, "right"))
+        left, right = rectifier.apply(*session.images(row))
         depth, labels = session.gt_depth_mm(row), session.gt_labels(row)
         yield RectifiedFrame(
             t_ns=int(session.t_ns[row]), index=int(session.frames[row].index),
