@@ -213,9 +213,12 @@ def test_a_long_gap_of_one_eye_is_in_the_next_pairs_gap():
         frames = read_n(source, 5)
         left = source.eye_stats[0]
     assert len(lost) > V4L2StereoSource._PENDING_MAX
-    after = frames[3]
-    assert frames[2].sequence == 2 and after.sequence >= 15
-    assert after.dropped_before == after.sequence - 3  # every left frame in between counted
+    k = next(k for k, f in enumerate(frames) if f.sequence >= 15)  # the first pair after it
+    assert k > 0
+    before, after = frames[k - 1], frames[k]
+    assert before.sequence <= 2  # (frames 0-2 pair, unless a loaded machine lost some)
+    # every left frame in between counted
+    assert after.dropped_before == after.sequence - before.sequence - 1 >= len(lost)
     assert left.unpaired + left.sequence_gaps >= len(lost)  # discarded here or by the driver
 
 
