@@ -3,8 +3,12 @@ as fast as possible), `realtime_factor` (write_fps / 25) and `dropped_at_25fps` 
 25 fps camera source lost because the recorder fell behind, over a paced session with 40 Hz
 tracker samples; must be 0). `mjpg_write_fps` and `mjpg_realtime_factor`: the same fast
 run with frames as two MJPG devices give them (each eye's JPEG kept as sent, no encoding).
+`stored_uncompressed`, `paced_stored_uncompressed`: frames of the fast and the paced run the
+recorder PNG-stored without compression because its writers were behind
+(`RecorderConfig.store_behind_frames`, `--store-behind N`; 0 turns it off).
 
-    python bench/capture.py [--seconds 60] [--fast-frames 300] [--no-fsync] [--dir DIR]
+    python bench/capture.py [--seconds 60] [--fast-frames 300] [--no-fsync] [--store-behind N]
+                            [--dir DIR]
 
 Frames are smooth procedural textures (PNG compresses them like endoscope images, not like
 noise); the paced session goes through a real `StereoSource` (bounded queue, drop-oldest).
@@ -87,13 +91,16 @@ class PacedSource(StereoSource):
 
 
 def fast(out: Path, images: list[np.ndarray], n: int, config: RecorderConfig,
-         jpegs: list[bytes] | None = None) -> float:  # fmt: skip
+         jpegs: list[bytes] | None = None) -> tuple[float, int]:  # fmt: skip
+    """Frames written per second as fast as the recorder takes them, and how many of them it
+    stored uncompressed."""
     T = np.eye(4)
     start = time.perf_counter()
     with SessionRecorder(out, np.eye(4), config=config) as rec:
         for k in range(n):
             rec.add_frame(stereo(images, k, k * 40_000_000, jpegs=jpegs), None, T)
-    return n / (time.perf_counter() - start)
+    manifest = rec.close()
+    return n / (time.perf_counter() - start), manifest.image.get("stored_uncompressed", 0)
 
 
 def paced(out: Path, images: list[np.ndarray], seconds: float, config: RecorderConfig) -> dict:
@@ -122,7 +129,8 @@ def paced(out: Path, images: list[np.ndarray], seconds: float, config: RecorderC
         manifest = rec.close()
     return {"dropped_at_25fps": source.stats.dropped_by_consumer + manifest.counts.dropped_frames,
             "paced_frames": manifest.counts.frames, "paced_tracker_samples":
-            manifest.counts.tracker_samples, "max_queue_depth": max_queue}  # fmt: skip
+            manifest.counts.tracker_samples, "max_queue_depth": max_queue,
+            "paced_stored_uncompressed": manifest.image.get("stored_uncompressed", 0)}  # fmt: skip
 
 
 def main() -> None:
@@ -130,14 +138,20 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=60.0, help="paced session length")
     parser.add_argument("--fast-frames", type=int, default=300)
     parser.add_argument("--no-fsync", action="store_true")
+    parser.add_argument(
+        "--store-behind",
+        type=int,
+        default=RecorderConfig.store_behind_frames,
+        help="RecorderConfig.store_behind_frames (0: always compress)",
+    )
     parser.add_argument("--dir", type=Path, default=None, help="where to write (a temp folder)")
     args = parser.parse_args()
-    config = RecorderConfig(durable=not args.no_fsync)
+    config = RecorderConfig(durable=not args.no_fsync, store_behind_frames=args.store_behind)
     images = textures()
     root = Path(tempfile.mkdtemp(prefix="bench-capture-", dir=args.dir))
     try:
-        write_fps = fast(root / "fast", images, args.fast_frames, config)
-        mjpg_fps = fast(root / "mjpg", images, args.fast_frames, config, as_mjpg(images))
+        write_fps, stored = fast(root / "fast", images, args.fast_frames, config)
+        mjpg_fps, _ = fast(root / "mjpg", images, args.fast_frames, config, as_mjpg(images))
         result = paced(root / "paced", images, args.seconds, config)
         bytes_per_frame = sum(p.stat().st_size for p in (root / "fast").rglob("*.png"))
         bytes_per_frame /= args.fast_frames
@@ -145,7 +159,8 @@ def main() -> None:
     finally:
         shutil.rmtree(root, ignore_errors=True)
     print(json.dumps({"write_fps": round(write_fps, 1), "realtime_factor": round(write_fps / 25, 2),
-                      **result, "mb_per_frame": round(bytes_per_frame / 1e6, 3),
+                      "stored_uncompressed": stored, **result,
+                      "mb_per_frame": round(bytes_per_frame / 1e6, 3),
                       "mjpg_write_fps": round(mjpg_fps, 1),
                       "mjpg_realtime_factor": round(mjpg_fps / 25, 2),
                       "mjpg_mb_per_frame": round(mjpg_bytes / args.fast_frames / 1e6, 3),

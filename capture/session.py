@@ -96,7 +96,11 @@ class RecorderConfig:
     `add_frame` waits up to `block_s` on a full queue before refusing (`RecorderBehindError`).
     `png_compression` 0-9 (1: fast, ~2× smaller than raw) and zlib's `png_strategy`
     (`capture.layout.PNG_STRATEGIES`; "huffman": as small as "default" at 2-3× less CPU on
-    endoscope images, the capture headroom of `bench/capture.py`). `durable`: fsync files and
+    endoscope images, the capture headroom of `bench/capture.py`). When `store_behind_frames`
+    frames wait for the writers (0: never), the frames taken then are PNG-stored without
+    compression (zlib level 0: as lossless, ~1.7× larger, ~4× cheaper to write) until fewer
+    wait, so that a slow hour of the machine costs disk space rather than frames; the
+    manifest's ``image.stored_uncompressed`` counts them. `durable`: fsync files and
     folders (power-loss safety); index files are fsynced every `sync_interval_s`, the manifest
     rewritten every `manifest_interval_s`. The recording stops when less than `min_free_bytes`
     are free. Ground truth is kept for `gt_eyes`, depth as uint16 PNG in 1/`depth_units_per_mm`
@@ -109,6 +113,7 @@ class RecorderConfig:
     block_s: float = 1.0
     png_compression: int = 1
     png_strategy: str = "huffman"
+    store_behind_frames: int = 8
     durable: bool = True
     sync_interval_s: float = 1.0
     manifest_interval_s: float = 2.0
@@ -124,6 +129,7 @@ class RecorderConfig:
             "block_s": self.block_s >= 0,
             "png_compression": 0 <= self.png_compression <= 9,
             "png_strategy": self.png_strategy in layout.PNG_STRATEGIES,
+            "store_behind_frames": self.store_behind_frames >= 0,
             "sync_interval_s": self.sync_interval_s >= 0,
             "manifest_interval_s": self.manifest_interval_s >= 0,
             "min_free_bytes": self.min_free_bytes >= 0,
@@ -345,6 +351,7 @@ class SessionRecorder:
         self._fds_orphaned = False  # close() left the fds to the last writer (_writers_lock)
         self._close_error: BaseException | None = None  # what a failed close() raised
         self._gt_poses = 0  # rows of gt/poses.tum, under _commit_lock
+        self._stored_uncompressed = 0  # frames written at zlib level 0, under _commit_lock
         self._dirs: list[Path] = []
 
     # -- lifecycle ----------------------------------------------------------------------------
@@ -733,6 +740,9 @@ class SessionRecorder:
         blobs: list[tuple[str, bytes]] = []
         text = json.dumps(meta, separators=(",", ":"))
         level = self.config.png_compression
+        behind = self.config.store_behind_frames
+        if behind and self._queue.qsize() >= behind:  # the writers fall behind: store
+            level = 0
         if frame.encoded is not None and len(frame.encoded) == 1:  # one device, both eyes
             blobs.append((layout.frame_relpath(layout.PACKED_DIR, job.index, ".jpg"),
                           layout.jpeg_with_text(bytes(frame.encoded[0]), text)))  # fmt: skip
@@ -746,6 +756,9 @@ class SessionRecorder:
                     np.ascontiguousarray(image), level, text, self.config.png_strategy
                 )
                 blobs.append((layout.frame_relpath(eye, job.index), png))
+            if level == 0 < self.config.png_compression:
+                with self._commit_lock:
+                    self._stored_uncompressed += 1
         if job.gt is not None:
             scale = self.config.depth_units_per_mm
             for eye in self.config.gt_eyes:
@@ -849,8 +862,11 @@ class SessionRecorder:
             settings["frames_lost_on_failure"] = lost
         if stop is not None:
             settings[STOPPED] = stop.as_dict()
+        image = dict(self._manifest.image)
+        if self._stored_uncompressed:
+            image["stored_uncompressed"] = self._stored_uncompressed
         return self._manifest.with_(counts=self._counts_now(), refused_poses=dict(self._refused),
-                                    gt=gt, settings=settings, **changes)  # fmt: skip
+                                    gt=gt, settings=settings, image=image, **changes)  # fmt: skip
 
 
 _APPEND_FILES = (layout.FRAMES_CSV, layout.SYNC_CSV, layout.POSES_TUM, layout.TRACKER_CSV,

@@ -7,6 +7,7 @@ from __future__ import annotations
 import errno
 import os
 import threading
+import time
 from pathlib import Path
 
 import cv2
@@ -253,3 +254,34 @@ def test_a_missing_calibration_folder_is_refused_before_the_session_is_made(tmp_
     calib = calibration(tmp_path / "calib", size=SIZE)
     manifest = record(tmp_path / "s", 2, size=SIZE, calib=calib).close()  # the same path
     assert manifest.state == "complete" and "stereo.yaml" in manifest.calibration
+
+
+# -- capture headroom: writers that fall behind store rather than lose ----------------------------
+@pytest.mark.parametrize("store_behind", [4, 0])
+def test_frames_taken_while_the_writers_are_behind_are_stored_uncompressed(tmp_path, store_behind):
+    disk = StuckDisk()
+    rec = recorder(tmp_path / "s", disk, writer_threads=1, queue_frames=16,
+                   store_behind_frames=store_behind)  # fmt: skip
+    rec.open()
+    disk.armed = True
+    rec.add_frame(small_frame(0), None, np.eye(4))  # taken at once, then its write hangs
+    assert disk.blocked.wait(10)
+    for i in range(1, 11):  # ten wait behind it
+        rec.add_frame(small_frame(i), None, np.eye(4))
+    disk.release.set()
+    deadline = time.monotonic() + 30  # a guard against a hang, not a bound
+    while rec.status().frames < 11:  # all written before close() queues its own stop
+        assert time.monotonic() < deadline
+        time.sleep(0.01)
+    manifest = rec.close()
+    raw_bytes = SIZE * SIZE * 3
+    sizes = [(tmp_path / "s" / layout.frame_relpath("left", i)).stat().st_size for i in range(11)]
+    # taken with 9, 8, ... 4 still waiting: frames 1-6 stored; 0 and 7-10 compressed
+    stored = [i for i, n in enumerate(sizes) if n > raw_bytes]
+    assert stored == (list(range(1, 7)) if store_behind else [])
+    assert all(n < raw_bytes for i, n in enumerate(sizes) if i not in stored)
+    assert manifest.image.get("stored_uncompressed", 0) == len(stored)
+    assert read_manifest(tmp_path / "s").image.get("stored_uncompressed", 0) == len(stored)
+    for i in range(11):  # lossless either way
+        np.testing.assert_array_equal(layout.read_frame_image(tmp_path / "s", "left", i),
+                                      small_frame(i).left)  # fmt: skip
