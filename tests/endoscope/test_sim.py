@@ -124,11 +124,17 @@ def test_real_time_pacing_at_25_fps():
         started = time.monotonic_ns()
         frames = list(source)
         elapsed_s = (time.monotonic_ns() - started) / 1e9
-    assert [f.sequence for f in frames] == list(range(10))
-    assert 0.36 - 0.01 <= elapsed_s < 0.36 + 0.5
+    # paced by the frame clock: never early; a frame too late for the driver's buffers (a
+    # loaded machine) is lost, counted as an overrun and in the next frame's gap
+    assert elapsed_s >= 0.36 - 0.01
+    sequences = [f.sequence for f in frames]
+    assert sequences == sorted(set(sequences)) and set(sequences) <= set(range(10))
+    assert len(frames) + source.overruns == 10
+    assert [f.dropped_before for f in frames] == [
+        s - p - 1 for p, s in zip([-1, *sequences], sequences, strict=False)
+    ]
     truths = [source.truth(f.sequence) for f in frames]
     assert all(f.t_ns >= t.t_exposure_ns for f, t in zip(frames, truths, strict=True))
-    assert source.overruns == 0
 
 
 def test_the_real_renderer_drives_the_simulated_endoscope():

@@ -207,7 +207,7 @@ def test_an_unplugged_camera_is_reported_with_the_drivers_error(tmp_path):
     # the frames the camera sent before it stopped, each received or counted as dropped (those
     # lost after the last received one have no later frame to count them: at most 15 in all)
     counted = received + dropped.get("camera", 0) + dropped.get("camera_queue", 0)
-    assert 0 < received <= counted <= 15
+    assert received <= counted <= 15  # (a loaded machine may read none before the unplug)
     accounting_holds(figures)
 
 

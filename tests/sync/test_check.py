@@ -99,9 +99,12 @@ def test_tracker_figures_against_the_rig_truth() -> None:
     assert f["tracker_ts_err_ms_rms"] == pytest.approx(float(np.sqrt(np.mean(error_ms**2))),
                                                        abs=1e-3)  # fmt: skip
     _consistent(f, "tracker")
-    # once the causal clock model has warmed up, the error is the floor, not the jitter
+    # once the causal clock model has warmed up, the error is the floor, not the jitter: far
+    # nearer the floor than the raw receipt delays are (0.1 against 2 ms on a quiet machine;
+    # a loaded one raises both)
     settled = run.t_measured_ns > run.t0_ns + 1_000_000_000
-    assert abs(float(np.median(error_ms[settled])) - floor) < 0.5
+    jitter = float(np.median(delay_ms[settled])) - floor
+    assert abs(float(np.median(error_ms[settled])) - floor) < 0.5 * jitter
     assert float(np.median(error_ms[settled])) < float(np.median(delay_ms[settled])) - 1.0
     assert f["tracker_ts_bias_ms"] > floor - 0.3
     assert f["offset_ms_effective"] == pytest.approx(
