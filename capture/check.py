@@ -219,13 +219,16 @@ def check_session(path: str | Path) -> CheckReport:
     gt_eyes = (manifest.gt or {}).get("eyes", []) if manifest else []
     for record in records:
         files = layout.frame_files(session, record.index, checksums)
-        images = [verify(rel) for rel in files]
-        if len(files) == 1 and images[0] is not None:  # one JPEG holding both eyes
-            try:
-                images = list(layout.read_frame_pair(session, record.index))
-            except SessionFormatError as exc:
-                problem(str(exc))
-                images = [None, None]
+        if len(files) == 2:
+            images = [verify(rel) for rel in files]
+        else:  # one JPEG holding both eyes: its checksum here, its eyes decoded once below
+            images = [None, None]
+            verify(files[0], image=False)
+            if (session / files[0]).is_file():  # (a missing one: named by verify)
+                try:
+                    images = list(layout.read_frame_pair(session, record.index))
+                except SessionFormatError as exc:
+                    problem(str(exc))
         if images[0] is not None and images[1] is not None and images[0].shape != images[1].shape:
             problem(f"{session}: frame {record.index}: left {images[0].shape} and right "
                     f"{images[1].shape} differ")  # fmt: skip

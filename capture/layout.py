@@ -150,10 +150,11 @@ def read_frame_pair(session: Path, index: int) -> tuple[np.ndarray, np.ndarray]:
         left, right = (_read_bgr(Path(session) / rel) for rel in files)
         return left, right
     path = Path(session) / files[0]
-    image = _read_bgr(path)
+    data = _read_bytes(path)
+    image = _decode_bgr(data, path)
     try:
-        packing = json.loads(jpeg_text(path.read_bytes()) or "{}").get("layout")
-    except (OSError, ValueError, AttributeError):
+        packing = json.loads(jpeg_text(data) or "{}").get("layout")
+    except (ValueError, AttributeError):
         packing = None
     if packing not in LAYOUTS:
         raise SessionFormatError(f"{path}: its frame row names no stereo layout "
@@ -163,9 +164,20 @@ def read_frame_pair(session: Path, index: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _read_bgr(path: Path) -> np.ndarray:
-    if not path.is_file():
-        raise SessionFormatError(f"{path}: missing")
-    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    return _decode_bgr(_read_bytes(path), path)
+
+
+def _read_bytes(path: Path) -> bytes:
+    try:
+        return path.read_bytes()
+    except (FileNotFoundError, IsADirectoryError):
+        raise SessionFormatError(f"{path}: missing") from None
+    except OSError as exc:
+        raise SessionFormatError(f"{path}: cannot read: {exc.strerror or exc}") from exc
+
+
+def _decode_bgr(data: bytes, path: Path) -> np.ndarray:
+    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
     if image is None:
         raise SessionFormatError(f"{path}: not a readable image")
     if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
