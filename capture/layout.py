@@ -115,12 +115,6 @@ def _eye_file(session: Path, eye: str, index: int, known: Container[str]) -> str
     return frame_relpath(eye, index)
 
 
-def image_path(session: Path, eye: str, index: int) -> Path:
-    """The file of one eye's raw frame `index`, PNG or JPEG (the PNG's path when neither
-    exists); a packed frame has none (`frame_files`)."""
-    return Path(session) / _eye_file(Path(session), eye, index, ())
-
-
 def stored_frames(session: Path) -> dict[int, tuple[str, ...]]:
     """Every frame on disk, indexed or not, by index: the files `frame_files` names for it,
     for each index with a left-eye or a packed file."""

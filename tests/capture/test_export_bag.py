@@ -6,7 +6,6 @@ from __future__ import annotations
 import argparse
 import shutil
 
-import cv2
 import numpy as np
 import pytest
 from rosbags.rosbag2 import Reader
@@ -59,7 +58,7 @@ def test_bag_reads_back_with_counts_pixels_and_poses_in_metres(recorded, tmp_pat
     assert summary.counts == expected
 
     t_ns, image = bag["/arthroscope/right/image_raw"][5]
-    png = cv2.imread(str(layout.image_path(recorded, "right", session.frames[5].index)))
+    png = layout.read_frame_image(recorded, "right", session.frames[5].index)
     assert image.encoding == "bgr8" and (image.height, image.width) == png.shape[:2]
     assert image.step == SIZE * 3
     assert np.array_equal(image.data.reshape(png.shape), png)
