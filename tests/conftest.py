@@ -12,8 +12,10 @@ import pytest
 
 TESTS = Path(__file__).resolve().parent
 # Packages whose conftest builds costly session fixtures (rendered calibration views, recorded
-# sessions, trained runs): their tests run on one worker, so the fixtures are built once.
-SHARED_FIXTURE_PACKAGES = frozenset({"calibration", "export", "fusion", "inference", "live"})
+# sessions, trained runs, the live render cache), by xdist group: a group's tests run on one
+# worker, so its fixtures are built once (tests/outputs uses the live tests' render cache).
+SHARED_FIXTURE_GROUPS = {"calibration": "calibration", "export": "export", "fusion": "fusion",
+                         "inference": "inference", "live": "live", "outputs": "live"}  # fmt: skip
 # Fixtures that record, render or train (seconds to a minute each): a test using one is `slow`,
 # so `make test-fast` runs none of them. Keyed by package: fixture names are local to it.
 SLOW_FIXTURES = {
@@ -42,7 +44,7 @@ def pytest_addoption(parser: pytest.Parser) -> None:
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     """`slow` on the tests that use a `SLOW_FIXTURES` fixture; one xdist group per test file,
-    or per package for `SHARED_FIXTURE_PACKAGES`."""
+    or per package group for `SHARED_FIXTURE_GROUPS`."""
     xdist = config.pluginmanager.hasplugin("xdist")
     for item in items:
         path = Path(str(item.fspath)).resolve().relative_to(TESTS)
@@ -50,7 +52,7 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
         if SLOW_FIXTURES.get(package, frozenset()) & set(getattr(item, "fixturenames", ())):
             item.add_marker(pytest.mark.slow)
         if xdist:
-            group = package if package in SHARED_FIXTURE_PACKAGES else path.as_posix()
+            group = SHARED_FIXTURE_GROUPS.get(package, path.as_posix())
             item.add_marker(pytest.mark.xdist_group(group))
 
 

@@ -148,7 +148,9 @@ def _in_view(
 ) -> np.ndarray:
     """The first `n` of `times` at which both eyes see every corner of the board."""
     points = board.object_points()
-    kept = []
+    kept: list[float] = []
+    if n == 0:
+        return np.asarray(kept)
     for t, T_world_cam in zip(times, motion.poses_at(times), strict=True):
         T_left_board = np.linalg.inv(T_world_cam) @ T_world_board
         inside = True

@@ -111,6 +111,13 @@ def test_charuco_board_calibrates():
     assert abs(outcome.calibration.baseline_mm / session.rig.baseline_mm - 1) <= 0.02
 
 
+def test_the_simulator_renders_as_many_views_as_asked(board):
+    for n_views, n_heldout in ((2, 0), (1, 1)):  # none held out is none, not every one in view
+        session = simulate(board, n_views=n_views, n_heldout=n_heldout)
+        assert (len(session.pairs), len(session.heldout)) == (n_views, n_heldout)
+        assert len(session.T_world_cam) == len(session.T_world_sensor) == n_views
+
+
 def test_too_few_views_name_the_minimum(outcome, board):
     with pytest.raises(CalibrationError, match=r"only 4 usable stereo views.*at least 6"):
         calibrate_stereo(outcome.views[:4], board, (384, 384))

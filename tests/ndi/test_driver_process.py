@@ -39,6 +39,9 @@ def test_samples_arrive_in_order_with_every_frame_and_the_child_ends(make_sim):
                 assert sample.T_world_sensor is not None
                 np.testing.assert_allclose(sample.translation_mm, truth.record.translation_mm,
                                            atol=1e-2)  # fmt: skip
+    # what came after the last read: a loss is counted when the frame after it arrives
+    while (sample := tracker.get(timeout=0)) is not None:
+        frames.setdefault(sample.handle, []).append(sample.frame)
     gaps = 0
     for handle, numbers in frames.items():
         assert len(numbers) >= 30, handle  # 1.5 s at 40 Hz, on a busy machine too

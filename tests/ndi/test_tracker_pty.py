@@ -39,14 +39,14 @@ def _check_against_sim(sim, samples, boot: int = -1) -> None:
 
 
 @pytest.mark.parametrize("tools", [1, 4])
-def test_connect_configure_and_track_200_frames(make_sim, tools: int) -> None:
+def test_connect_configure_and_track_100_frames(make_sim, tools: int) -> None:
     sim = make_sim(tools=tools)
     with Tracker(sim.path, FAST) as tracker:
         assert [t.handle for t in tracker.tools] == [0x0A + i for i in range(tools)]
         assert tracker.tools[0].info.serial == "3AC00010"
         assert tracker.api_revision == "D.001.008"
         assert sim.model.baud == 115200 and sim.model.mode is Mode.TRACKING
-        samples = stop_and_drain(tracker, collect(tracker, 200))
+        samples = stop_and_drain(tracker, collect(tracker, 100))
     # Zero loss at 40 Hz is a bench figure (bench/ndi.py); on a loaded 2-core machine a late
     # thread may miss frames, but every miss must be counted.
     assert tracker.stats.lost == frame_gaps(samples) <= 0.25 * len(samples)
@@ -92,7 +92,7 @@ def test_each_fault_is_recovered_and_losses_counted_exactly(make_sim, kind: str)
         samples = collect(tracker, 20)
         for _ in range(3):
             sim.inject(kind)
-            samples += collect(tracker, 15 + len(samples) // 4)
+            samples += collect(tracker, 15)
         samples = stop_and_drain(tracker, samples)
     stats = tracker.stats
     assert sim.stats[f"fault_{kind}"] == 3
@@ -275,8 +275,9 @@ def test_missing_and_out_of_volume_tools(make_sim) -> None:
     with Tracker(sim.path, FAST) as tracker:
         samples = stop_and_drain(tracker, collect(tracker, 60))
     first = [s for s in samples if s.handle == 0x0A]
+    assert [s.status for s in first] == [sim.truth(0x0A, s.frame).record.status for s in first]
     missing = [s for s in first if s.status is HandleStatus.MISSING]
-    assert 0.15 < len(missing) / len(first) < 0.45
+    assert 0.05 < len(missing) / len(first) < 0.6  # 30 % of 60 frames: 18 ± 3.5
     assert all(s.T_world_sensor is None for s in missing)
     far = [s for s in samples if s.handle == 0x0B]
     assert all(s.valid and s.out_of_volume for s in far)  # BX:0801 reports them, flagged

@@ -1,13 +1,14 @@
 """Memory stays flat: 3.5 minutes of stream time at full rate (40 Hz tracker, 25 fps camera)
 through the clock models, the pose buffer and the synchroniser, offline and accelerated (the
-events are synthetic; no clock is read), also when one stream stalls for half a minute.
+events are synthetic; no clock is read), each stream stalling once for half a minute.
 
 `tracemalloc` slows this code ~7×, so it traces windows of stream time rather than the whole
-run: in each window (after a warm-up of 1.25 minutes, during each stall, and at the end) it counts
-the memory allocated *by sync/* in the window that is still alive at its end. In a steady state
-that is what replaced older state (clock-window blocks, pending frames: bounded by the
-structures' sizes, whatever the window's length); anything kept per event — a leak — grows
-with the window (20 s: ~1,300 events, so even 50 B an event is 64 KiB).
+run: in each window (the steady state after a warm-up of 1.25 minutes, before any stall; near
+the end of each stall; and at the end) it counts the memory allocated *by sync/* in the window
+that is still alive at its end. In a steady state that is what replaced older state
+(clock-window blocks, pending frames: bounded by the structures' sizes, whatever the window's
+length); anything kept per event — a leak — grows with the window (20 s: ~1,300 events, so
+even 50 B an event is 64 KiB).
 """
 
 from __future__ import annotations
@@ -102,19 +103,18 @@ def _run(stalls: dict[str, tuple[float, float]]) -> tuple[list[int], Synchronize
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("stalls", [{}, STALLS], ids=["steady", "stalls"])
-def test_memory_is_flat_over_minutes_of_stream(stalls: dict[str, tuple[float, float]]) -> None:
-    alive, sync, emitted = _run(stalls)
+def test_memory_is_flat_over_minutes_of_stream() -> None:
+    """One run holds both cases: the first window is the steady state before any stall."""
+    alive, sync, emitted = _run(STALLS)
     stats = sync.stats
-    assert len(alive) == len(_windows(stalls))  # every window was traced
-    assert stats.frames > (5_000 if not stalls else 4_200)  # 25 fps, 2 % dropped
+    assert len(alive) == len(_windows(STALLS))  # every window was traced
+    assert stats.frames > 4_200  # 25 fps, 2 % dropped, half a minute stalled
     assert emitted == stats.emitted >= stats.frames - stats.pending_frames
     assert max(alive) < 64 * 1024, f"sync/ kept {alive} B per 20-s window"
     assert stats.buffered_samples <= sync.poses.capacity
     assert stats.pending_frames <= 16
-    if stalls:
-        # the frames of the tracker's stall went out refused, and none was kept
-        refused = stats.refused.get("NO_SAMPLE_AFTER", 0) + stats.refused.get("GAP_TOO_LONG", 0)
-        assert refused > 0.5 * 60 * 25 * 0.9
-        # samples kept coming while the camera stalled: the buffer overflowed, did not grow
-        assert sync.poses.stats.overflowed > 0
+    # the frames of the tracker's stall went out refused, and none was kept
+    refused = stats.refused.get("NO_SAMPLE_AFTER", 0) + stats.refused.get("GAP_TOO_LONG", 0)
+    assert refused > 0.5 * 60 * 25 * 0.9
+    # samples kept coming while the camera stalled: the buffer overflowed, did not grow
+    assert sync.poses.stats.overflowed > 0
