@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -25,6 +27,12 @@ def cache_root(tmp_path_factory):
     root = tmp_path_factory.mktemp("render")
     RenderCache.ensure(CONFIG, FIRST, FRAMES, root, progress=None).close()
     return root
+
+
+def _copy(cache_root: Path, root: Path) -> Path:
+    """A copy of the module's cache folder under `root` (same folder name): to damage."""
+    folder = next(cache_root.iterdir())
+    return Path(shutil.copytree(folder, root / folder.name))
 
 
 def test_a_cached_frame_is_the_render_of_its_grid_pose(cache_root):
@@ -122,20 +130,18 @@ def test_ensure_reuses_extends_and_survives_a_killed_build(cache_root, tmp_path)
         (lambda f: (f / CACHE_JSON).write_text('{"key": 1}', encoding="utf-8"),
          "cache.json: not a render cache description"),
         (lambda f: (f / "right_depth.f32").write_bytes(b"12"),
-         "right_depth.f32: 2 bytes, the 2 frames of cache.json need"),
+         f"right_depth.f32: 2 bytes, the {FRAMES} frames of cache.json need"),
     ],
 )  # fmt: skip
-def test_a_damaged_cache_is_refused_naming_the_file(tmp_path, damage, message):
-    with RenderCache.ensure(CONFIG, FIRST, 2, tmp_path, progress=None) as cache:
-        folder = cache.folder
+def test_a_damaged_cache_is_refused_naming_the_file(cache_root, tmp_path, damage, message):
+    folder = _copy(cache_root, tmp_path)
     damage(folder)
     with pytest.raises(RenderCacheError, match=message):
         RenderCache.open(folder)
 
 
 def test_a_cache_of_another_key_is_refused(cache_root, tmp_path):
-    with RenderCache.ensure(CONFIG, FIRST, 1, tmp_path, progress=None) as cache:
-        folder = cache.folder
+    folder = _copy(cache_root, tmp_path)
     meta = json.loads((folder / CACHE_JSON).read_text(encoding="utf-8"))
     meta["key"]["look"] = "printed"
     (folder / CACHE_JSON).write_text(json.dumps(meta), encoding="utf-8")
