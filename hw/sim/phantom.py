@@ -32,7 +32,7 @@ import open3d as o3d
 from scipy.spatial.transform import Rotation
 
 from hw.sim.motion import SweepMotion, look_at, make_pose
-from hw.sim.texture import DetailTile, TriplanarSampler, value_noise
+from hw.sim.texture import TriplanarSampler, detail_tile, value_noise
 
 Look = Literal["printed", "cadaver"]
 LOOKS: tuple[Look, ...] = ("printed", "cadaver")
@@ -131,7 +131,7 @@ class Phantom:
         self.seed = int(seed)
         self.viewpoints = tuple((np.array(e, float), np.array(t, float)) for e, t in viewpoints)
         self.materials = MATERIALS[look]
-        tile = DetailTile(seed=self.seed)
+        tile = detail_tile(self.seed)
         colour_tile = tile.pixels @ TEXTURE_MIX[look].astype(np.float32)
         self._sampler = TriplanarSampler(colour_tile, tile.texel_mm)
         self.albedo_bgr = np.array([m.albedo_bgr for m in self.materials], dtype=np.float32)
@@ -377,8 +377,10 @@ def meniscus(
     return Part(name, MENISCUS, vertices, triangles)
 
 
-def knee_parts(seed: int = 0) -> list[Part]:
-    """The knee's labelled parts in the knee frame (mm); ``seed`` perturbs the shapes."""
+@functools.lru_cache(maxsize=8)
+def knee_parts(seed: int = 0) -> tuple[Part, ...]:
+    """The knee's labelled parts in the knee frame (mm); ``seed`` perturbs the shapes. Made once
+    per process and seed (half a second), their arrays read-only."""
     rng = np.random.default_rng(seed + 1000)
     parts = [
         ellipsoid("medial condyle", CARTILAGE, (-20, -2, 21), (15, 26, 21), 100, 0.5, 9, seed),
@@ -399,7 +401,9 @@ def knee_parts(seed: int = 0) -> list[Part]:
         parts.append(
             ellipsoid(f"synovial fold {k}", OTHER, centre, radii, 30, 0.6, 4, seed + 5 + k)
         )
-    return parts
+    for part in parts:
+        part.vertices.flags.writeable = part.triangles.flags.writeable = False
+    return tuple(parts)
 
 
 # Portal views in the knee frame: (eye, target), mm.

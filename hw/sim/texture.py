@@ -17,6 +17,8 @@ is therefore a fixed function of the 3D point, identical in every view and eye.
 
 from __future__ import annotations
 
+import functools
+
 import cv2
 import numpy as np
 
@@ -75,6 +77,15 @@ class DetailTile:
         channels = [_standardise(c) for c in (grain, spots, fibres, blotches)]
         self.pixels = np.stack(channels, axis=-1).astype(np.float32)
         self.texel_mm = float(texel_mm)
+
+
+@functools.lru_cache(maxsize=4)
+def detail_tile(seed: int, size: int = 1024, texel_mm: float = 0.04) -> DetailTile:
+    """``DetailTile(seed, size, texel_mm)`` made once per process (about a second each; 16 MB
+    at the default size), its pixels read-only: every phantom of one seed shares it."""
+    tile = DetailTile(seed, size, texel_mm)
+    tile.pixels.flags.writeable = False
+    return tile
 
 
 class TriplanarSampler:
