@@ -39,7 +39,9 @@ count when behind), so that a slow output can never stall or drop frames from th
 
 Stopping: at the end of the camera's stream, after `seconds`, on `stop()` (Ctrl-C), or on a
 failure — a device that delivers nothing for `stall_s` (`DeviceStalledError`), a driver that
-gives up, a stage that raises. Every path drains the frames already past the slot, closes the
+gives up, a stage that raises. Each but the last hands over what the synchroniser still holds
+and drains every frame past it, so each frame received is counted where it ended; a stage that
+raises stops the stages at once (the frames in their queues are let go). Every path closes the
 last chunk and returns a `LiveResult` whose `state` and `error` say what happened; the caller
 writes the report (`inference.live.report`) either way.
 """
@@ -242,6 +244,8 @@ class LivePipeline:
         self._to_output: queue.Queue[ChunkMap | None] = queue.Queue()
         self._arrivals: queue.Queue[Arrival] = queue.Queue()
         self._failures: list[BaseException] = []
+        # a stage thread failed (not a device): the stages stop without draining their queues
+        self._stage_failed = threading.Event()
         self._lock = threading.Lock()
         self.counters: dict[str, Any] = {
             "frames_received": 0, "frames_synced": 0, "frames_inferred": 0, "frames_fused": 0,
@@ -287,9 +291,12 @@ class LivePipeline:
             self._warm_up()
             synchronizer, camera, readers = self._start_devices()
             started = time.monotonic()
-            self._sync_loop(synchronizer, started)
-            if self._stop.is_set() and not self._failures:
-                state = "stopped"
+            try:
+                self._sync_loop(synchronizer, started)
+                if self._stop.is_set() and not self._failures:
+                    state = "stopped"
+            except Exception as exc:  # a device failed: what it delivered is still fused
+                self._failures.append(exc)
             self._flush(synchronizer)
         except KeyboardInterrupt:
             state = "stopped"
@@ -436,10 +443,10 @@ class LivePipeline:
         """The frames the synchroniser still holds go through the slot, each waiting for the
         inference thread to take the one before (nothing more arrives to replace them)."""
         for synced in synchronizer.flush():
-            while self._slot_busy() and not self._failures:
+            while self._slot_busy() and not self._stage_failed.is_set():
                 time.sleep(0.005)
             self._hand_over(synced)
-        while self._slot_busy() and not self._failures:
+        while self._slot_busy() and not self._stage_failed.is_set():
             time.sleep(0.005)
 
     def _hand_over(self, synced: SyncedFrame) -> None:
@@ -474,6 +481,7 @@ class LivePipeline:
             loop()
         except BaseException as exc:
             self._failures.append(exc)
+            self._stage_failed.set()
             self._stop.set()
             self._input_done.set()
             for q in (self._to_fusion, self._to_output):
@@ -491,10 +499,10 @@ class LivePipeline:
                 with self._lock:
                     self.counters["frames_inferred"] += 1
                 while not self._put(self._to_fusion, fused):
-                    if self._failures:
+                    if self._stage_failed.is_set():
                         return
         finally:
-            if self._failures:
+            if self._stage_failed.is_set():
                 _put_nowait_dropping(self._to_fusion, None)
             else:
                 self._to_fusion.put(None)

@@ -65,7 +65,8 @@ def test_losses_fall_when_fitting_a_few_pairs(printed_sessions, supervised):
     data = DepthPoseData(
         StereoPairDataset(printed_sessions[:1], stride=3), pose_filter_s=0.2, stereo=True
     )
-    history = fit(data, DepthPoseConfig(jitter_p=0.0, supervised=supervised), 20)
+    steps = 10 if supervised else 20
+    history = fit(data, DepthPoseConfig(jitter_p=0.0, supervised=supervised), steps)
     if supervised:  # the pose terms dominate the total
         assert history[-1]["total"] < 0.7 * history[0]["total"]
         assert history[-1]["translation"] < history[0]["translation"]

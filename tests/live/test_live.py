@@ -151,9 +151,35 @@ def sbs_frame(n: int, width: int, height: int):
     return np.concatenate([left, np.roll(left, 3, axis=1)], axis=1)[:, :width]
 
 
-def real_rig_run(tmp_path: Path, camera: FakeCamera) -> dict:
+class SlowObserver:
+    """A live output that holds the fusion stage `seconds` a frame (outputs must not: this one
+    keeps frames waiting between inference and fusion), counting the frames it saw."""
+
+    name, wants_partial = "slow", False
+
+    def __init__(self, seconds: float) -> None:
+        self.seconds, self.frames = seconds, 0
+
+    def on_sample(self, sample) -> None:
+        pass
+
+    def on_frame(self, frame, prediction, T_world_cam) -> None:
+        self.frames += 1
+        time.sleep(self.seconds)
+
+    def on_partial(self, chunk_index, mesh) -> None:
+        pass
+
+    def on_chunk(self, chunk) -> None:
+        pass
+
+    def close(self) -> dict:
+        return {"frames": self.frames}
+
+
+def real_rig_run(tmp_path: Path, camera: FakeCamera, outputs=()) -> dict:
     """`live --config` on the real drivers: the Aurora simulator's pty and a fake V4L2 kernel
-    with a side-by-side MJPG camera."""
+    with a side-by-side MJPG camera; `outputs` watch the run."""
     calibration = write_rig_truth(tmp_path / "calib", SimulatedRig().truth)
     kernel = FakeV4L2([camera], realtime=True)
     with SimulatedAurora() as aurora:
@@ -165,7 +191,7 @@ def real_rig_run(tmp_path: Path, camera: FakeCamera) -> dict:
         )
         config = LiveConfig(seconds=20.0, stall_s=1.0)
         return run_live(tmp_path / "run", config, rig_file=rig_file, calibration_dir=calibration,
-                        syscalls=kernel, status=None, progress=None)  # fmt: skip
+                        syscalls=kernel, status=None, progress=None, outputs=outputs)  # fmt: skip
 
 
 @pytest.mark.slow
@@ -199,7 +225,8 @@ def test_an_unplugged_camera_is_reported_with_the_drivers_error(tmp_path):
         frame_source=sbs_frame,
         disconnect_after=15,
     )
-    figures = real_rig_run(tmp_path, camera)
+    slow = SlowObserver(0.2)  # fusion at 5 fps: frames are past inference when the camera goes
+    figures = real_rig_run(tmp_path, camera, outputs=(slow,))
     assert figures["state"] == "failed"
     assert "/dev/video0" in figures["error"] and "Disconnect" in figures["error"]
     dropped = figures["dropped"]
@@ -208,7 +235,8 @@ def test_an_unplugged_camera_is_reported_with_the_drivers_error(tmp_path):
     # lost after the last received one have no later frame to count them: at most 15 in all)
     counted = received + dropped.get("camera", 0) + dropped.get("camera_queue", 0)
     assert received <= counted <= 15  # (a loaded machine may read none before the unplug)
-    accounting_holds(figures)
+    accounting_holds(figures)  # a device's failure still fuses each frame past the skip point
+    assert figures["outputs"]["slow"]["frames"] == figures["frames"]["frames_inferred"]
 
 
 def test_the_output_folder_is_checked_before_any_device(tmp_path):
