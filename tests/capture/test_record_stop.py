@@ -63,10 +63,9 @@ def stopped(args: list[str], out: Path, signal_number: int) -> tuple[int, str, s
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("number", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
-def test_a_simulated_recording_stopped_by_a_signal_is_complete_and_says_so(
-    tmp_path, calib, capsys, number
-):
+def test_a_simulated_recording_stopped_by_a_signal_is_complete_and_says_so(tmp_path, calib, capsys):
+    """SIGINT here; SIGTERM takes the same path (its exit status and early stop: below)."""
+    number = signal.SIGINT
     out = tmp_path / "session"
     code, printed, err = stopped(["sim", str(out), str(calib), str(SIM_SECONDS)], out, number)
     name = signal.Signals(number).name
