@@ -30,15 +30,17 @@ constraints: $(STAMP)
 demo: $(STAMP)
 	$(VENV)/bin/arthromap live --sim --seconds 10 --out build/demo --force
 
-# Two workers (pytest-xdist), the tests grouped so that costly fixtures are built once
-# (tests/conftest.py).
-PYTEST := $(PY) -m pytest -q -n 2 --dist loadgroup
+# pytest-xdist workers, the tests grouped so that costly fixtures are built once
+# (tests/conftest.py). The whole suite keeps both cores busy with two workers (a third gained
+# nothing: 323 s against 321 s); the fast tests wait on the 40 Hz tracker and the real-time
+# camera for a third of their time, so they take a third worker (121 s -> 102 s, side by side).
+PYTEST = $(PY) -m pytest -q -n $(1) --dist loadgroup
 
 test: $(STAMP)
-	$(PYTEST)
+	$(call PYTEST,2)
 
 test-fast: $(STAMP)
-	$(PYTEST) -m "not slow"
+	$(call PYTEST,3) -m "not slow"
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check . && $(VENV)/bin/ruff format --check .
