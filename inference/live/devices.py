@@ -7,8 +7,10 @@ ground truth of each frame and the phantom to score maps against.
 
 Simulated timing. The rig's camera runs on the frame grid of the tracker's power-up time, so
 grid frame j always shows the trajectory at ``j·period`` (`hw.sim.rig`). The camera is switched
-on at the grid frame `start_margin_s` after power-up (the driver's start takes well under a
-second; the run waits for that frame), so the cache holds exactly the frames of the run. Both
+on at the grid frame `start_margin_s` after power-up, so the cache holds exactly the frames of
+the run. The Aurora powers up only when the run is ready to connect to it (`Devices.power_up`,
+after the models and Open3D are warmed up): the margin then covers the driver's start alone
+(about a second; the run waits for that frame), not a loaded machine's warm-up too. Both
 simulated devices run in real time: the Aurora in its own process (as a real device runs its
 own firmware), raised in priority where allowed, the camera reading its frames from the cache
 at 25 fps.
@@ -45,7 +47,9 @@ class Devices:
     `FrameTruth` of a frame (None for real devices); `truth_surface()`: the phantom to score
     maps against (None for real devices); `description` for the report; `close()` releases
     everything (idempotent); `first_frame_wait_s`, set by `start_camera`, how long until the
-    camera's first frame is due (a simulated camera switched on ahead of its first frame)."""
+    camera's first frame is due (a simulated camera switched on ahead of its first frame);
+    `power_up()`, called once right before the tracker connects, switches the devices on
+    (the simulated Aurora: its power-up is the rig's time zero; real devices are on)."""
 
     tracker: Any
     start_camera: Callable[[], StereoSource]
@@ -57,6 +61,7 @@ class Devices:
     truth_surface: Callable[[], Any] | None = None
     closers: list[Callable[[], None]] = field(default_factory=list)
     first_frame_wait_s: float = 0.0  # set by start_camera: until the first exposure is due
+    power_up: Callable[[], None] = lambda: None
 
     def close(self) -> None:
         while self.closers:
@@ -91,16 +96,18 @@ def simulated_devices(rig_config: Any, seconds: float, out: Path, *,
     first = math.ceil(start_margin_s * rig_config.fps)
     cache = RenderCache.ensure(rig_config, first, n_frames, cache_root, progress=progress)
     rig = SimulatedRig(rig_config, renderer=CachedRenderer(cache))
-    devices_closers: list[Callable[[], None]] = [cache.close]
     try:
         calibration = _calibration(calibration_dir, out, rig)
-        rig.open(camera=False)
-        devices_closers.append(rig.close)
-        priority = _raise_priority(rig.tracker.pid)  # type: ignore[union-attr]
     except BaseException:
-        for close in reversed(devices_closers):
-            close()
+        cache.close()
         raise
+
+    def power_up() -> None:
+        devices.closers.append(rig.close)
+        rig.open(camera=False)
+        devices.tracker = TrackerProcess(rig.tracker_path)
+        priority = _raise_priority(rig.tracker.pid)  # type: ignore[union-attr]
+        devices.description["tracker_simulator_priority"] = priority
 
     def start_camera() -> StereoSource:
         try:
@@ -120,7 +127,7 @@ def simulated_devices(rig_config: Any, seconds: float, out: Path, *,
         return TruthSurface.from_meshes(rig.phantom.meshes)
 
     devices = Devices(
-        tracker=TrackerProcess(rig.tracker_path),
+        tracker=TrackerProcess("the simulated Aurora (not powered up)"),
         start_camera=start_camera,
         sensor_handle=rig.sensor_handle,
         calibration=calibration,
@@ -128,12 +135,12 @@ def simulated_devices(rig_config: Any, seconds: float, out: Path, *,
         description={
             "simulated_rig": rig_config.as_dict(),
             "render_cache": str(cache.folder),
-            "tracker_simulator_priority": priority,
             "calibration": str(calibration_dir or out / "calibration"),
         },
         truth=_sim_truth,
         truth_surface=truth_surface,
-        closers=devices_closers,
+        closers=[cache.close],
+        power_up=power_up,
     )
     return devices
 

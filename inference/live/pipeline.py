@@ -351,8 +351,9 @@ class LivePipeline:
         fuser.finish()
 
     def _start_devices(self) -> tuple[Synchronizer, StereoSource, list[threading.Thread]]:
-        """Tracker first (connect, start, first sample), then the camera; the two arrival
-        threads."""
+        """Power up, then the tracker (connect, start, first sample), then the camera; the
+        two arrival threads."""
+        self.devices.power_up()
         tracker, config = self.devices.tracker, self.config
         tracker.connect()
         handle = self.devices.sensor_handle
