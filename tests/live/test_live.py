@@ -195,6 +195,19 @@ def real_rig_run(tmp_path: Path, camera: FakeCamera, outputs=()) -> dict:
 
 
 @pytest.mark.slow
+def test_a_tracker_slower_to_start_than_the_margin_fails_the_run_saying_so(tmp_path):
+    """The simulated camera's first frame is due 40 ms after the Aurora's power-up: the driver
+    cannot connect that fast, and the run says so instead of serving frames off their grid."""
+    figures = run_live(tmp_path / "run", LiveConfig(pose="gt", depth="gt"), sim=SIM,
+                       seconds=0.2, cache_root=tmp_path / "cache", status=None, progress=None,
+                       start_margin_s=0.04)  # fmt: skip
+    assert figures["state"] == "failed"
+    assert "the tracker took more than 0.04 s to start" in figures["error"], figures["error"]
+    assert figures["frames"]["frames_received"] == 0
+    assert (tmp_path / "run" / "report.md").is_file()
+
+
+@pytest.mark.slow
 def test_a_stalled_camera_is_reported_and_the_run_ends(tmp_path):
     camera = FakeCamera(
         "/dev/video0",
