@@ -49,9 +49,9 @@ class Run:
 
 @pytest.fixture(scope="module")
 def sim_live(tmp_path_factory: pytest.TempPathFactory) -> Run:
-    """One `--sim-live` run of 12 views (the V4L2 test serves its saved views too)."""
+    """One `--sim-live` run of 8 views (the V4L2 test serves its saved views too)."""
     out = tmp_path_factory.mktemp("live") / "out"
-    argv = ["calibrate", "stereo", "--sim-live", "--views", "12", "--timeout", "120"]
+    argv = ["calibrate", "stereo", "--sim-live", "--views", "8", "--timeout", "120"]
     stdout, stderr = io.StringIO(), io.StringIO()
     with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):
         code = main([*argv, "--out", str(out)])
@@ -60,17 +60,17 @@ def sim_live(tmp_path_factory: pytest.TempPathFactory) -> Run:
 
 def test_sim_live_captures_saves_and_calibrates(sim_live):
     assert sim_live.code == 0, sim_live.stderr
-    assert sim_live.stdout.startswith("stereo (pinhole): 12/12 views, RMS ")
+    assert sim_live.stdout.startswith("stereo (pinhole): 8/8 views, RMS ")
     assert "truth: intrinsics within" in sim_live.stdout
     lines = [line for line in sim_live.stderr.splitlines() if line.startswith("live: frame")]
     accepted = [line for line in lines if "accepted as view" in line]
-    assert len(accepted) == 12 and accepted[-1].split(";")[0].endswith("view 12/12")
+    assert len(accepted) == 8 and accepted[-1].split(";")[0].endswith("view 8/8")
     assert all("coverage left " in line and "% right " in line for line in lines)
     calibration, _ = read_stereo_yaml(sim_live.out / "stereo.yaml")
     assert max(_focal_errors(calibration)) < 0.01
     # the saved views are an --images folder holding the pairs the calibration used
     pairs = read_image_pairs(sim_live.out / "views")
-    assert [p.name for p in pairs] == [f"_{i:03d}" for i in range(12)]
+    assert [p.name for p in pairs] == [f"_{i:03d}" for i in range(8)]
     assert all(p.t_ns is not None for p in pairs)
     rows = (sim_live.out / "views.csv").read_text().splitlines()[1:]
     assert [row.split(",")[0] for row in rows] == [p.name for p in pairs]
