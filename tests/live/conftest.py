@@ -12,7 +12,7 @@ from hw.sim.rig import RigConfig
 from inference.live.devices import START_MARGIN_S
 
 SIM = RigConfig(look="cadaver", motion="sweep", speed_mm_s=10.0)
-LONGEST_S = 4.0  # the longest simulated run of the tests
+LONGEST_S = 3.0  # the longest simulated run of the tests (Ctrl-C stops it after about 1 s)
 
 
 @pytest.fixture(scope="session")

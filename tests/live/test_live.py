@@ -106,7 +106,7 @@ def test_ctrl_c_stops_cleanly_and_still_writes_the_report(live_cache, tmp_path):
         "live",
         "--sim",
         "--seconds",
-        "4",
+        "3",
         "--pose",
         "gt",
         "--depth",
@@ -138,7 +138,7 @@ def test_ctrl_c_stops_cleanly_and_still_writes_the_report(live_cache, tmp_path):
     assert process.returncode == 0, stderr
     figures = json.loads((out / "figures.json").read_text(encoding="utf-8"))
     assert figures["state"] == "stopped"
-    assert 0 < figures["frames"]["frames_fused"] < 4 * 25
+    assert 0 < figures["frames"]["frames_fused"] < 3 * 25
     accounting_holds(figures)
     assert figures["chunks"] and (out / figures["chunks"][0]["files"][0]).is_file()
     assert "report:" in stdout and "stopping" in stderr
