@@ -1,14 +1,22 @@
 """Command-line options shared by the test tiers; the grouping of tests for parallel runs
-(`make test` runs two pytest-xdist workers with ``--dist loadgroup``); and a check that no test
-leaves a thread running that would keep the interpreter from exiting."""
+(`make test` runs two pytest-xdist workers with ``--dist loadgroup``); one OpenMP thread per
+process; and a check that no test leaves a thread running that would keep the interpreter from
+exiting."""
 
 from __future__ import annotations
 
+import os
 import threading
 from concurrent.futures.thread import _worker as _pool_worker
 from pathlib import Path
 
 import pytest
+
+# One OpenMP thread per process (torch, Open3D), set before any test module imports them, and
+# inherited by the commands the tests start: with two workers on two cores, each library's
+# pool of two threads spins on a core the other worker needs (run after run at 21:51 and 21:56:
+# the suite took 474 s of CPU and 299 s with one thread, 517 s and 323 s with two).
+os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 TESTS = Path(__file__).resolve().parent
 # Packages whose conftest builds costly session fixtures (rendered calibration views, recorded
