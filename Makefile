@@ -32,8 +32,9 @@ demo: $(STAMP)
 
 # pytest-xdist workers, the tests grouped so that costly fixtures are built once
 # (tests/conftest.py). The whole suite keeps both cores busy with two workers (a third gained
-# nothing: 323 s against 321 s); the fast tests wait on the 40 Hz tracker and the real-time
-# camera for a third of their time, so they take a third worker (121 s -> 102 s, side by side).
+# little, 306 s against 319 s, and loads the real-time tests); the fast tests wait on the 40 Hz
+# tracker and the real-time camera for a third of their time, so they take a third worker
+# (121 s -> 102 s, side by side).
 PYTEST = $(PY) -m pytest -q -n $(1) --dist loadgroup
 
 test: $(STAMP)
