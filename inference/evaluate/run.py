@@ -21,9 +21,9 @@ from typing import Any
 import numpy as np
 import torch
 
+from hw.classes import CLASS_NAMES
 from inference.errors import InferenceDataError, InferenceUsageError
 
-CLASS_NAMES = ("background", "cartilage", "meniscus", "ACL", "other")
 BATCH = 8
 
 
@@ -32,59 +32,6 @@ def _rect_poses(T_world_cam: np.ndarray, R1: np.ndarray) -> np.ndarray:
     T_cam_rect = np.eye(4)
     T_cam_rect[:3, :3] = R1.T
     return T_world_cam @ T_cam_rect
-
-
-def load_depth_pose(path: Path) -> tuple[dict[str, Any], torch.nn.Module, torch.nn.Module]:
-    """The state and the depth and pose nets (eval mode) of a depth-pose checkpoint; an
-    `InferenceDataError` naming the file and the field that does not hold what the nets need."""
-    from inference.train.checkpoint import load_checkpoint
-    from inference.train.depth_pose import DepthPoseConfig, build_nets
-
-    state = load_checkpoint(path, kind="depth-pose")
-    config = DepthPoseConfig.from_dict({**state["config"], "encoder_weights": None})
-    try:
-        rect = state["rectified"]
-        focal_px, baseline_mm = float(rect["K"][0][0]), float(rect["baseline_mm"])
-    except (KeyError, IndexError, TypeError, ValueError) as exc:
-        raise InferenceDataError(
-            f"{path}: field rectified: expected K (3×3) and baseline_mm, got "
-            f"{state.get('rectified')!r:.80}"
-        ) from exc
-    depth_net, pose_net = build_nets(config, focal_px=focal_px, baseline_mm=baseline_mm)
-    _load_weights(path, state, "depth", depth_net)
-    _load_weights(path, state, "pose", pose_net)
-    return state, depth_net.eval(), pose_net.eval()
-
-
-def load_seg(path: Path) -> tuple[dict[str, Any], torch.nn.Module]:
-    """The state and the segmentation net (eval mode) of a seg checkpoint (see
-    `load_depth_pose`)."""
-    from inference.train.checkpoint import load_checkpoint
-    from inference.train.seg import build_seg_net
-
-    state = load_checkpoint(path, kind="seg")
-    net = build_seg_net(state["profile"])
-    _load_weights(path, state, "seg", net)
-    return state, net.eval()
-
-
-def _load_weights(path: Path, state: dict[str, Any], name: str, net: torch.nn.Module) -> None:
-    """``state["models"][name]`` into `net`; an `InferenceDataError` naming the file and the
-    field when it is missing or does not fit the net (weights missing, unknown or misshaped)."""
-    weights = state["models"].get(name)
-    where = f"{path}: field models.{name}"
-    if not isinstance(weights, dict):
-        raise InferenceDataError(f"{where}: missing or not a state dict")
-    try:
-        fit = net.load_state_dict(weights, strict=False)
-    except RuntimeError as exc:  # a weight of another shape
-        lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
-        raise InferenceDataError(f"{where}: does not fit the {state['profile']} {name} net "
-                                 f"({lines[-1] if lines else exc})") from exc  # fmt: skip
-    for what, keys in (("missing", fit.missing_keys), ("unknown", fit.unexpected_keys)):
-        if keys:
-            raise InferenceDataError(f"{where}: does not fit the {state['profile']} {name} net "
-                                     f"({len(keys)} weights {what}, e.g. {keys[0]})")  # fmt: skip
 
 
 def _batches(n: int) -> list[range]:
@@ -251,6 +198,7 @@ def evaluate(
     """Score the checkpoints on every session; writes ``out/figures.json`` and per-session
     folders. `out` must be absent or empty; it is checked first, and made only once the
     checkpoints and every session have been read."""
+    from inference.train.checkpoint import load_depth_pose, load_seg
     from inference.train.run import check_new_run, prepare_new, write_json
 
     if depth_pose_ckpt is None and seg_ckpt is None:

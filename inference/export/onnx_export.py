@@ -89,8 +89,7 @@ def output_paths(out: Path, kinds: Sequence[str]) -> dict[str, Path]:
 
 def nets_of_checkpoint(path: Path, net: str | None = None) -> list[NetExport]:
     """The nets of the checkpoint at `path` (all, or only `net`), with their metadata."""
-    from inference.evaluate.run import load_depth_pose, load_seg
-    from inference.train.checkpoint import load_checkpoint
+    from inference.train.checkpoint import load_checkpoint, load_depth_pose, load_seg
 
     kind = load_checkpoint(path)["kind"]
     kinds = CHECKPOINT_NETS.get(kind)
@@ -158,13 +157,9 @@ def pose_export(
 def seg_export(net: nn.Module, profile: str, training: Mapping[str, Any]) -> NetExport:
     """The segmentation net `net` (RGB → logits) of `profile`, with the class names and
     colours."""
-    from hw.sim.phantom import CLASS_COLOURS_BGR, CLASS_NAMES
+    from hw.classes import class_records
 
-    classes = [
-        {"id": i, "name": name, "colour_bgr": [int(c) for c in CLASS_COLOURS_BGR[i]]}
-        for i, name in enumerate(CLASS_NAMES)
-    ]
-    return NetExport("seg", SegGraph(net), _metadata(profile, training, classes=classes))
+    return NetExport("seg", SegGraph(net), _metadata(profile, training, classes=class_records()))
 
 
 def training_metadata(path: Path, state: Mapping[str, Any]) -> dict[str, Any]:

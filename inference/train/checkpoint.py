@@ -5,7 +5,12 @@ A checkpoint is a dict of tensors, numbers, strings and containers of them (so i
 ``config`` (the run's config as a dict), ``run_id``, ``epoch`` (epochs completed), ``step``,
 ``models`` (name → state dict), ``optimizer``, ``scheduler``, ``rng`` (the CPU torch RNG
 state), ``history`` (per-epoch losses), ``data`` (the sessions and their checksums), ``format``
-(this module's version). Written atomically: a temporary file in the same folder, fsync, rename.
+(this module's version); a depth-pose checkpoint also holds ``rectified`` (the training
+sessions' rectified ``K`` and ``baseline_mm``, and whether training fixed the scale, ``metric``).
+Written atomically: a temporary file in the same folder, fsync, rename.
+
+This module is the one reader of checkpoints: training (``--resume``), `inference.evaluate` and
+`inference.export` all load them here, the nets included (`load_depth_pose`, `load_seg`).
 """
 
 from __future__ import annotations
@@ -94,3 +99,56 @@ def load_checkpoint(
             f"{path}: a checkpoint of profile {state['profile']!r}, not {profile!r}"
         )
     return state
+
+
+def load_depth_pose(path: str | Path) -> tuple[dict[str, Any], torch.nn.Module, torch.nn.Module]:
+    """The state and the depth and pose nets (eval mode) of a depth-pose checkpoint; an
+    `InferenceDataError` naming the file and the field that does not hold what the nets need."""
+    from inference.train.depth_pose import DepthPoseConfig, build_nets
+
+    path = Path(path)
+    state = load_checkpoint(path, kind="depth-pose")
+    config = DepthPoseConfig.from_dict({**state["config"], "encoder_weights": None})
+    try:
+        rect = state["rectified"]
+        focal_px, baseline_mm = float(rect["K"][0][0]), float(rect["baseline_mm"])
+    except (KeyError, IndexError, TypeError, ValueError) as exc:
+        raise InferenceDataError(
+            f"{path}: field rectified: expected K (3×3) and baseline_mm, got "
+            f"{state.get('rectified')!r:.80}"
+        ) from exc
+    depth_net, pose_net = build_nets(config, focal_px=focal_px, baseline_mm=baseline_mm)
+    load_weights(path, state, "depth", depth_net)
+    load_weights(path, state, "pose", pose_net)
+    return state, depth_net.eval(), pose_net.eval()
+
+
+def load_seg(path: str | Path) -> tuple[dict[str, Any], torch.nn.Module]:
+    """The state and the segmentation net (eval mode) of a seg checkpoint (see
+    `load_depth_pose`)."""
+    from inference.train.seg import build_seg_net
+
+    path = Path(path)
+    state = load_checkpoint(path, kind="seg")
+    net = build_seg_net(state["profile"])
+    load_weights(path, state, "seg", net)
+    return state, net.eval()
+
+
+def load_weights(path: Path, state: dict[str, Any], name: str, net: torch.nn.Module) -> None:
+    """``state["models"][name]`` into `net`; an `InferenceDataError` naming the file and the
+    field when it is missing or does not fit the net (weights missing, unknown or misshaped)."""
+    weights = state["models"].get(name)
+    where = f"{path}: field models.{name}"
+    if not isinstance(weights, dict):
+        raise InferenceDataError(f"{where}: missing or not a state dict")
+    try:
+        fit = net.load_state_dict(weights, strict=False)
+    except RuntimeError as exc:  # a weight of another shape
+        lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
+        raise InferenceDataError(f"{where}: does not fit the {state['profile']} {name} net "
+                                 f"({lines[-1] if lines else exc})") from exc  # fmt: skip
+    for what, keys in (("missing", fit.missing_keys), ("unknown", fit.unexpected_keys)):
+        if keys:
+            raise InferenceDataError(f"{where}: does not fit the {state['profile']} {name} net "
+                                     f"({len(keys)} weights {what}, e.g. {keys[0]})")  # fmt: skip

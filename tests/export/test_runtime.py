@@ -12,7 +12,6 @@ import torch
 from onnx import TensorProto, helper
 
 from inference.errors import InferenceUsageError
-from inference.evaluate.run import load_depth_pose
 from inference.export.parity import synthetic_frames
 from inference.runtime.contract import encode_metadata
 from inference.runtime.errors import CalibrationMismatchError, ModelError
@@ -20,6 +19,7 @@ from inference.runtime.frame_nets import FrameNets
 from inference.runtime.inputs import image_batch
 from inference.runtime.models import OnnxNet, check_rig, load_net
 from inference.runtime.sessions import session_options
+from inference.train.checkpoint import load_depth_pose
 from tests.export.conftest import BASELINE_MM, K
 
 

@@ -11,8 +11,8 @@ import torch
 from arthromap.cli import main
 from capture.calib_files import RemapRectifier
 from capture.dataset import Session, StereoPairDataset
-from inference.evaluate.run import load_depth_pose, load_seg
 from inference.runtime.frame_nets import FrameNets
+from inference.train.checkpoint import load_depth_pose, load_seg
 from inference.train.data import to_tensor
 
 
