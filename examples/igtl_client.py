@@ -76,7 +76,7 @@ def save(last: dict[str, pyigtl.MessageBase], folder: Path) -> list[Path]:
 
 
 def save_mesh(message: LabelledPolyDataMessage, path: Path) -> Path:
-    from hw.sim.phantom import CLASS_COLOURS_BGR
+    from hw.classes import CLASS_COLOURS_BGR
     from inference.fusion.ply import write_ply
     from inference.fusion.types import LabelledGeometry
 

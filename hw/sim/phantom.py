@@ -31,18 +31,13 @@ import numpy as np
 import open3d as o3d
 from scipy.spatial.transform import Rotation
 
+from hw.classes import ACL, CARTILAGE, MENISCUS, N_CLASSES, OTHER
 from hw.sim.motion import SweepMotion, look_at, make_pose
 from hw.sim.texture import TriplanarSampler, detail_tile, value_noise
 
 Look = Literal["printed", "cadaver"]
 LOOKS: tuple[Look, ...] = ("printed", "cadaver")
 
-BACKGROUND, CARTILAGE, MENISCUS, ACL, OTHER = 0, 1, 2, 3, 4
-CLASS_NAMES = ("background", "cartilage", "meniscus", "ACL", "other")
-# The paper's label colours, BGR.
-CLASS_COLOURS_BGR = np.array(
-    [[0, 0, 0], [0, 200, 0], [0, 0, 220], [230, 60, 0], [230, 230, 0]], dtype=np.uint8
-)
 
 # The knee sits 250 mm in front of the tracker's field generator, where `SweepMotion` sweeps.
 DEFAULT_T_WORLD_KNEE = make_pose(Rotation.identity(), np.array([0.0, 0.0, -250.0]))
@@ -123,8 +118,10 @@ class Phantom:
         if look not in LOOKS:
             raise ValueError(f"look must be one of {LOOKS}, got {look!r}")
         for part in parts:
-            if not 1 <= part.label < len(CLASS_NAMES):
-                raise ValueError(f"part {part.name!r} has label {part.label}, not in 1..4")
+            if not 1 <= part.label < N_CLASSES:
+                raise ValueError(
+                    f"part {part.name!r} has label {part.label}, not in 1..{N_CLASSES - 1}"
+                )
         self.T_world_phantom = np.eye(4) if T_world_phantom is None else np.array(T_world_phantom)
         self.parts = tuple(p.transformed(self.T_world_phantom) for p in parts)
         self.look: Look = look

@@ -23,8 +23,8 @@ import cv2
 import numpy as np
 import open3d as o3d
 
+from hw.classes import CLASS_COLOURS_BGR, CLASS_NAMES
 from hw.sim.motion import look_at
-from hw.sim.phantom import CLASS_COLOURS_BGR, CLASS_NAMES
 from inference.fusion.errors import FusionUsageError
 from inference.fusion.types import LabelledGeometry
 

@@ -307,7 +307,7 @@ class ViewerOutput:
             self._file_open = True
 
     def _log_classes(self) -> None:
-        from hw.sim.phantom import CLASS_COLOURS_BGR, CLASS_NAMES
+        from hw.classes import CLASS_COLOURS_BGR, CLASS_NAMES
 
         rr = self._rr
         self._class_rgb = np.ascontiguousarray(CLASS_COLOURS_BGR[:, ::-1], np.uint8)

@@ -35,6 +35,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
+from hw.classes import N_CLASSES
 from inference.errors import InferenceDataError
 
 FORMAT = 1
@@ -59,7 +60,6 @@ INPUTS: dict[str, tuple[TensorSpec, ...]] = {
     "pose": (TensorSpec("frames", "float32", (BATCH, 6, SIZE, SIZE)),),
     "seg": (IMAGE,),
 }
-N_CLASSES = 5
 OUTPUTS: dict[str, tuple[TensorSpec, ...]] = {
     "depth": (
         TensorSpec("depth_mm", "float32", (BATCH, 1, SIZE, SIZE)),

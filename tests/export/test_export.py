@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from arthromap.cli import main
-from hw.sim.phantom import CLASS_COLOURS_BGR, CLASS_NAMES
+from hw.classes import CLASS_COLOURS_BGR, CLASS_NAMES
 from inference.errors import InferenceUsageError
 from inference.export.errors import ParityError
 from inference.export.onnx_export import depth_export, export_nets
