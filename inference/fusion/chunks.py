@@ -14,7 +14,9 @@ A frame is skipped, and counted by reason (`inference.fusion.types.SKIP_REASONS`
 no finite pose (``no_pose``), when less than `min_valid_depth` of its pixels have depth in
 (0, depth_max] (``little_depth``), or when its pose is further from the last fused pose than
 `max_step_mm` / `max_step_deg` per `frame_period_ns` of time between them (``pose_jump``;
-the bound grows with the time since, so that a genuine relocation is accepted after a while).
+the bound grows with the time since, so that a genuine relocation is accepted after a while),
+or when its blocks outnumber the volume's capacity (``too_many_blocks``: it would not fit even
+an empty volume; the chunk open at the time stays open).
 A skipped frame is reported with the chunk open at the time, or else with the next one.
 """
 
@@ -124,19 +126,18 @@ class ChunkFuser:
             return []
         assert T_world_cam is not None
         closed = []
-        if self._chunk is not None and self._moved_away(T_world_cam):
+        if self._chunk is not None and self._chunk.frames and self._moved_away(T_world_cam):
             closed.append(self._close("motion"))
         chunk = self._open(prediction)
         start = time.perf_counter()
         blocks = chunk.volume.blocks_for(prediction.depth_mm, frame.K, T_world_cam)
+        if len(blocks) > chunk.volume.capacity:  # would not fit even an empty volume
+            self._skip("too_many_blocks", frame.index)
+            return closed
         if not chunk.volume.has_room(blocks):
-            if not chunk.frames:
-                raise FusionUsageError(f"frame {frame.index} touches {len(blocks)} blocks, more "
-                                       f"than the capacity {chunk.volume.capacity}")  # fmt: skip
             closed.append(self._close("capacity"))
             chunk = self._open(prediction)
             start = time.perf_counter()
-            blocks = chunk.volume.blocks_for(prediction.depth_mm, frame.K, T_world_cam)
         chunk.volume.integrate(blocks, prediction.depth_mm, frame.left, frame.K, T_world_cam,
                                labels=prediction.labels, probs=prediction.probs)  # fmt: skip
         self.integrate_ms.append((time.perf_counter() - start) * 1e3)

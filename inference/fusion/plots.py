@@ -12,7 +12,7 @@ import numpy as np
 
 from inference.fusion.types import SKIP_REASONS
 
-_SKIP_MARKERS = {"no_pose": "x", "little_depth": "v", "pose_jump": "^"}
+_SKIP_MARKERS = {"no_pose": "x", "little_depth": "v", "pose_jump": "^", "too_many_blocks": "s"}
 
 
 def plot_trajectory(

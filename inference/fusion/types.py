@@ -19,9 +19,10 @@ import numpy as np
 
 from inference.fusion.errors import FusionUsageError
 
-SKIP_REASONS = ("no_pose", "little_depth", "pose_jump")
+SKIP_REASONS = ("no_pose", "little_depth", "pose_jump", "too_many_blocks")
 """Why a frame is not fused: no valid pose; too few pixels with valid depth; a pose that jumps
-further from the last fused pose than the motion bound allows."""
+further from the last fused pose than the motion bound allows; more blocks than a whole empty
+volume holds (a wall close to the camera, seen head-on)."""
 
 
 def _check(name: str, array: np.ndarray | None, shape: tuple[int | None, ...],

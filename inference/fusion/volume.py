@@ -27,7 +27,9 @@ the set of voxels whose TSDF the frame moved, less the free space in front of th
 
 Pixel centres: our pixel (u, v) has its centre at (u, v) (OpenCV); Open3D's integrate truncates
 the projected coordinate, so it is handed the intrinsics with the principal point moved by half
-a pixel, and both look up the nearest pixel.
+a pixel, and both look up the nearest pixel. The block selection (`blocks_for`) is given the
+same shifted intrinsics as `integrate` (`_open3d_intrinsics`, the one conversion), so that the
+blocks a frame activates are those Open3D's own pipeline would.
 """
 
 from __future__ import annotations
@@ -163,8 +165,8 @@ class SemanticVolume:
         if not np.any((depth_mm > 0) & (depth_mm <= c.depth_max_mm)):  # Open3D would raise
             return o3d.core.Tensor(np.zeros((0, 3), np.int32))
         return self._grid.compute_unique_block_coordinates(
-            _depth_image(depth_mm), o3d.core.Tensor(np.asarray(K, np.float64)),
-            _extrinsic(T_world_cam), 1.0, c.depth_max_mm, c.trunc_voxels,
+            _depth_image(depth_mm), _open3d_intrinsics(K), _extrinsic(T_world_cam), 1.0,
+            c.depth_max_mm, c.trunc_voxels,
         )  # fmt: skip
 
     def has_room(self, blocks: o3d.core.Tensor) -> bool:

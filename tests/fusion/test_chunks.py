@@ -64,13 +64,30 @@ def test_chunks_close_when_the_volume_is_full():
     assert [c.closed_by for c in chunks] == ["capacity", "capacity", "end"]
 
 
+def test_a_frame_touching_more_blocks_than_the_capacity_is_skipped_and_the_run_goes_on():
+    # a whole frame touches 72 blocks, its top quarter under half of 60: the whole frames are
+    # skipped (before, the first raised FusionUsageError and ended the run); the chunk open
+    # then stays open
+    fuser = ChunkFuser(VolumeConfig(voxel_mm=0.5, capacity_blocks=60),
+                       ChunkPolicy(min_valid_depth=0.1))  # fmt: skip
+    chunks = run(fuser, [shifted(0.1 * i) for i in range(4)], depth_scale=[1, 0.25, 1, 0.25])
+    assert fuser.skipped["too_many_blocks"] == [0, 2]
+    assert [c.frames for c in chunks] == [(1, 3)] and chunks[0].closed_by == "end"
+    assert chunks[0].skipped == {"too_many_blocks": (0, 2)} and fuser.fused == 2
+
+
 def test_frames_are_skipped_by_reason_and_reported_with_their_chunk():
     jump = shifted(50.0)
     poses = [shifted(0), None, shifted(0.1), jump, shifted(0.2), shifted(0.3), shifted(np.nan)]
     depth = [1, 1, 0.1, 1, 1, 1, 1]  # frame 2 has depth in its top tenth only
     fuser = ChunkFuser(COARSE, ChunkPolicy(max_frames=3))
     chunks = run(fuser, poses, depth)
-    assert fuser.skipped == {"no_pose": [1, 6], "little_depth": [2], "pose_jump": [3]}
+    assert fuser.skipped == {
+        "no_pose": [1, 6],
+        "little_depth": [2],
+        "pose_jump": [3],
+        "too_many_blocks": [],
+    }
     assert [c.frames for c in chunks] == [(0, 4, 5)]
     assert chunks[0].skipped == {"no_pose": (1,), "little_depth": (2,), "pose_jump": (3,)}
 

@@ -115,6 +115,47 @@ def test_threads_share_the_blocks_and_give_the_same_evidence(evidence):
     assert one.any() and np.array_equal(one, three)
 
 
+def test_blocks_and_voxels_are_those_of_open3d_s_own_pipeline():
+    # Open3D's builtin block selection and integrate, both given the intrinsics our integrate
+    # gives Open3D (principal point moved by half a pixel): the same blocks, the same voxels
+    # bit for bit. Before, blocks_for selected with the unshifted K: some blocks differed.
+    import open3d as o3d
+
+    from inference.fusion.volume import _open3d_intrinsics
+
+    config = VolumeConfig(voxel_mm=0.25)
+    plain = o3d.t.geometry.VoxelBlockGrid(
+        ("tsdf", "weight", "color"), (o3d.core.float32, o3d.core.uint16, o3d.core.uint16),
+        ((1), (1), (3)), config.voxel_mm, config.block_resolution, config.capacity_blocks,
+        o3d.core.Device("CPU:0"),
+    )  # fmt: skip
+    volume = SemanticVolume(config)
+    truth = ball_truth()
+    for i, T in enumerate(around(BALL_CENTRE, 14.0, 3, spread_deg=30.0)):
+        frame, prediction = view(truth, T, i)
+        fuse(volume, frame, prediction)
+        depth = o3d.t.geometry.Image(o3d.core.Tensor(prediction.depth_mm))
+        colour = o3d.t.geometry.Image(o3d.core.Tensor(frame.left.astype(np.float32)))
+        K, extrinsic = _open3d_intrinsics(frame.K), o3d.core.Tensor(np.linalg.inv(T))
+        blocks = plain.compute_unique_block_coordinates(
+            depth, K, extrinsic, 1.0, config.depth_max_mm, config.trunc_voxels
+        )
+        ours = volume.blocks_for(prediction.depth_mm, frame.K, T).numpy()
+        assert {tuple(k) for k in ours} == {tuple(k) for k in blocks.numpy()}
+        plain.integrate(blocks, depth, colour, K, extrinsic, 1.0, config.depth_max_mm,
+                        config.trunc_voxels)  # fmt: skip
+
+    def voxels(grid):
+        keys = grid.hashmap().key_tensor()
+        active = grid.hashmap().active_buf_indices()
+        order = np.lexsort(keys[active].numpy().T)
+        index = active.numpy()[order]
+        return [grid.attribute(a).numpy()[index] for a in ("tsdf", "weight")]
+
+    for ours, theirs in zip(voxels(volume._grid), voxels(plain), strict=True):
+        assert ours.shape == theirs.shape and np.array_equal(ours, theirs)
+
+
 def test_the_capacity_is_a_hard_bound():
     frame, prediction = next(plane_views([1]))
     volume = SemanticVolume(VolumeConfig(voxel_mm=0.5, capacity_blocks=64))
