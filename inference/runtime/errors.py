@@ -8,7 +8,8 @@ from inference.errors import InferenceDataError
 
 class ModelError(InferenceDataError):
     """The model at `source` (a path, or a label for bytes in memory) is not a usable arthromap
-    model: not a file, not ONNX, the wrong net, other tensors, missing metadata."""
+    model: not a file, not ONNX, the wrong net, other tensors, missing or malformed metadata, a
+    depth model without metric scale where metric depth is needed."""
 
     def __init__(self, source: str, problem: str) -> None:
         super().__init__(f"{source}: {problem}")
@@ -16,5 +17,6 @@ class ModelError(InferenceDataError):
 
 
 class CalibrationMismatchError(ModelError):
-    """A depth model made for another rectified camera: its focal length or baseline differs
-    from the rig's by more than the tolerance (its metric depth would be off by as much)."""
+    """A depth model made for another rectified camera: its focal length, principal point or
+    baseline differs from the rig's by more than the tolerance (its metric depth would be off
+    by as much, or its rays point elsewhere)."""

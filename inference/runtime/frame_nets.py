@@ -20,6 +20,7 @@ import numpy as np
 
 from inference.errors import InferenceUsageError
 from inference.fusion.types import Prediction
+from inference.runtime.errors import ModelError
 from inference.runtime.inputs import image_batch, pair_batch
 from inference.runtime.models import OnnxNet, check_rig, load_net
 
@@ -30,7 +31,9 @@ _RANGE_MARGIN = 1e-6
 class FrameNets:
     """Depth, segmentation and pose for a stream of rectified left frames.
 
-    The constructor takes checked models and does no I/O; `FrameNets.load` opens the files.
+    The constructor takes checked models and does no I/O; `FrameNets.load` opens the files. Its
+    depth feeds fusion, so a depth model without metric scale (``camera.metric`` false) is
+    refused (`ModelError`).
     Each call of the object takes the next frame (RGB uint8 (256, 256, 3), rectified left
     camera) and returns its `Prediction`: `depth_mm` float32 (H, W) z-depth in mm, 0 where the
     model cannot tell (at or beyond the ends of its depth range); `labels` uint8 (H, W); `probs`
@@ -49,6 +52,13 @@ class FrameNets:
         for name, net in (("depth", depth), ("seg", seg), ("pose", pose)):
             if net.kind != name:
                 raise InferenceUsageError(f"{net.source}: a {net.kind} model given as {name}")
+        if not depth.info["camera"]["metric"]:
+            raise ModelError(
+                depth.source,
+                "camera.metric is false: its depth has no metric scale (the training fixed "
+                "none), and fusion needs depth in mm; export a model trained with the stereo "
+                "baseline or the supervised pose",
+            )
         self.depth, self.seg, self.pose = depth, seg, pose
         near, far = depth.info["camera"]["depth_range_mm"]
         self._valid_mm = (near * (1 + _RANGE_MARGIN), far * (1 - _RANGE_MARGIN))

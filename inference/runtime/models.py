@@ -1,7 +1,8 @@
 """Loading an exported model and checking it before use (DESIGN §10): the bytes are ONNX and
 pass `onnx.checker`, the metadata follows `inference.runtime.contract` and names the expected
-net, the session's inputs and outputs have the contract's names, types and shapes, and (for a
-depth model) its camera agrees with the rig's. Every failure is a `ModelError` naming the file.
+net, its values pass `inference.runtime.metadata_values`, the session's inputs and outputs have
+the contract's names, types and shapes, and (for a depth model) its camera agrees with the
+rig's (`check_rig`). Every failure is a `ModelError` naming the file.
 """
 
 from __future__ import annotations
@@ -25,9 +26,10 @@ from inference.runtime.contract import (
     decode_metadata,
 )
 from inference.runtime.errors import CalibrationMismatchError, ModelError
+from inference.runtime.metadata_values import check_values
 from inference.runtime.sessions import create_session
 
-RIG_TOLERANCE = 0.01  # relative: a depth model's focal length and baseline against the rig's
+RIG_TOLERANCE = 0.01  # relative: a depth model's camera against the rig's (`check_rig`)
 _ORT_TYPES = {"float32": "tensor(float)", "uint8": "tensor(uint8)", "int64": "tensor(int64)"}
 
 
@@ -92,6 +94,7 @@ def net_from_bytes(
         raise ModelError(source, f"not a valid ONNX model ({_first_line(exc)})") from exc
     try:
         info = decode_metadata({p.key: p.value for p in model.metadata_props})
+        check_values(info)
     except MetadataError as exc:
         raise ModelError(source, str(exc)) from exc
     if info.net != kind:
@@ -108,25 +111,28 @@ def net_from_bytes(
 def check_rig(
     net: OnnxNet, K: np.ndarray, baseline_mm: float, *, tolerance: float = RIG_TOLERANCE
 ) -> None:
-    """Raise `CalibrationMismatchError` when the depth model's focal length (px) differs from
-    the rig's rectified ``fx`` or ``fy`` (`K`, 3×3), or its baseline from `baseline_mm`, by
-    more than `tolerance` (relative)."""
+    """Raise `CalibrationMismatchError` when the depth model's rectified camera is not the
+    rig's (`K` 3×3 and `baseline_mm`): its focal lengths ``fx``, ``fy`` (px) or baseline (mm)
+    more than `tolerance` apart (relative), or its principal point ``cx``, ``cy`` more than
+    `tolerance` × the rig's ``fx`` pixels apart (the same angle, `tolerance` rad, off the
+    optical axis: 1.2 px at f = 122 px)."""
     if net.kind != "depth":
         raise ValueError(f"{net.source}: only a depth model has a camera, this is {net.kind}")
     camera = net.info["camera"]
+    model_K = np.asarray(camera["K"], dtype=float)
     K = np.asarray(K, dtype=float)
-    pairs = {
-        "focal length fx (px)": (camera["focal_px"], K[0, 0]),
-        "focal length fy (px)": (camera["focal_px"], K[1, 1]),
-        "baseline (mm)": (camera["baseline_mm"], float(baseline_mm)),
-    }
-    for what, (model, rig) in pairs.items():
-        if abs(model - rig) > tolerance * abs(rig):
+    scale = {"focal length fx (px)": (model_K[0, 0], K[0, 0], abs(K[0, 0])),
+             "focal length fy (px)": (model_K[1, 1], K[1, 1], abs(K[1, 1])),
+             "baseline (mm)": (camera["baseline_mm"], float(baseline_mm), abs(baseline_mm)),
+             "principal point cx (px)": (model_K[0, 2], K[0, 2], abs(K[0, 0])),
+             "principal point cy (px)": (model_K[1, 2], K[1, 2], abs(K[0, 0]))}  # fmt: skip
+    for what, (model, rig, reference) in scale.items():
+        if abs(model - rig) > tolerance * reference:
             raise CalibrationMismatchError(
                 net.source,
                 f"made for a camera with {what} {model:.6g}, the rig has {rig:.6g} "
-                f"({abs(model - rig) / abs(rig):.2%} apart, more than {tolerance:.0%}); "
-                "export a model trained for this rig",
+                f"({abs(model - rig) / reference:.2%} of {reference:.6g} apart, more than "
+                f"{tolerance:.0%}); export a model trained for this rig",
             )
 
 

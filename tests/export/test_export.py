@@ -193,7 +193,8 @@ def test_a_failed_parity_check_writes_nothing(tmp_path) -> None:
     net = _EagerOnlyOffset(
         fresh.encoder, fresh.decoder, focal_px=float(K[0, 0]), baseline_mm=BASELINE_MM
     )
-    export = depth_export(net, "realtime", {"run_id": None}, K=K.tolist(), metric=True)
+    training = {"run_id": RUN_ID, "epoch": 0, "step": 0, "data": []}
+    export = depth_export(net, "realtime", training, K=K.tolist(), metric=True)
     out = tmp_path / "m_depth.onnx"
     with pytest.raises(ParityError, match="does not match torch") as caught:
         export_nets([export], {"depth": out}, frames=synthetic_frames(1))

@@ -13,7 +13,6 @@ from onnx import TensorProto, helper
 
 from inference.errors import InferenceUsageError
 from inference.export.parity import synthetic_frames
-from inference.runtime.contract import encode_metadata
 from inference.runtime.errors import CalibrationMismatchError, ModelError
 from inference.runtime.frame_nets import FrameNets
 from inference.runtime.inputs import image_batch
@@ -83,8 +82,10 @@ def test_refuses_missing_metadata(exported, tmp_path, drop, message) -> None:
     assert str(bad) in str(caught.value)
 
 
-def identity_depth_model(path: Path, input_name: str, size: int, batch: str | int) -> Path:
-    """A graph with the depth model's metadata but tensors of its own choosing."""
+def identity_depth_model(
+    path: Path, input_name: str, size: int, batch: str | int, like: Path
+) -> Path:
+    """A graph with the metadata of the depth model `like` but tensors of its own choosing."""
     shape = [batch, 3, size, size]
     nodes = [
         helper.make_node("ReduceMean", [input_name], ["depth_mm"], axes=[1], keepdims=1),
@@ -99,9 +100,8 @@ def identity_depth_model(path: Path, input_name: str, size: int, batch: str | in
     graph = helper.make_graph(nodes, "fake", inputs, outputs)
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
     model.ir_version = 8
-    camera = {"focal_px": 1.0, "baseline_mm": 1.0, "depth_range_mm": [1, 2]}
-    values = {k: {} for k in ("profile", "input", "outputs", "training", "export")}
-    helper.set_model_props(model, encode_metadata({**values, "net": "depth", "camera": camera}))
+    props = {p.key: p.value for p in onnx.load(str(like)).metadata_props}
+    helper.set_model_props(model, props)
     onnx.save(model, str(path))
     return path
 
@@ -115,15 +115,15 @@ def identity_depth_model(path: Path, input_name: str, size: int, batch: str | in
     ],
     ids=["name", "size", "fixed batch"],
 )
-def test_refuses_other_tensors(tmp_path, input_name, size, batch, message) -> None:
-    path = identity_depth_model(tmp_path / "fake.onnx", input_name, size, batch)
+def test_refuses_other_tensors(exported, tmp_path, input_name, size, batch, message) -> None:
+    path = identity_depth_model(tmp_path / "fake.onnx", input_name, size, batch, exported.depth)
     with pytest.raises(ModelError, match=message) as caught:
         load_net(path, "depth", threads=1)
     assert str(path) in str(caught.value)
 
 
-def test_the_contract_accepts_the_fake_with_the_right_tensors(tmp_path) -> None:
-    path = identity_depth_model(tmp_path / "fake.onnx", "image", 256, "N")
+def test_the_contract_accepts_the_fake_with_the_right_tensors(exported, tmp_path) -> None:
+    path = identity_depth_model(tmp_path / "fake.onnx", "image", 256, "N", exported.depth)
     assert load_net(path, "depth", threads=1).kind == "depth"
 
 
