@@ -163,16 +163,24 @@ def seg_export(net: nn.Module, profile: str, training: Mapping[str, Any]) -> Net
 
 
 def training_metadata(path: Path, state: Mapping[str, Any]) -> dict[str, Any]:
-    """What the models say of their training: the checkpoint, run id, epoch, step, config and
-    the sessions trained on with their checksums."""
+    """What the models say of their training, with no path of the machine that trained them:
+    the checkpoint's file name (``best.pt``, ``checkpoint.pt``), run id, epoch, step, config
+    (a file it names, ``encoder_weights``, by its name only) and the sessions trained on by
+    name and checksum (`inference.train.run.session_digest`)."""
+    config = dict(state["config"])
+    if config.get("encoder_weights"):
+        config["encoder_weights"] = Path(str(config["encoder_weights"])).name
     return {
-        "checkpoint": str(path),
+        "checkpoint": path.name,
         "kind": state["kind"],
         "run_id": state["run_id"],
         "epoch": int(state["epoch"]),
         "step": int(state["step"]),
-        "config": dict(state["config"]),
-        "data": [dict(d) for d in state["data"]],
+        "config": config,
+        "data": [
+            {"name": str(d.get("name") or Path(str(d["path"])).name), "sha256": str(d["sha256"])}
+            for d in state["data"]
+        ],
     }
 
 

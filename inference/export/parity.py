@@ -67,9 +67,11 @@ def synthetic_frames(count: int = DEFAULT_FRAMES, seed: int = 0) -> ParityFrames
 
 def session_frames(path: Path, count: int = DEFAULT_FRAMES, stride: int = 1) -> ParityFrames:
     """`count` pairs `stride` frames apart, evenly spread over the recorded session `path`,
-    rectified to 256×256 (RGB)."""
+    rectified to 256×256 (RGB); their `source` names the session by its name and checksum
+    (`inference.train.run.session_digest`), not by its path."""
     from capture.dataset import StereoPairDataset
     from capture.errors import CaptureError
+    from inference.train.run import session_digest
 
     try:
         pairs = StereoPairDataset([path], stride=stride)
@@ -79,10 +81,12 @@ def session_frames(path: Path, count: int = DEFAULT_FRAMES, stride: int = 1) -> 
         samples = [pairs[int(i)] for i in picks]
     except CaptureError as exc:
         raise InferenceDataError(f"{path}: cannot read parity frames ({exc})") from exc
+    digest = session_digest(Path(path))
     return ParityFrames(
         np.stack([s.left_t[..., ::-1] for s in samples]),
         np.stack([s.left_t1[..., ::-1] for s in samples]),
-        f"session {path} (frames {', '.join(str(s.index_t) for s in samples)}, stride {stride})",
+        f"session {digest['name']} (sha256 {digest['sha256']}, frames "
+        f"{', '.join(str(s.index_t) for s in samples)}, stride {stride})",
     )
 
 

@@ -23,6 +23,7 @@ from inference.nets.profiles import build_depth_net
 from inference.runtime.sessions import create_session
 from inference.train.checkpoint import save_checkpoint
 from tests.export.conftest import BASELINE_MM, DATA, RUN_ID, K, checkpoint_state
+from tests.inference.machine_paths import machine_paths
 
 
 def metadata(path: Path) -> dict:
@@ -82,7 +83,7 @@ def test_metadata_says_what_the_models_are_and_where_they_came_from(exported) ->
     assert [c["name"] for c in seg["classes"]] == list(CLASS_NAMES)
     assert [c["colour_bgr"] for c in seg["classes"]] == CLASS_COLOURS_BGR.tolist()
     for m in (depth, pose, seg):
-        assert m["training"]["run_id"] == RUN_ID and m["training"]["data"] == DATA
+        assert m["training"]["run_id"] == RUN_ID
         assert {"torch", "onnx", "onnxruntime", "arthromap"} <= set(m["export"]["versions"])
         assert m["export"]["opset"] == 17
         assert m["export"]["parity"]["frames"].startswith("synthetic")
@@ -90,6 +91,18 @@ def test_metadata_says_what_the_models_are_and_where_they_came_from(exported) ->
         depth["export"]["parity"]["depth_mm_max_abs"]
         == exported.figures["depth"]["depth_mm_max_abs"]
     )
+
+
+def test_metadata_names_runs_and_sessions_by_id_and_checksum_not_by_path(exported) -> None:
+    """Issue 21, item 16: the checkpoint's and the sessions' absolute paths stayed in the
+    models; they name the checkpoint file, the run id and each session's name and digest."""
+    sessions = [{"name": d["name"], "sha256": d["sha256"]} for d in DATA]
+    for kind in ("depth", "pose", "seg"):
+        m = metadata(getattr(exported, kind))
+        assert machine_paths(m) == [], kind
+        assert m["training"]["data"] == sessions
+        assert m["training"]["checkpoint"] in (exported.depth_pose_ckpt.name,
+                                               exported.seg_ckpt.name)  # fmt: skip
 
 
 def run_failing(argv: list[str], capsys) -> str:

@@ -16,6 +16,7 @@ from capture.calib_files import RemapRectifier
 from capture.dataset import Session, StereoPairDataset
 from inference.evaluate.metrics import DepthAccumulator, SegAccumulator
 from inference.runtime.frame_nets import FrameNets
+from tests.inference.machine_paths import machine_paths, model_metadata
 
 MODELS = Path(__file__).resolve().parents[2] / "models"
 NETS = ("depth", "pose", "seg")
@@ -45,8 +46,8 @@ def held_out(cadaver_sessions):
     rectifier = RemapRectifier(session.calibration())
     nets = FrameNets.load(*(MODELS / f"realtime_{n}.onnx" for n in ("depth", "seg", "pose")),
                           threads=1, K=rectifier.K, baseline_mm=rectifier.baseline_mm)  # fmt: skip
-    stride = card("pose")["training"]["stride_frames"]
-    return nets, StereoPairDataset([session], stride=stride, with_gt=True)
+    assert nets.pose_stride_frames == card("pose")["training"]["stride_frames"]
+    return nets, StereoPairDataset([session], stride=nets.pose_stride_frames, with_gt=True)
 
 
 def test_each_model_is_small_and_comes_from_the_run_its_card_names(held_out):
@@ -81,3 +82,13 @@ def test_held_out_figures_match_the_cards(held_out):
     assert seg.result()["pixel_accuracy"] >= seg_card["pixel_accuracy"] - ACCURACY_MARGIN
     rmse = float(np.sqrt(np.mean(np.square(translation_errors))))
     assert rmse <= pose_card["rpe_rmse_mm"] + TRANSLATION_MARGIN_MM
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="issue 21 item 16: the shipped models were exported before the exporter stopped "
+    "writing machine paths; re-exporting them makes this pass (then drop this mark)",
+)
+def test_shipped_metadata_names_no_machine_paths():
+    found = {net: machine_paths(model_metadata(MODELS / f"realtime_{net}.onnx")) for net in NETS}
+    assert found == {net: [] for net in NETS}
