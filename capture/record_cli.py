@@ -76,6 +76,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     record.add_argument("--calib", type=Path, required=True, help="calibration folder to use")
     record.add_argument("--out", type=Path, required=True, help="new session folder")
     record.add_argument("--no-fsync", action="store_true", help="skip fsync (not power-safe)")
+    record.add_argument("--no-truth", action="store_true",
+                        help="--sim: keep no ground truth (no gt/, no rig config in the "
+                        "manifest): the session a real rig records")  # fmt: skip
     record.set_defaults(handler=run_record)
 
     dataset = command_group(subparsers, "dataset", "check, summarise, repair recorded sessions")
@@ -198,6 +201,8 @@ def run_record(
 
     try:
         overrides = sim_motion_overrides(args)
+        if args.no_truth and args.config is not None:
+            raise OptionError("--no-truth: only with --sim (a real rig records no truth)")
         if args.seconds is not None and not (math.isfinite(args.seconds) and args.seconds > 0):
             raise OptionError(f"--seconds {args.seconds!r}: must be a number > 0")
     except OptionError as exc:
@@ -251,7 +256,7 @@ def _record(
                                 realtime=args.pace == "realtime", **overrides)  # fmt: skip
     return record_simulated(args.out, args.calib, rig_config=rig_config,
                             recorder_config=recorder_config, make_rig=make_rig or SimulatedRig,
-                            stop=stop, status=sys.stderr)  # fmt: skip
+                            stop=stop, status=sys.stderr, truth=not args.no_truth)  # fmt: skip
 
 
 def _check(args: argparse.Namespace) -> int:

@@ -5,6 +5,13 @@ bounds of its motion options.
 Its own module because the simulated rig brings the knee phantom, the ray caster and Open3D:
 a recording from real devices (`capture.rig_record`) never imports it.
 
+Truth. A simulated session keeps the ground truth of every frame (gt/: depth, labels, the true
+pose) and the rig's config, seed and look included, in the manifest (``devices.simulated_rig``,
+from which the knee phantom is rebuilt to score maps). With ``truth=False`` (``record --sim
+--no-truth``) it keeps neither: the session is laid out as a recording of real devices is
+(``record --config``), with the tracker and a camera entry only, so that every reader treats it
+as one.
+
 Order: the calibration is read, the recorder opened (it checks that the session folder is new
 and creates it), and only then is the rig powered up; the camera starts once the tracker has
 delivered its first sample (see `capture.rig_record`).
@@ -92,10 +99,12 @@ def record_simulated(
     status: TextIO | None = sys.stderr,
     status_every_s: float = 1.0,
     first_sample_timeout_s: float = 10.0,
+    truth: bool = True,
 ) -> Manifest:
     """Record `rig_config.n_frames` camera frames of the simulated rig into `out` (fewer when
     `stop` says a signal asked to stop: the manifest then says so); the camera starts once the
-    tracker has delivered its first sample (within `first_sample_timeout_s`)."""
+    tracker has delivered its first sample (within `first_sample_timeout_s`). `truth`: keep the
+    ground truth and the rig's config (see the module docstring)."""
     if rig_config.n_frames is None:
         raise SessionFormatError("record_simulated: rig_config.n_frames must be set")
     calibration = load_calibration(calibration_dir)
@@ -111,8 +120,7 @@ def record_simulated(
     )
     recorder = SessionRecorder(
         out, calibration.T_sensor_cam, config=recorder_config, calibration_dir=calibration_dir,
-        devices={"simulated_rig": rig_config.as_dict(), "tracker": {"driver": "hw.ndi.tracker",
-                 "sensor_handle": rig.sensor_handle}, "camera": {"source": "hw.endoscope.sim"}},
+        devices=_devices(rig_config, rig.sensor_handle, truth),
         settings={"sync": {"offset_ns": calibration.time_offset_ns,
                            "max_wait_ns": synchronizer.max_wait_ns,
                            "max_gap_ns": synchronizer.max_gap_ns}},
@@ -122,14 +130,24 @@ def record_simulated(
         with rig.open(camera=False):
             stopped = record_loop(
                 Tracker(rig.tracker_path), synchronizer, recorder, start_camera=rig.start_camera,
-                truth=_sim_truth, stop=stop, status=status, status_every_s=status_every_s,
-                first_sample_timeout_s=first_sample_timeout_s,
+                truth=_sim_truth if truth else None, stop=stop, status=status,
+                status_every_s=status_every_s, first_sample_timeout_s=first_sample_timeout_s,
                 tracker_name="the simulated tracker",
             )  # fmt: skip
         manifest = recorder.close(stopped_by=stopped)
     if status is not None:
         print(format_status(recorder.status()), file=status, flush=True)
     return manifest
+
+
+def _devices(rig_config: RigConfig, sensor_handle: int, truth: bool) -> dict[str, Any]:
+    """The manifest's ``devices``: the tracker and the camera, and with `truth` the rig's
+    config (its knee's look and seed: the truth maps are scored against)."""
+    devices: dict[str, Any] = {
+        "tracker": {"driver": "hw.ndi.tracker", "sensor_handle": sensor_handle},
+        "camera": {"source": "hw.endoscope.sim"},
+    }
+    return {"simulated_rig": rig_config.as_dict(), **devices} if truth else devices
 
 
 def _sim_truth(camera: StereoSource, frame: StereoFrame) -> GroundTruth | None:

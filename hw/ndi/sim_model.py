@@ -75,6 +75,8 @@ class SimTool:
     `motion` gives `T_world_sensor`. `has_srom=False` makes PINIT answer ERROR13 until a tool
     definition is written with PVWR. `behind` (a tool index) models a dual-5DOF splitter
     channel: the handle appears only after that tool's handle is initialised.
+    `missing_s`: windows (start, end) of motion time in seconds during which the tool is out of
+    the field, reported MISSING (on top of `missing_probability`).
     """
 
     motion: Motion
@@ -84,6 +86,7 @@ class SimTool:
     has_srom: bool = True
     behind: int | None = None
     missing_probability: float = 0.0
+    missing_s: tuple[tuple[float, float], ...] = ()
 
 
 def default_tools(count: int) -> tuple[SimTool, ...]:
@@ -231,7 +234,9 @@ class AuroraModel:
         port_status = PortStatus.OCCUPIED | PortStatus.INITIALISED | PortStatus.ENABLED
         if not self.config.volume.contains(T_true[:3, 3]):
             port_status |= PortStatus.OUT_OF_VOLUME
-        if rng.random() < tool.missing_probability:
+        t_s = (t_ns - self.epoch_ns) / 1e9
+        out_of_field = any(start <= t_s < end for start, end in tool.missing_s)
+        if rng.random() < tool.missing_probability or out_of_field:
             record = HandleRecord(handle, HandleStatus.MISSING, port_status=int(port_status),
                                   frame=frame)  # fmt: skip
             return FrameTruth(handle, frame, t_ns, T_true, record)

@@ -103,8 +103,9 @@ class RigConfig:
 
     Tracker: `tracker_latency_ns` (the pose in a frame is that many ns older than the frame);
     Aurora-like noise `position_noise_mm` (RMS 3D) and `rotation_noise_deg` (RMS angle), 0 for
-    exact poses; `sensor_missing_probability` per frame; `extra_tools` more tools sweeping
-    through the field (`hw.ndi.sim_model.default_tools`); `tracker_faults` as
+    exact poses; `sensor_missing_probability` per frame; `sensor_missing_s` (start, end) pairs
+    of trajectory seconds with the sensor out of the field (empty: none); `extra_tools` more
+    tools sweeping through the field (`hw.ndi.sim_model.default_tools`); `tracker_faults` as
     `FaultRates.parse` reads them (``"crc=0.01,split=0.05"``; empty: none); `tracker_process`
     runs the simulated Aurora in a child process (see the module docstring).
     """
@@ -137,6 +138,7 @@ class RigConfig:
     position_noise_mm: float = 0.5
     rotation_noise_deg: float = 0.3
     sensor_missing_probability: float = 0.0
+    sensor_missing_s: tuple[float, ...] = ()
     extra_tools: int = 0
     tracker_faults: str = ""
     tracker_process: bool = False
@@ -167,6 +169,10 @@ class RigConfig:
         check("rotation_noise_deg", self.rotation_noise_deg >= 0, ">= 0")
         check("sensor_missing_probability", 0 <= self.sensor_missing_probability < 1,
               "in [0, 1)")  # fmt: skip
+        windows = self.sensor_missing_s
+        check("sensor_missing_s", len(windows) % 2 == 0 and all(
+            a < b for a, b in zip(windows[::2], windows[1::2], strict=False)),
+            "(start, end) pairs of seconds, start < end")  # fmt: skip
         check("extra_tools", self.extra_tools >= 0, ">= 0")
         try:
             FaultRates.parse(self.tracker_faults)
@@ -381,6 +387,9 @@ class SimulatedRig:
             motion=SensorMotion(trajectory, truth.T_sensor_cam, latency),
             serial="3AC00001",
             missing_probability=config.sensor_missing_probability,
+            missing_s=tuple(
+                zip(config.sensor_missing_s[::2], config.sensor_missing_s[1::2], strict=True)
+            ),
         )
         others = [
             dataclasses.replace(tool, motion=SensorMotion(tool.motion, np.eye(4), latency))

@@ -25,11 +25,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )  # fmt: skip
     fuse.add_argument("sessions", nargs="+", type=Path, metavar="SESSION")
     fuse.add_argument("--out", type=Path, required=True, help="output folder (new or empty)")
-    fuse.add_argument("--pose", choices=sorted(POSE_SOURCES), default="gt",
-                      help="camera poses: gt (simulated truth) or tracker (recorded); "
-                      "default gt")  # fmt: skip
-    fuse.add_argument("--depth", choices=sorted(DEPTH_SOURCES), default="gt",
-                      help="depth and labels: gt (simulated truth); default gt")  # fmt: skip
+    fuse.add_argument("--pose", choices=sorted(POSE_SOURCES), default="tracker",
+                      help="camera poses: tracker (recorded; default), network (the pose net "
+                      "chained at its stride), hybrid (tracker, gaps bridged by the pose net) "
+                      "or gt (simulated truth)")  # fmt: skip
+    fuse.add_argument("--depth", choices=sorted(DEPTH_SOURCES), default="network",
+                      help="depth and labels: network (the depth and segmentation nets; "
+                      "default) or gt (simulated truth)")  # fmt: skip
+    fuse.add_argument("--models", type=Path, default=None, metavar="DIR",
+                      help="the networks: one *_depth.onnx, *_seg.onnx and *_pose.onnx; "
+                      "default the shipped models/")  # fmt: skip
+    fuse.add_argument("--bridge-frames", type=number(int, least=0), default=25, metavar="N",
+                      help="--pose hybrid: the longest tracking gap bridged by the pose net, "
+                      "frames; default 25 (1 s)")  # fmt: skip
     fuse.add_argument("--chunk", type=number(int, least=1), default=100, metavar="N",
                       help="frames a chunk (the paper: 70–200); default 100")  # fmt: skip
     fuse.add_argument("--voxel-mm", type=number(float, above=0), default=0.25, metavar="V",
@@ -65,20 +73,22 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run_fuse(args: argparse.Namespace) -> int:
     from capture.errors import CaptureError
+    from inference.errors import InferenceError
     from inference.fusion.chunks import ChunkPolicy
-    from inference.fusion.errors import FusionError
     from inference.fusion.offline import FuseConfig, fuse_sessions
     from inference.fusion.volume import VolumeConfig
 
     threads = args.threads or max(1, (os.cpu_count() or 1) // args.jobs)
     try:
         config = FuseConfig(pose=args.pose, depth=args.depth,
+                            models=None if args.models is None else str(args.models),
+                            bridge_frames=args.bridge_frames,
                             volume=VolumeConfig(voxel_mm=args.voxel_mm, threads=threads),
                             policy=ChunkPolicy(max_frames=args.chunk), colour=args.colour,
                             evaluate=not args.no_eval, threads=threads)  # fmt: skip
         summary = fuse_sessions(args.sessions, args.out, config, jobs=args.jobs,
                                 force=args.force, progress_to=sys.stderr)  # fmt: skip
-    except (FusionError, CaptureError) as exc:
+    except (InferenceError, CaptureError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
     failed = 0
@@ -90,11 +100,35 @@ def run_fuse(args: argparse.Namespace) -> int:
         skipped = ", ".join(f"{n} {r}" for r, n in figures["skipped"].items() if n) or "none"
         line = (f"{figures['session']}: {len(figures['chunks'])} chunks, {figures['fused']}/"
                 f"{figures['frames']} frames fused (skipped: {skipped})")  # fmt: skip
-        overall = (figures.get("evaluation") or {}).get("overall")
-        if overall:
-            line += (
-                f"; Chamfer {overall['chamfer_mm']:.3f} mm, F@0.5 mm "
-                f"{overall['fscore']['0.5']:.3f}, labels {overall['label_accuracy']:.3f}"
-            )
         print(f"{line} → {figures['out']}")
+        for extra in _figure_lines(figures):
+            print(f"  {extra}")
     return 1 if failed else 0
+
+
+def _figure_lines(figures: dict) -> list[str]:
+    """The figures worth a line under a session's: bridged frames, stereo agreement,
+    trajectory error (with no motion's beside it) and map scores, those it has."""
+    lines = []
+    if figures.get("bridged"):
+        lines.append(f"bridged by the pose net: {figures['bridged']} frames")
+    agreement = figures.get("stereo_agreement") or {}
+    if agreement.get("abs_rel") is not None:
+        line = (f"stereo agreement: abs-rel {agreement['abs_rel']:.3f} against SGBM on "
+                f"{agreement['share']:.1%} of pixels")  # fmt: skip
+        if "test_vs_truth_abs_rel" in agreement:
+            line += (f" (against truth there: depth {agreement['test_vs_truth_abs_rel']:.3f}, "
+                     f"SGBM {agreement['sgbm_vs_truth_abs_rel']:.3f})")  # fmt: skip
+        lines.append(line)
+    error = figures.get("trajectory_error") or {}
+    if "ate_mm" in error:
+        lines.append(f"ATE per {error['chunk_frames']} frames: {error['ate_mm']:.3f} mm "
+                     f"(no motion: {error['no_motion_ate_mm']:.3f} mm), drift "
+                     f"{error['drift_mm']:.3f} mm")  # fmt: skip
+    overall = (figures.get("evaluation") or {}).get("overall")
+    if overall:
+        lines.append(
+            f"map: Chamfer {overall['chamfer_mm']:.3f} mm, F@0.5 mm "
+            f"{overall['fscore']['0.5']:.3f}, labels {overall['label_accuracy']:.3f}"
+        )
+    return lines

@@ -18,6 +18,15 @@ the nearest point of the true surface (which removes what the remap to the recti
 costs the depth maps), then thinned to one sample per cell of `spacing_mm`, so that surface
 seen by many frames does not weigh more. The map side is every vertex of the map, against the
 whole true surface.
+
+**Overall** scores of a run (`overall_scores`, offline and live alike) pool the chunk maps'
+scores: accuracy, precision and label accuracy over all the chunks' vertices, completeness and
+recall over all their truth samples, each chunk's truth samples against that chunk's own map.
+Not one score of the chunks' meshes concatenated: overlapping chunks would then fill each
+other's holes (a truth sample near any chunk counts as covered) and the truth samples that
+several chunks saw would count once; pooled, the overall figures are exactly the vertex- and
+sample-weighted means of the chunk scores, and a run can score each chunk as it closes and
+keep no mesh (live memory stays flat).
 """
 
 from __future__ import annotations
@@ -161,6 +170,14 @@ def score_map(mesh: LabelledGeometry, truth: TruthSurface, seen: np.ndarray,
         label_accuracy=float(np.mean(mesh.labels == true_labels)),
         vertices=len(mesh), truth_samples=len(seen),
     )  # fmt: skip
+
+
+def overall_scores(chunk_scores: Sequence[MapScores]) -> MapScores | None:
+    """The overall scores of a run's chunk maps (see the module docstring); None for none."""
+    pooled = PooledScores()
+    for scores in chunk_scores:
+        pooled.add(scores)
+    return pooled.result()
 
 
 class PooledScores:

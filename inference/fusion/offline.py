@@ -7,8 +7,11 @@ Output, per session, in ``<out>/<session folder name>/``::
     chunk_NNN_mesh.ply     the chunk's labelled mesh (inference.fusion.ply)
     chunk_NNN_points.ply   the same surface as a labelled point cloud
     chunk_NNN.png          the mesh from a few viewpoints (inference.fusion.render)
-    trajectory.png         camera centres by chunk, skipped frames by reason
-    figures.json           counts, timings, memory and (simulated sessions) map scores
+    trajectory.png         camera centres by chunk, skipped frames by reason, bridged frames
+    stereo_agreement.png   the fused depth against classical stereo (inference.fusion.
+                           stereo_agreement): the figure a session without truth has
+    figures.json           counts, timings, memory, stereo agreement, and for simulated
+                           sessions with truth the map scores and the trajectory error
 
 and ``<out>/figures.json`` with every session's figures. The frames of a session are read in
 order; the session's own poses are the *raw* left camera's, the maps are fused in the
@@ -19,6 +22,17 @@ knee phantom of the recorded look and seed) and its true poses.
 
 Sessions run in parallel processes (``jobs``); every check that can fail before the work
 (sessions readable, the sources' inputs present, the output folder) is made first.
+
+Within a session, inference and fusion overlap as in the live pipeline: a thread reads,
+rectifies and runs the depth and pose sources (the networks: onnxruntime releases the
+interpreter lock), and hands the posed frames through a bounded queue (`FuseConfig.queue_frames`)
+to the fusion, which runs in the calling thread (Open3D's integrate, the evidence update, the
+chunk files). A failure on either side stops the other and is raised; every frame that reached
+the fusion is accounted for (fused, or skipped by reason).
+
+Trajectory error: with true poses, and poses that are not the truth, the poses used (every frame
+with one, skipped or not) are scored per 100 frames (`inference.evaluate.trajectory.
+chunked_ate`), beside the same figure for no motion at all (every frame at the first pose).
 """
 
 from __future__ import annotations
@@ -28,6 +42,7 @@ import json
 import multiprocessing
 import queue
 import resource
+import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -47,15 +62,23 @@ from inference.fusion.run_record import (
     timing_stats,
     write_chunk,
 )
-from inference.fusion.sources import DEPTH_SOURCES, POSE_SOURCES
+from inference.fusion.sources import (
+    DEFAULT_BRIDGE_FRAMES,
+    DEPTH_SOURCES,
+    POSE_SOURCES,
+    Context,
+    Posed,
+)
 from inference.fusion.types import ChunkMap, RectifiedFrame
 from inference.fusion.volume import VolumeConfig
 
 COLOURS = ("class", "image")
 FIGURES_JSON = "figures.json"
 TRAJECTORY_PNG = "trajectory.png"
+STEREO_PNG = "stereo_agreement.png"
 # What a run writes into a session's output folder: the only files --force replaces.
-OUTPUT_PATTERNS = (*CHUNK_PATTERNS, TRAJECTORY_PNG, FIGURES_JSON)
+OUTPUT_PATTERNS = (*CHUNK_PATTERNS, TRAJECTORY_PNG, STEREO_PNG, FIGURES_JSON)
+ATE_CHUNK_FRAMES = 100
 
 Progress = Callable[[int], None]
 
@@ -63,18 +86,25 @@ Progress = Callable[[int], None]
 @dataclass(frozen=True)
 class FuseConfig:
     """One run: the `pose` and `depth` sources (names in `POSE_SOURCES`, `DEPTH_SOURCES`), the
-    volume and the chunking, the PLY and picture `colour` ("class" or "image"), whether to
-    `evaluate` simulated sessions, Open3D/OpenCV `threads` per session and `view_px`, the
-    size of each rendered view."""
+    `models` folder of the networks (None: the shipped `models/`) and `bridge_frames` (the
+    longest tracking gap ``hybrid`` bridges), the volume and the chunking, the PLY and picture
+    `colour` ("class" or "image"), whether to `evaluate` simulated sessions, Open3D, OpenCV and
+    onnxruntime `threads` per session, `view_px` (the size of each rendered view),
+    `stereo_every` (the stereo agreement compares every n-th frame) and `queue_frames` (the
+    frames posed ahead of the fusion)."""
 
-    pose: str = "gt"
-    depth: str = "gt"
+    pose: str = "tracker"
+    depth: str = "network"
+    models: str | None = None
+    bridge_frames: int = DEFAULT_BRIDGE_FRAMES
     volume: VolumeConfig = field(default_factory=VolumeConfig)
     policy: ChunkPolicy = field(default_factory=ChunkPolicy)
     colour: str = "class"
     evaluate: bool = True
     threads: int = 1
     view_px: int = 320
+    stereo_every: int = 5
+    queue_frames: int = 8
 
     def __post_init__(self) -> None:
         for name, choices in (("pose", POSE_SOURCES), ("depth", DEPTH_SOURCES),
@@ -85,6 +115,15 @@ class FuseConfig:
         if self.threads < 1 or self.view_px < 16:
             raise FusionUsageError(f"FuseConfig needs threads >= 1 and view_px >= 16, got "
                                    f"{self.threads} and {self.view_px}")  # fmt: skip
+        for name in ("bridge_frames", "stereo_every", "queue_frames"):
+            least = 0 if name == "bridge_frames" else 1
+            if getattr(self, name) < least:
+                raise FusionUsageError(f"FuseConfig.{name} must be >= {least}, got "
+                                       f"{getattr(self, name)}")  # fmt: skip
+
+    @property
+    def needs_nets(self) -> bool:
+        return DEPTH_SOURCES[self.depth].needs_nets or POSE_SOURCES[self.pose].needs_nets
 
     def as_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -158,6 +197,7 @@ def fuse_session(path: str | Path, out_dir: str | Path, config: FuseConfig,
     from capture.calib_files import RemapRectifier
     from inference.fusion.chunks import ChunkFuser
     from inference.fusion.plots import plot_trajectory
+    from inference.fusion.stereo_agreement import StereoAgreement
 
     o3d.utility.set_max_threads(config.threads)
     cv2.setNumThreads(config.threads)
@@ -165,13 +205,22 @@ def fuse_session(path: str | Path, out_dir: str | Path, config: FuseConfig,
     path, out_dir = Path(path), Path(out_dir)
     session = open_session(path, config)
     rectifier = RemapRectifier(session.calibration())
+    context = Context(_nets(config, rectifier), config.bridge_frames)
+    depth_source = DEPTH_SOURCES[config.depth](context)
+    pose_source = POSE_SOURCES[config.pose](context)
+    agreement = StereoAgreement(config.stereo_every)
     out_dir.mkdir(parents=True, exist_ok=True)
-    depth_source, pose_source = DEPTH_SOURCES[config.depth](), POSE_SOURCES[config.pose]()
     fuser = ChunkFuser(config.volume, config.policy)
     record = RunRecord()
-    for frame in rectified_frames(session, rectifier):
-        prediction = depth_source.predict(frame)
-        T_world_cam = pose_source.pose(frame, prediction)
+
+    def posed_frames() -> Iterator[Posed]:
+        for frame in rectified_frames(session, rectifier):
+            prediction = depth_source.predict(frame)
+            agreement.add(frame, prediction)
+            yield from pose_source.push(frame, prediction)
+        yield from pose_source.flush()
+
+    for frame, prediction, T_world_cam in overlapped(posed_frames(), config.queue_frames):
         for chunk in fuser.add(frame, prediction, T_world_cam):
             record.chunks.append(_write_chunk(chunk, out_dir, config))
         record.add(frame, T_world_cam)
@@ -180,21 +229,32 @@ def fuse_session(path: str | Path, out_dir: str | Path, config: FuseConfig,
     last = fuser.finish()
     if last is not None:
         record.chunks.append(_write_chunk(last, out_dir, config))
+    fusing_s = time.perf_counter() - started
     record.resolve(fuser.skipped)
     figures: dict[str, Any] = {
         "session": str(path), "out": str(out_dir), "frames": len(session),
         "fused": fuser.fused, "skipped": {k: len(v) for k, v in fuser.skipped.items()},
+        "bridged": len(pose_source.bridged),
         "config": config.as_dict(),
+        "models": None if context.nets is None else {
+            k: str(getattr(context.nets, k).source) for k in ("depth", "seg", "pose")},
         "chunks": [c.summary for c in record.chunks],
+        "stereo_agreement": agreement.result(),
+        "trajectory_error": _trajectory_error(record, config),
         "timing": {"integrate_ms": timing_stats(fuser.integrate_ms),
-                   "extract_s": timing_stats(fuser.extract_s)},
+                   "extract_s": timing_stats(fuser.extract_s), "fusing_s": fusing_s,
+                   "frames_per_s": len(record.index) / fusing_s if fusing_s > 0 else 0.0},
         "evaluation": None,
     }  # fmt: skip
     if config.evaluate:
         figures["evaluation"] = _evaluate(session, record, rectifier, config)
+    title = f"{path.name}: {len(record.chunks)} chunks, {fuser.fused}/{len(session)} frames fused"
+    bridged = set(pose_source.bridged)
     plot_trajectory(out_dir / TRAJECTORY_PNG, record.t_s(), record.positions(), record.status,
-                    record.true_positions(), title=f"{path.name}: {len(record.chunks)} chunks, "
-                    f"{fuser.fused}/{len(session)} frames fused")  # fmt: skip
+                    record.true_positions(), title=title,
+                    bridged=[i in bridged for i in record.index])  # fmt: skip
+    agreement.plot(out_dir / STEREO_PNG, title=f"{path.name} (--depth {config.depth})",
+                   test_name=config.depth)  # fmt: skip
     figures["timing"]["total_s"] = time.perf_counter() - started
     figures["memory"] = {
         "volume_mb": fuser.volume_bytes / 2**20,
@@ -202,6 +262,94 @@ def fuse_session(path: str | Path, out_dir: str | Path, config: FuseConfig,
     }
     (out_dir / FIGURES_JSON).write_text(json.dumps(figures, indent=2) + "\n", encoding="utf-8")
     return figures
+
+
+def _nets(config: FuseConfig, rectifier: Any) -> Any:
+    """The run's `FrameNets` (checked against the session's rectified camera), or None when no
+    source needs them."""
+    if not config.needs_nets:
+        return None
+    from inference.fusion.network import SHIPPED_MODELS, load_nets
+
+    folder = SHIPPED_MODELS if config.models is None else Path(config.models)
+    return load_nets(folder, rectifier.K, rectifier.baseline_mm, config.threads)
+
+
+_END = object()
+
+
+class _Failed:
+    def __init__(self, error: BaseException) -> None:
+        self.error = error
+
+
+def overlapped(items: Iterator[Posed], queue_frames: int) -> Iterator[Posed]:
+    """`items`, produced in a thread of their own at most `queue_frames` ahead of the caller's
+    loop. An error in the producer is raised in the caller; when the caller stops early (an
+    error in its loop, or it closes the generator), the producer stops at its next item."""
+    handoff: queue.Queue[Any] = queue.Queue(maxsize=queue_frames)
+    stop = threading.Event()
+
+    def put(item: Any) -> bool:
+        while not stop.is_set():
+            try:
+                handoff.put(item, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def produce() -> None:
+        try:
+            for item in items:
+                if not put(item):
+                    return
+        except BaseException as exc:  # handed to the caller, raised there
+            put(_Failed(exc))
+            return
+        put(_END)
+
+    producer = threading.Thread(target=produce, name="fuse-infer")
+    producer.start()
+    try:
+        while True:
+            item = handoff.get()
+            if item is _END:
+                return
+            if isinstance(item, _Failed):
+                raise item.error
+            yield item
+    finally:
+        stop.set()
+        producer.join()
+
+
+def _trajectory_error(record: RunRecord, config: FuseConfig) -> dict[str, Any] | None:
+    """ATE per `ATE_CHUNK_FRAMES` frames of the poses used against the true ones, and of no
+    motion (see the module docstring); None without true poses or with `--pose gt`."""
+    from inference.errors import InferenceUsageError
+    from inference.evaluate.trajectory import chunked_ate
+
+    if config.pose == "gt":
+        return None
+    T_true = np.array(record.T_true).reshape(-1, 4, 4)
+    used = np.array([np.isfinite(c).all() for c in record.centre], bool)
+    rows = np.flatnonzero(used & np.isfinite(T_true[:, 0, 0]))
+    if not len(rows):
+        return None
+    poses = np.array([record.T_used[i] for i in rows])
+    still = np.repeat(poses[:1], len(rows), axis=0)
+    try:
+        moving = chunked_ate(poses, T_true[rows], chunk=ATE_CHUNK_FRAMES)
+        none = chunked_ate(still, T_true[rows], chunk=ATE_CHUNK_FRAMES)
+    except InferenceUsageError as exc:  # too few frames
+        return {"skipped": str(exc)}
+    return {
+        "frames": len(rows), "chunk_frames": ATE_CHUNK_FRAMES,
+        "ate_mm": moving["mean_rmse_mm"], "drift_mm": moving["mean_drift_mm"],
+        "no_motion_ate_mm": none["mean_rmse_mm"], "no_motion_drift_mm": none["mean_drift_mm"],
+        "per_chunk": {k: moving[k] for k in ("start", "length", "rmse_mm", "drift_mm")},
+    }  # fmt: skip
 
 
 def _write_chunk(chunk: ChunkMap, out_dir: Path, config: FuseConfig) -> WrittenChunk:
@@ -261,11 +409,11 @@ def _fuse_reporting(path: Path, out_dir: Path, config: FuseConfig,
     """`fuse_session`, with the package errors turned into a figures entry ``error`` (one
     line naming the session)."""
     from capture.errors import CaptureError
-    from inference.fusion.errors import FusionError
+    from inference.errors import InferenceError
 
     try:
         return fuse_session(path, out_dir, config, progress)
-    except (FusionError, CaptureError, OSError) as exc:
+    except (InferenceError, CaptureError, OSError) as exc:  # fusion's, the runtime's
         message = str(exc) if str(path) in str(exc) else f"{path}: {exc}"
         return {"session": str(path), "error": message}
 
@@ -285,6 +433,10 @@ def fuse_sessions(sessions: Sequence[str | Path], out: str | Path, config: FuseC
     if not paths:
         raise FusionUsageError("no session given")
     total = sum(len(open_session(p, config)) for p in paths)
+    if config.needs_nets:
+        from inference.fusion.network import SHIPPED_MODELS, model_files
+
+        model_files(SHIPPED_MODELS if config.models is None else config.models)
     out = Path(out)
     targets = prepare_output(paths, out, force)
     out.mkdir(parents=True, exist_ok=True)

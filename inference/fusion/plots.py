@@ -23,10 +23,12 @@ def plot_trajectory(
     true_positions_mm: np.ndarray | None = None,
     title: str = "",
     dpi: int = 100,
+    bridged: Sequence[bool] | None = None,
 ) -> Path:
     """Write the figure (14 × 7 inches at `dpi`) to `path`. Per frame: time `t_s` (N,) s,
     the camera centre used `positions_mm` (N, 3) (NaN rows where none), `status` the chunk
-    index of a fused frame or the skip reason, and optionally the true centre (N, 3)."""
+    index of a fused frame or the skip reason, optionally the true centre (N, 3), and whether
+    its pose bridged a tracking gap (`bridged`, ringed in black and counted)."""
     from matplotlib.figure import Figure
 
     fig = Figure(figsize=(14, 7))
@@ -60,6 +62,12 @@ def plot_trajectory(
             ax.plot(t[shown], p[shown, k], marker, color="crimson", ms=5)
             for x in t[rows & ~np.isfinite(p[:, 0])]:
                 ax.axvline(x, color="crimson", alpha=0.3, lw=0.8)
+    rows = np.asarray(bridged if bridged is not None else np.zeros(len(t), bool), bool)
+    if rows.any():
+        label = f"bridged by the pose net ({rows.sum()})"
+        top.plot(p[rows, 0], p[rows, 1], "o", mfc="none", mec="black", ms=7, label=label)
+        for k, ax in enumerate(axes):
+            ax.plot(t[rows], p[rows, k], "o", mfc="none", mec="black", ms=6)
     top.set(xlabel="x (mm)", ylabel="y (mm)", title="camera centre, top view (world)")
     top.set_aspect("equal", adjustable="datalim")
     top.legend(loc="best", fontsize=8)

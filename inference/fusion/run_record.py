@@ -37,12 +37,13 @@ class WrittenChunk:
 
 @dataclass
 class RunRecord:
-    """Per frame: time, camera centre used (NaN: none), true camera pose (NaN: none) and true
-    depth every `TRUTH_STRIDE`-th pixel (None: none), for the scores; after `resolve`, its
-    status: the chunk index, or the skip reason."""
+    """Per frame: time, camera pose used `T_used` and its centre (NaN: none), true camera pose
+    (NaN: none) and true depth every `TRUTH_STRIDE`-th pixel (None: none), for the scores;
+    after `resolve`, its status: the chunk index, or the skip reason."""
 
     t_ns: list[int] = field(default_factory=list)
     centre: list[np.ndarray] = field(default_factory=list)
+    T_used: list[np.ndarray] = field(default_factory=list)
     T_true: list[np.ndarray] = field(default_factory=list)
     depth_true: list[np.ndarray | None] = field(default_factory=list)
     index: list[int] = field(default_factory=list)
@@ -54,8 +55,9 @@ class RunRecord:
         self.rows[frame.index] = len(self.index)
         self.t_ns.append(frame.t_ns)
         self.index.append(frame.index)
-        self.centre.append(np.full(3, np.nan) if T_world_cam is None
-                           else np.asarray(T_world_cam)[:3, 3])  # fmt: skip
+        T_used = np.full((4, 4), np.nan) if T_world_cam is None else np.asarray(T_world_cam)
+        self.T_used.append(T_used)
+        self.centre.append(T_used[:3, 3])
         self.T_true.append(np.full((4, 4), np.nan) if frame.T_world_cam_true is None
                            else frame.T_world_cam_true)  # fmt: skip
         self.depth_true.append(None if frame.depth_mm is None else
@@ -135,24 +137,25 @@ def write_picture(chunk: WrittenChunk, out_dir: Path, colour: str, view_px: int)
 
 def score_chunks(record: RunRecord, truth: Any, K: np.ndarray, depth_max_mm: float,
                  voxel_mm: float) -> dict[str, Any]:  # fmt: skip
-    """Scores per chunk (stored in each chunk's summary) and over all chunks, against `truth`
+    """Scores per chunk (stored in each chunk's summary) and over all chunks
+    (`inference.fusion.evaluate.overall_scores`: pooled chunk by chunk), against `truth`
     (an `inference.fusion.evaluate.TruthSurface`); `K` is the rectified intrinsics of the
     full-size depth maps. ``{"skipped": why}`` when nothing can be scored."""
-    from inference.fusion.evaluate import score_map
+    from inference.fusion.evaluate import overall_scores, score_map
 
-    scored, seen_all, meshes = [], [], []
+    scored = []
     for chunk in record.chunks:
         seen = chunk_truth(chunk, record, truth, K, depth_max_mm, voxel_mm)
         if seen is None:
             continue
-        chunk.summary["scores"] = score_map(chunk.mesh, truth, seen).as_dict()
-        scored.append(chunk.summary["scores"])
-        seen_all.append(seen)
-        meshes.append(chunk.mesh)
-    if not scored:
+        scores = score_map(chunk.mesh, truth, seen)
+        chunk.summary["scores"] = scores.as_dict()
+        scored.append(scores)
+    overall = overall_scores(scored)
+    if overall is None:
         return {"skipped": "no chunk with true poses and a mesh"}
-    overall = score_map(concatenate(meshes), truth, np.concatenate(seen_all))
-    return {"overall": overall.as_dict(), "chunks_scored": len(scored)}
+    return {"overall": overall.as_dict(), "chunks_scored": len(scored),
+            "overall_definition": "pooled chunk by chunk (inference.fusion.evaluate)"}  # fmt: skip
 
 
 def chunk_truth(chunk: WrittenChunk, record: RunRecord, truth: Any, K: np.ndarray,
@@ -177,18 +180,6 @@ def truth_samples(truth: Any, K: np.ndarray, depth_kept: Sequence[np.ndarray],
     seen = seen_surface(truth, K_kept, depth_kept, T_world_cam, depth_max_mm, stride=1,
                         spacing_mm=voxel_mm)  # fmt: skip
     return seen if len(seen) else None
-
-
-def concatenate(meshes: Sequence[LabelledGeometry]) -> LabelledGeometry:
-    """One mesh of several (normals dropped), for the overall scores."""
-    offsets = np.cumsum([0] + [len(m) for m in meshes[:-1]])
-    triangles = [m.triangles + o for m, o in zip(meshes, offsets, strict=True)
-                 if m.triangles is not None]  # fmt: skip
-    return LabelledGeometry(
-        np.concatenate([m.vertices for m in meshes]), np.concatenate([m.labels for m in meshes]),
-        np.concatenate([m.colours for m in meshes]),
-        triangles=np.concatenate(triangles).astype(np.int32),
-    )  # fmt: skip
 
 
 def timing_stats(values: Sequence[float]) -> dict[str, float]:

@@ -25,14 +25,14 @@ def test_help_loads_no_heavy_library():
     )
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                             timeout=60, check=True)  # fmt: skip
-    assert "--pose {gt,tracker}" in result.stdout
+    assert "--pose {gt,hybrid,network,tracker}" in result.stdout
     assert result.stdout.strip().splitlines()[-1] == "[]"
 
 
 def test_fuse_writes_labelled_maps_pictures_and_figures(ball_session, tmp_path, capsys):
     out = tmp_path / "maps"
     code = main(["fuse", str(ball_session), "--out", str(out), "--pose", "tracker",
-                 "--chunk", "2", "--no-eval", "--threads", "1"])  # fmt: skip
+                 "--depth", "gt", "--chunk", "2", "--no-eval", "--threads", "1"])  # fmt: skip
     captured = capsys.readouterr()
     assert code == 0, captured.err
     assert "2 chunks, 3/4 frames fused (skipped: 1 no_pose)" in captured.out
@@ -40,7 +40,7 @@ def test_fuse_writes_labelled_maps_pictures_and_figures(ball_session, tmp_path, 
     names = sorted(p.name for p in folder.iterdir())
     assert names == ["chunk_000.png", "chunk_000_mesh.ply", "chunk_000_points.ply",
                      "chunk_001.png", "chunk_001_mesh.ply", "chunk_001_points.ply",
-                     "figures.json", "trajectory.png"]  # fmt: skip
+                     "figures.json", "stereo_agreement.png", "trajectory.png"]  # fmt: skip
     mesh = read_ply(folder / "chunk_000_mesh.ply")
     assert len(mesh) > 1000 and set(mesh.labels.tolist()) <= {0, 1, 2}
     assert read_ply(folder / "chunk_000_points.ply").triangles is None
@@ -48,7 +48,12 @@ def test_fuse_writes_labelled_maps_pictures_and_figures(ball_session, tmp_path, 
     assert picture.shape[1] == 4 * 320 and picture.std() > 10
     figures = json.loads((folder / "figures.json").read_text())
     assert figures["frames"] == 4 and figures["fused"] == 3
-    assert figures["skipped"] == {"no_pose": 1, "little_depth": 0, "pose_jump": 0}
+    assert figures["skipped"] == {
+        "no_pose": 1,
+        "little_depth": 0,
+        "pose_jump": 0,
+        "too_many_blocks": 0,
+    }
     chunks = figures["chunks"]
     assert [(c["first_frame"], c["last_frame"], c["closed_by"]) for c in chunks] == [
         (0, 1, "count"), (3, 3, "end")]  # fmt: skip
@@ -60,7 +65,8 @@ def test_fuse_writes_labelled_maps_pictures_and_figures(ball_session, tmp_path, 
 
 def test_bad_sessions_and_outputs_are_one_line_errors(ball_session, tmp_path, capsys):
     def fuse(*args: str) -> tuple[int, str]:
-        code = main(["fuse", *args, "--threads", "1", "--no-eval"])
+        code = main(["fuse", *args, "--depth", "gt", "--pose", "gt", "--threads", "1",
+                     "--no-eval"])  # fmt: skip
         return code, capsys.readouterr().err.strip()
 
     code, err = fuse(str(tmp_path / "nowhere"), "--out", str(tmp_path / "a"))
@@ -96,7 +102,7 @@ def test_sessions_fuse_in_parallel_and_simulated_maps_are_scored(ball_session, t
     ball = shutil.copytree(ball_session, tmp_path / "ball_session")
     out = tmp_path / "maps"
     code = main(["fuse", str(knee), str(ball), "--out", str(out), "--jobs", "2",
-                 "--threads", "1"])  # fmt: skip
+                 "--depth", "gt", "--pose", "gt", "--threads", "1"])  # fmt: skip
     captured = capsys.readouterr()
     assert code == 0, captured.err
     assert "fuse" in captured.err and "7/7" in captured.err  # the progress bar

@@ -1,0 +1,42 @@
+"""The networks of a fusion run: the models folder (``--models``, default the shipped
+`models/`) loaded as a `inference.runtime.frame_nets.FrameNets`, the depth model checked
+against the session's rectified camera (`inference.runtime.models.check_rig`: focal length
+and baseline within 1 %)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from inference.fusion.errors import FusionUsageError
+
+SHIPPED_MODELS = Path(__file__).resolve().parents[2] / "models"
+NET_FILES = ("depth", "seg", "pose")  # FrameNets.load's order; one ``*_<kind>.onnx`` each
+
+
+def model_files(folder: str | Path) -> list[Path]:
+    """The depth, seg and pose model files of `folder`, one ``*_<kind>.onnx`` each; a
+    `FusionUsageError` naming the folder and what it holds otherwise."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise FusionUsageError(f"--models {folder}: no such folder")
+    paths = []
+    for kind in NET_FILES:
+        found = sorted(folder.glob(f"*_{kind}.onnx"))
+        if len(found) != 1:
+            have = ", ".join(p.name for p in found) or "none"
+            raise FusionUsageError(f"--models {folder}: needs exactly one *_{kind}.onnx, found "
+                                   f"{have}")  # fmt: skip
+        paths.append(found[0])
+    return paths
+
+
+def load_nets(folder: str | Path, K: np.ndarray, baseline_mm: float, threads: int) -> Any:
+    """The `FrameNets` of `folder` (`model_files`), checked against the rig's rectified `K`
+    (3×3) and `baseline_mm`; `threads`: onnxruntime intra-op threads. The runtime's errors
+    (bad model, another camera) pass through: they name the file."""
+    from inference.runtime.frame_nets import FrameNets
+
+    return FrameNets.load(*model_files(folder), threads=threads, K=K, baseline_mm=baseline_mm)
