@@ -21,6 +21,7 @@ from __future__ import annotations
 import contextlib
 import math
 import sys
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -49,7 +50,11 @@ class Devices:
     everything (idempotent); `first_frame_wait_s`, set by `start_camera`, how long until the
     camera's first frame is due (a simulated camera switched on ahead of its first frame);
     `power_up()`, called once right before the tracker connects, switches the devices on
-    (the simulated Aurora: its power-up is the rig's time zero; real devices are on)."""
+    (the simulated Aurora: its power-up is the rig's time zero; real devices are on);
+    `host_ns(t_ns)`: a device receipt time on this host's `time.monotonic_ns` (the identity:
+    live devices stamp on it); `sync_clock`: the clock that advances the synchroniser while
+    nothing arrives (None: the arrivals alone, as a recorder's; see
+    `inference.live.sync_stage`)."""
 
     tracker: Any
     start_camera: Callable[[], StereoSource]
@@ -62,6 +67,8 @@ class Devices:
     closers: list[Callable[[], None]] = field(default_factory=list)
     first_frame_wait_s: float = 0.0  # set by start_camera: until the first exposure is due
     power_up: Callable[[], None] = lambda: None
+    host_ns: Callable[[int], int] = int
+    sync_clock: Callable[[], int] | None = time.monotonic_ns
 
     def close(self) -> None:
         while self.closers:

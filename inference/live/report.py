@@ -8,15 +8,32 @@ In the run's output folder, beside the chunk maps the run wrote as each closed
     report.md          what happened, the headline figures and the per-stage timing table
     figures.json       every figure of the run (`summary` holds the headline ones)
 
-Headline figures (`summary`): ``input_fps`` (camera frames received per second),
-``processed_fps`` (frames through fusion per second), ``latency_ms_p50`` / ``latency_ms_p95``
-(frame receipt to fused), ``dropped`` by reason (``busy`` at the skip point, ``camera`` lost
-by the device, ``camera_queue`` by its source queue, ``tracker`` frames the tracker measured
-and this process never received), ``tracker_lost``, ``peak_mb`` (peak resident memory),
-``rss_growth_mb`` (resident memory at the end minus after the first quarter of the run), and
-for a simulated run the maps' ``chamfer_mm``, ``fscore`` at 0.5 and 1 mm and ``label_acc``,
-pooled over the chunks (`finish_chunks`, `inference.fusion.evaluate.PooledScores`: each chunk's
-truth samples against its own map).
+Headline figures (`summary`), each defined here once:
+
+- ``input_fps``: camera frames received per second, (received − 1) / (last receipt − first
+  receipt), host clock;
+- ``processed_fps``: frames *fused* per second of wall time, ``frames_fused`` / (end of the
+  last fused frame's fusion − receipt of the first frame received), host clock
+  (``fused_span_s`` is that span); frames skipped by fusion or dropped are not counted;
+- ``latency_ms_p50`` / ``latency_ms_p95``: frame receipt to the end of its fusion;
+- ``dropped`` by reason (`inference.live.counters`: ``busy`` at the skip point, ``camera``
+  lost by the device, ``camera_queue`` by its source queue, ``arrivals`` by the arrival queue,
+  ``tracker`` frames the tracker measured and this process never received,
+  ``failed_inference`` / ``failed_fusion`` let go by a failed stage), ``tracker_lost``;
+- ``peak_mb`` (peak resident memory), ``rss_growth_mb`` (resident memory at the end minus
+  after the first quarter of the run);
+- for a run with truth, the maps' ``chamfer_mm``, ``fscore`` at 0.5 and 1 mm and
+  ``label_acc``, pooled over the chunks (`finish_chunks`, `inference.fusion.evaluate.
+  PooledScores`: each chunk's truth samples against its own map).
+
+With ``--pose network``, ``drift`` gives per chunk the camera-centre error against truth at its
+first and last fused frame (mm), its growth ``drift_mm`` and ``drift_mm_per_100_frames`` =
+``drift_mm`` · 100 / (last fused frame index − first fused frame index): per 100 camera frames
+of the chunk's span, whichever of them were fused.
+
+The accounting identities of `inference.live.counters` are checked into ``accounting``
+(``balanced``). A chunk that cannot be pictured or scored fails the run, and the report is
+written all the same, with every other chunk.
 """
 
 from __future__ import annotations
@@ -44,26 +61,37 @@ def finish_chunks(result: LiveResult, out: Path, truth: Any, K: np.ndarray, volu
     back) and, with `truth` (an `inference.fusion.evaluate.TruthSurface`), its scores from the
     true depth and poses the run spilled (`LiveResult.truth_files`, removed once read), pooled
     over the chunks (`PooledScores`: each chunk's truth samples against its own map). The
-    evaluation for the figures; None without truth."""
+    evaluation for the figures; None without truth. A chunk whose picture or scores fail
+    (its PLY unreadable, say) gets the error in its summary and fails the run
+    (`LiveResult.fail`); the other chunks go on."""
     from inference.fusion.evaluate import PooledScores, score_map
     from inference.fusion.ply import read_ply
 
     pooled = PooledScores()
     for chunk in result.chunks:
-        mesh, chunk.mesh = chunk.mesh, read_ply(out / chunk.summary["files"][0])
-        write_picture(chunk, out, "class", view_px)
-        path = result.truth_files.get(chunk.summary["index"])
-        if truth is not None and path is not None and len(chunk.mesh):
-            with np.load(path) as saved:
-                depth, poses = list(saved["depth_mm"]), list(saved["T_world_cam"])
-            seen = truth_samples(truth, K, depth, poses, volume.depth_max_mm, volume.voxel_mm)
-            if seen is not None and chunk.mesh.triangles is not None:
-                scores = score_map(chunk.mesh, truth, seen)
-                chunk.summary["scores"] = scores.as_dict()
-                pooled.add(scores)
-        if path is not None:
-            path.unlink(missing_ok=True)
-        chunk.mesh = mesh  # let the map go again
+        index = chunk.summary["index"]
+        path = result.truth_files.get(index)
+        mesh = chunk.mesh
+        try:
+            chunk.mesh = read_ply(out / chunk.summary["files"][0])
+            write_picture(chunk, out, "class", view_px)
+            if truth is not None and path is not None and len(chunk.mesh):
+                with np.load(path) as saved:
+                    depth, poses = list(saved["depth_mm"]), list(saved["T_world_cam"])
+                seen = truth_samples(truth, K, depth, poses, volume.depth_max_mm,
+                                     volume.voxel_mm)  # fmt: skip
+                if seen is not None and chunk.mesh.triangles is not None:
+                    scores = score_map(chunk.mesh, truth, seen)
+                    chunk.summary["scores"] = scores.as_dict()
+                    pooled.add(scores)
+        except Exception as exc:  # this chunk's picture or scores: the others still get theirs
+            message = f"chunk {index}: {type(exc).__name__}: {exc}"
+            chunk.summary["error"] = message
+            result.fail(message)
+        finally:
+            if path is not None:
+                path.unlink(missing_ok=True)
+            chunk.mesh = mesh  # let the map go again
     if truth is None:
         return None
     overall = pooled.result()
@@ -81,25 +109,26 @@ def write_report(result: LiveResult, out: Path, config: LiveConfig, *, about: di
     from inference.fusion.plots import plot_trajectory
 
     record = result.record
-    c = result.counters
+    c = result.counts
     if len(record.t_ns):
-        title = (f"live: {len(result.chunks)} chunks, {c['frames_fused']} of "
-                 f"{c['frames_received']} frames fused ({config.pose} poses)")  # fmt: skip
+        title = (f"live: {len(result.chunks)} chunks, {c.frames_fused} of "
+                 f"{c.frames_received} frames fused ({config.pose} poses)")  # fmt: skip
         plot_trajectory(out / TRAJECTORY_PNG, record.t_s(), record.positions(), record.status,
                         record.true_positions(), title=title)  # fmt: skip
     timing = {name: timing_stats(result.timings.get(name, [])) for name in STAGES}
     summary = _summary(result, timing, evaluation)
+    skipped = {k: len(v) for k, v in result.skipped.items()}
+    first_ns = c.first_frame_ns or 0
     figures = {
-        "state": result.state, "error": result.error, "summary": summary,
-        "frames": {k: c[k] for k in ("frames_received", "frames_synced", "frames_inferred",
-                                     "frames_fused")},
-        "dropped": dict(c["dropped"]), "refused_by_sync": dict(c["refused_by_sync"]),
-        "fusion_skipped": {k: len(v) for k, v in result.skipped.items()},
-        "seconds": c["seconds"], "timing_ms": timing, "tracker": result.tracker,
-        "tracker_gaps": {"over_100ms": c["tracker_gaps"],
-                         "longest_s": c["longest_tracker_gap_s"],
-                         "lost_at_s": [(t - c.get("first_frame_ns", 0)) / 1e9
-                                       for t in c["tracker_lost_at_ns"]]},
+        "state": result.state, "error": result.error, "later_errors": result.later_errors,
+        "summary": summary, "frames": c.frames(), "dropped": c.dropped,
+        "refused_by_sync": c.refused_by_sync, "fusion_skipped": skipped,
+        "accounting": {"balanced": c.balanced(sum(skipped.values()))},
+        "seconds": result.seconds, "timing_ms": timing,
+        "tracker": {**result.tracker, "dropped_at_arrivals": result.arrivals["samples_dropped"]},
+        "camera": result.camera, "arrivals": result.arrivals,
+        "tracker_gaps": {"over_100ms": c.tracker_gaps, "longest_s": c.longest_tracker_gap_s,
+                         "lost_at_s": [(t - first_ns) / 1e9 for t in c.tracker_lost_at_ns]},
         "memory": {"peak_mb": summary["peak_mb"], "rss_mb": result.memory_mb},
         "chunks": [chunk.summary for chunk in result.chunks],
         "evaluation": evaluation, "drift": _drift(result) if config.pose == "network" else None,
@@ -113,21 +142,21 @@ def write_report(result: LiveResult, out: Path, config: LiveConfig, *, about: di
 
 def _summary(result: LiveResult, timing: dict[str, dict[str, float]],
              evaluation: dict[str, Any] | None) -> dict[str, Any]:  # fmt: skip
-    c = result.counters
-    dropped = dict(c["dropped"])
-    # rates over the camera's stream: first frame received to last received / last fused
-    first_s = c.get("first_frame_ns", 0) / 1e9
-    received_s = c.get("last_frame_ns", 0) / 1e9 - first_s
-    done = result.timings.get("done_s", [])
-    fused_s = done[-1] - first_s if done else 0.0
+    """The headline figures (see the module docstring)."""
+    c = result.counts
+    first_s = (c.first_frame_ns or 0) / 1e9
+    received_s = (c.last_frame_ns or 0) / 1e9 - first_s
+    fused = result.timings.get("fused_s", [])
+    fused_span_s = fused[-1] - first_s if len(fused) else 0.0
     memory = [mb for _, mb in result.memory_mb]
     growth = memory[-1] - memory[len(memory) // 4] if len(memory) >= 4 else 0.0
     summary: dict[str, Any] = {
         "state": result.state,
-        "input_fps": (c["frames_received"] - 1) / received_s if received_s > 0 else 0.0,
-        "processed_fps": len(done) / fused_s if fused_s > 0 else 0.0,
+        "input_fps": (c.frames_received - 1) / received_s if received_s > 0 else 0.0,
+        "processed_fps": c.frames_fused / fused_span_s if fused_span_s > 0 else 0.0,
+        "fused_span_s": fused_span_s,
         "latency_ms_p50": timing["latency"]["p50"], "latency_ms_p95": timing["latency"]["p95"],
-        "dropped": dropped, "tracker_lost": dropped.get("tracker", 0),
+        "dropped": c.dropped, "tracker_lost": c.dropped.get("tracker", 0),
         "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         "rss_growth_mb": growth,
         "chunks": len(result.chunks),
@@ -141,20 +170,22 @@ def _summary(result: LiveResult, timing: dict[str, dict[str, float]],
 
 def _drift(result: LiveResult) -> list[dict[str, Any]]:
     """Per chunk, for chained network poses: the camera-centre error against truth at the
-    chunk's first and last frame and its growth over the chunk (mm), per 100 frames too."""
+    chunk's first and last fused frame with truth, its growth over the chunk (mm), and that
+    growth per 100 frames of the chunk's frame span (see the module docstring)."""
     record = result.record
-    row = {index: k for k, index in enumerate(record.index)}
     drift = []
     for chunk in result.chunks:
-        rows = [row[i] for i in chunk.frames if np.isfinite(record.T_true[row[i]][0, 0])]
-        if len(rows) < 2:
+        frames = [i for i in chunk.frames if np.isfinite(record.T_true[record.rows[i]][0, 0])]
+        if len(frames) < 2:
             continue
+        rows = [record.rows[i] for i in frames]
         errors = [float(np.linalg.norm(record.centre[k] - record.T_true[k][:3, 3])) for k in rows]
         growth = errors[-1] - errors[0]
+        span = frames[-1] - frames[0]
         drift.append({
-            "chunk": chunk.summary["index"], "frames": len(rows), "error_first_mm": errors[0],
-            "error_last_mm": errors[-1], "drift_mm": growth,
-            "drift_mm_per_100_frames": growth * 100 / len(rows),
+            "chunk": chunk.summary["index"], "frames": len(rows), "frame_span": span,
+            "error_first_mm": errors[0], "error_last_mm": errors[-1], "drift_mm": growth,
+            "drift_mm_per_100_frames": growth * 100 / span,
         })  # fmt: skip
     return drift
 
@@ -171,7 +202,7 @@ def _markdown(figures: dict[str, Any], config: LiveConfig) -> str:
         "| figure | value |",
         "|---|---|",
         f"| input fps | {s['input_fps']:.2f} |",
-        f"| processed fps | {s['processed_fps']:.2f} |",
+        f"| fused fps (frames fused per wall s) | {s['processed_fps']:.2f} |",
         f"| latency p50 / p95 (ms) | {s['latency_ms_p50']:.0f} / {s['latency_ms_p95']:.0f} |",
         f"| dropped | {_counts(s['dropped'])} |",
         f"| tracker frames lost | {s['tracker_lost']} |",

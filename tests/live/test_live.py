@@ -32,13 +32,17 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 def accounting_holds(figures: dict) -> None:
-    """Every frame received is accounted for: synchronised; then inferred or skipped (busy)
-    at the one skip point; then fused or skipped by fusion, by reason."""
+    """Every frame received is accounted for (`inference.live.counters`): synchronised; then
+    inferred, skipped (busy) at the one skip point or let go by a failed stage; then fused,
+    skipped by fusion by reason, or let go by a failed stage."""
     frames, dropped = figures["frames"], figures["dropped"]
     assert frames["frames_synced"] == frames["frames_received"]
-    assert frames["frames_inferred"] + dropped.get("busy", 0) == frames["frames_synced"]
+    assert (frames["frames_inferred"] + dropped.get("busy", 0)
+            + dropped.get("failed_inference", 0) == frames["frames_synced"])  # fmt: skip
     skipped = sum(figures["fusion_skipped"].values())
-    assert frames["frames_fused"] + skipped == frames["frames_inferred"]
+    assert (frames["frames_fused"] + skipped + dropped.get("failed_fusion", 0)
+            == frames["frames_inferred"])  # fmt: skip
+    assert figures["accounting"]["balanced"]
 
 
 @pytest.mark.slow
