@@ -1,0 +1,133 @@
+"""Maps of recorded sessions from the networks (the shipped models; only behaviour is tested,
+not their quality): a session without truth is recorded as a real rig records it and every
+command reads it; `fuse --depth network` maps it with a stereo agreement figure and no scores;
+`--pose network` chains the pose net at its stride (less error than chaining every frame);
+`--pose hybrid` bridges a short tracking gap and gives up a longer one; truth is refused in
+one line where there is none."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from arthromap.cli import main
+from capture.calib_files import RemapRectifier
+from capture.dataset import Session
+from inference.evaluate.trajectory import chunked_ate
+from inference.fusion.network import SHIPPED_MODELS, load_nets
+from inference.fusion.offline import rectified_frames
+from inference.fusion.ply import read_ply
+from inference.fusion.pose_chain import StrideChain, pose_net_motion
+
+pytestmark = pytest.mark.slow
+
+
+def fuse(session, out, *options, capsys) -> tuple[int, str, str, dict | None]:
+    code = main(["fuse", str(session), "--out", str(out), "--threads", "1", *options])
+    captured = capsys.readouterr()
+    path = out / session.name / "figures.json"
+    return code, captured.out, captured.err, json.loads(path.read_text()) if path.exists() else None
+
+
+def test_a_session_without_truth_is_what_a_real_rig_records(no_truth_session, tmp_path, capsys):
+    session = Session(no_truth_session)
+    manifest = session.manifest
+    assert manifest.gt is None and manifest.counts.gt_frames == 0
+    assert set(manifest.devices) == {"tracker", "camera"}  # no simulated_rig: no phantom to score
+    gt_files = [p for p in (no_truth_session / "gt").rglob("*") if p.is_file()]
+    assert [p.name for p in gt_files] == ["poses.tum"]  # the header alone, as record --config
+    assert len((no_truth_session / "gt" / "poses.tum").read_text().splitlines()) == 1
+    assert not session.has_pose_gt.any() and session.gt_depth_mm(0) is None
+    assert main(["dataset", "check", str(no_truth_session)]) == 0
+    assert main(["dataset", "info", str(no_truth_session)]) == 0
+    assert main(["dataset", "export-tum", str(no_truth_session), str(tmp_path / "p.tum")]) == 0
+    assert (
+        len(session) == 40 and f"{session.has_pose.sum()} tracked poses" in capsys.readouterr().out
+    )
+    assert main(["dataset", "export-tum", str(no_truth_session), str(tmp_path / "g.tum"),
+                 "--gt"]) == 1  # fmt: skip
+    assert (
+        main(["dataset", "export-bag", str(no_truth_session), "--out", str(tmp_path / "bag")]) == 0
+    )
+
+
+def test_fuse_with_the_networks_maps_a_session_without_truth(no_truth_session, tmp_path, capsys):
+    code, out, err, figures = fuse(no_truth_session, tmp_path / "maps", "--depth", "network",
+                                   "--pose", "tracker", "--chunk", "20", capsys=capsys)  # fmt: skip
+    assert code == 0, err
+    folder = tmp_path / "maps" / no_truth_session.name
+    assert (folder / "stereo_agreement.png").stat().st_size > 10_000
+    assert (folder / "trajectory.png").exists() and (folder / "chunk_000.png").exists()
+    mesh = read_ply(folder / "chunk_000_mesh.ply")
+    assert len(mesh) > 1000 and len(np.unique(mesh.labels)) >= 2  # labelled by the seg net
+    assert figures["fused"] + sum(figures["skipped"].values()) == figures["frames"] == 40
+    assert figures["fused"] > 0 and len(figures["chunks"]) >= 1
+    assert figures["evaluation"] == {"skipped": "not a simulated session"}
+    assert "scores" not in figures["chunks"][0] and figures["trajectory_error"] is None
+    agreement = figures["stereo_agreement"]
+    assert agreement["frames_compared"] == 8 and 0.02 < agreement["share"] < 1
+    assert agreement["abs_rel"] > 0 and "test_vs_truth_abs_rel" not in agreement
+    assert "stereo agreement: abs-rel" in out and "Chamfer" not in out
+    assert figures["models"]["depth"].startswith(str(SHIPPED_MODELS))
+    for pose in ("network", "hybrid"):
+        code, _, err, figures = fuse(no_truth_session, tmp_path / pose, "--pose", pose,
+                                     "--chunk", "20", capsys=capsys)  # fmt: skip
+        assert code == 0, err
+        assert figures["fused"] + sum(figures["skipped"].values()) == 40
+        assert figures["fused"] > 0 and figures["bridged"] == 0  # no tracking gap here
+    for option in ("--depth", "--pose"):
+        code, out, err, _ = fuse(no_truth_session, tmp_path / f"gt{option}", option, "gt",
+                                 capsys=capsys)  # fmt: skip
+        assert code == 1 and len(err.strip().splitlines()) == 1 and str(no_truth_session) in err
+        assert "no ground truth (gt/)" in err or "no true poses" in err
+
+
+def test_bad_models_are_one_line_errors(no_truth_session, tmp_path, capsys):
+    code, _, err, _ = fuse(no_truth_session, tmp_path / "a", "--models", str(tmp_path),
+                           capsys=capsys)  # fmt: skip
+    assert code == 1 and err.strip() == (f"error: --models {tmp_path}: needs exactly one "
+                                         "*_depth.onnx, found none")  # fmt: skip
+
+
+def test_hybrid_bridges_a_short_tracking_gap_and_gives_up_a_longer_one(gap_session, tmp_path,
+                                                                       capsys):  # fmt: skip
+    session = Session(gap_session)
+    untracked = np.flatnonzero(~session.has_pose)
+    assert 10 <= len(untracked) <= 16 and np.all(np.diff(untracked) == 1)  # one gap, ~0.5 s
+    gap = [int(session.frames[i].index) for i in untracked]
+    code, out, err, figures = fuse(gap_session, tmp_path / "bridged", "--depth", "gt", "--pose",
+                                   "hybrid", capsys=capsys)  # fmt: skip
+    assert code == 0, err
+    assert figures["bridged"] == len(gap) and f"bridged by the pose net: {len(gap)}" in out
+    assert figures["skipped"]["no_pose"] == 0
+    assert figures["fused"] + figures["skipped"]["pose_jump"] == 60
+    code, out, err, figures = fuse(gap_session, tmp_path / "given_up", "--depth", "gt", "--pose",
+                                   "hybrid", "--bridge-frames", "5", capsys=capsys)  # fmt: skip
+    assert code == 0, err
+    assert figures["bridged"] == 0 and figures["skipped"]["no_pose"] == len(gap)
+
+
+def test_stride_chained_network_poses_drift_less_than_every_frame(gap_session, tmp_path, capsys):
+    code, out, err, figures = fuse(gap_session, tmp_path / "maps", "--depth", "gt", "--pose",
+                                   "network", capsys=capsys)  # fmt: skip
+    assert code == 0, err
+    error = figures["trajectory_error"]
+    assert "ATE per 100 frames:" in out and error["frames"] == 60
+    stride_ate = error["ate_mm"]
+    # the same nets chained over every frame
+    session = Session(gap_session)
+    rectifier = RemapRectifier(session.calibration())
+    frames = list(rectified_frames(session, rectifier))
+    nets = load_nets(SHIPPED_MODELS, rectifier.K, rectifier.baseline_mm, threads=1)
+    assert nets.pose_stride_frames > 1
+    chain = StrideChain(1, pose_net_motion(nets))
+    poses = [T for f in frames for _, T in chain.push(f.index, f.left, f.T_world_cam)]
+    every_ate = chunked_ate(np.array(poses), np.array([f.T_world_cam_true for f in frames]),
+                            chunk=100)["mean_rmse_mm"]  # fmt: skip
+    print(
+        f"ATE per 100 frames: stride {nets.pose_stride_frames} {stride_ate:.3f} mm, every "
+        f"frame {every_ate:.3f} mm, no motion {error['no_motion_ate_mm']:.3f} mm"
+    )
+    assert stride_ate < every_ate
