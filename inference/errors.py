@@ -3,7 +3,8 @@
 `InferenceUsageError`: the caller asked for something that cannot be done (bad option, empty
 split, a checkpoint of another profile). `InferenceDataError`: a file or session does not hold
 what the work needs (no poses for supervised training, no ground truth, a corrupt checkpoint).
-Messages name the file, field and value.
+`TrainingDivergedError`: a training run whose losses stopped being finite. Messages name the
+file, field and value.
 """
 
 from __future__ import annotations
@@ -19,6 +20,10 @@ class InferenceUsageError(InferenceError, ValueError):
 
 class InferenceDataError(InferenceError):
     """Input data (a session, a checkpoint, a weights file) that does not hold what is needed."""
+
+
+class TrainingDivergedError(InferenceError):
+    """A training run stopped because its loss was not finite on too many steps."""
 
 
 _UNPICKLER = "WeightsUnpickler error:"  # where torch's weights-only refusal says what it met

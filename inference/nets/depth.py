@@ -122,11 +122,20 @@ class DepthNet(nn.Module):
         fb = float(self.focal_px * self.baseline_mm)
         return fb / self.disparity_range_px[1], fb / self.disparity_range_px[0]
 
+    @property
+    def focal_baseline(self) -> float:
+        """f·B (px·mm): depth (mm) = f·B / disparity (px)."""
+        return float(self.focal_px * self.baseline_mm)
+
+    def disparity_from_sigma(self, sigma: torch.Tensor) -> torch.Tensor:
+        """Stereo disparity (px of the 256² input) of a normalised disparity σ (any shape)."""
+        d_min, d_max = self.disparity_range_px
+        return d_min + (d_max - d_min) * sigma
+
     def depth_from_sigma(self, sigma: torch.Tensor) -> torch.Tensor:
         """Metric depth (mm) of a normalised disparity σ (any shape)."""
         fb = (self.focal_px * self.baseline_mm).float()
-        d_min, d_max = self.disparity_range_px
-        return fb / (d_min + (d_max - d_min) * sigma)
+        return fb / self.disparity_from_sigma(sigma)
 
     def forward(self, rgb: torch.Tensor) -> tuple[torch.Tensor, ...]:
         sigmas = self.decoder(self.encoder(self.normalise(rgb)))

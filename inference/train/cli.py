@@ -55,6 +55,22 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="Gaussian window (s) of the tracker-pose smoothing for the targets (0.15)",
     )
     dp.add_argument(
+        "--angle-lever-mm",
+        type=number(float, above=0),
+        help="the pose loss's angle terms as the displacement at this distance, mm (1: the "
+        "paper's radians)",
+    )
+    dp.add_argument(
+        "--hints",
+        action=argparse.BooleanOptionalAction,
+        help="Depth Hints: classical stereo matches as proxy labels where they warp better (off)",
+    )
+    dp.add_argument(
+        "--full-resolution",
+        action=argparse.BooleanOptionalAction,
+        help="judge every scale at the input size, as Monodepth2 (off: at its own size)",
+    )
+    dp.add_argument(
         "--encoder-weights",
         type=Path,
         metavar="FILE",
@@ -94,7 +110,19 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--profile", choices=("realtime", "paper"), help="network sizes (realtime)")
     p.add_argument("--epochs", type=number(int, least=1))
     p.add_argument("--batch-size", type=number(int, least=1))
-    p.add_argument("--lr", type=number(float, above=0), help="learning rate")
+    p.add_argument("--lr", type=number(float, above=0), help="learning rate (peak with cosine)")
+    p.add_argument(
+        "--schedule",
+        choices=("step", "cosine"),
+        help="step: x0.1 every lr-step epochs (default); cosine: warm-up, then cosine to 0",
+    )
+    p.add_argument("--warmup-steps", type=number(int, least=0),
+                   help="--schedule cosine: steps of linear warm-up (0)")  # fmt: skip
+    p.add_argument(
+        "--device",
+        choices=("auto", "cpu", "cuda"),
+        help="auto: a CUDA GPU when torch sees one, else the CPU (default)",
+    )
     p.add_argument("--seed", type=number(int, least=0),
                    help="data order, initialisation and augmentation (0)")  # fmt: skip
     p.add_argument(
@@ -102,12 +130,12 @@ def _common(p: argparse.ArgumentParser) -> None:
         nargs="+",
         metavar="NAME",
         help="whole sessions (folder names among --data) for validation; default: "
-        "every 5th block of 4 s of each session",
+        "every 4th block of 3 s of each session, with a guard gap around it",
     )
     p.add_argument("--val-block-s", type=number(float, above=0),
-                   help="validation by time: blocks of this many seconds (4)")  # fmt: skip
+                   help="validation by time: blocks of this many seconds (3)")  # fmt: skip
     p.add_argument("--val-every", type=number(int, least=2),
-                   help="every N-th block is validation (5)")  # fmt: skip
+                   help="every N-th block is validation (4)")  # fmt: skip
     p.add_argument("--max-steps", type=number(int, least=1),
                    help="batches per epoch (default: all)")  # fmt: skip
     p.add_argument(
@@ -132,6 +160,9 @@ COMMON = (
     "epochs",
     "batch_size",
     "lr",
+    "schedule",
+    "warmup_steps",
+    "device",
     "seed",
     "val_sessions",
     "val_block_s",
@@ -164,8 +195,13 @@ def _run(
             if args.out is not None and args.out.resolve() != args.resume.resolve():
                 raise InferenceError(f"--resume continues {args.resume} in place; drop --out")
             state = load_checkpoint(args.resume / CHECKPOINT, kind=kind)
-            config = dict(state["config"])
-            changed = {k: v for k, v in overrides.items() if k != "epochs" and v != config.get(k)}
+            config = config_cls.from_dict(state["config"]).as_dict()  # lists, as JSON has them
+            asked = config_cls.from_dict({**config, **overrides}).as_dict()
+            changed = {
+                k: asked[k]
+                for k in overrides
+                if k not in ("epochs", "device") and asked[k] != config[k]
+            }
             if changed:
                 raise InferenceError(f"--resume keeps the run's config; cannot change {changed}")
             config.update(overrides)
@@ -217,7 +253,8 @@ def _depth_pose(args: argparse.Namespace) -> int:
         args.supervised = False
     if args.encoder_weights is not None:
         args.encoder_weights = str(args.encoder_weights)
-    names = (*COMMON, "stereo", "supervised", "stride", "pose_filter_s", "encoder_weights")
+    names = (*COMMON, "stereo", "supervised", "stride", "pose_filter_s", "encoder_weights",
+             "angle_lever_mm", "hints", "full_resolution")  # fmt: skip
     return _run(args, "depth-pose", DepthPoseConfig, names, train_depth_pose)
 
 

@@ -9,6 +9,12 @@ from inference.errors import InferenceUsageError
 
 C = TypeVar("C", bound="DictConfig")
 
+SCHEDULES = ("step", "cosine")
+"""Learning-rate schedules: ``step`` (×0.1 every ``lr_step_epochs``, the paper's) and
+``cosine`` (linear warm-up over ``warmup_steps``, then a cosine decay to 0 at the last step)."""
+DEVICES = ("auto", "cpu", "cuda")
+"""Where a run trains: ``auto`` is CUDA when torch sees a GPU, else the CPU."""
+
 
 class DictConfig:
     """Mixin for frozen config dataclasses: `as_dict` (tuples as lists) and `from_dict`

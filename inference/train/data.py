@@ -77,11 +77,26 @@ class TargetAccuracy:
 
 class FrameStore:
     """Rectified RGB frames (uint8, 256×256×3) a set of pairs uses: each pair's left frames
-    at t and t+1, and the right frame at t when `eyes` has it."""
+    at t and t+1, and the right frame at t when `eyes` has it; with `hints`, the classical
+    stereo disparity of each left frame at t (`inference.stereo.sgbm`, float16 px, 0 = none),
+    and with `truth`, its true depth (float16 mm, 0 = none) where the session has it."""
 
-    def __init__(self, pairs: StereoPairDataset, eyes: Sequence[str] = ("left", "right")) -> None:
+    def __init__(
+        self,
+        pairs: StereoPairDataset,
+        eyes: Sequence[str] = ("left", "right"),
+        *,
+        hints: bool = False,
+        truth: bool = False,
+    ) -> None:
+        from tqdm import tqdm
+
+        from inference.stereo.sgbm import confident_disparity
+
         self.images: dict[tuple[int, int, str], np.ndarray] = {}
-        for i, (k, a, b) in enumerate(pairs.pairs):
+        pairs = pairs.subset(pairs.pairs)
+        pairs.with_gt = truth
+        for i, (k, a, b) in enumerate(tqdm(pairs.pairs, desc="frames", unit="pair", leave=False)):
             if all(key in self.images for key in ((k, a, e) for e in eyes)) and (
                 (k, b, "left") in self.images
             ):
@@ -91,9 +106,17 @@ class FrameStore:
             self.images[(k, b, "left")] = sample.left_t1[..., ::-1].copy()
             if "right" in eyes:
                 self.images[(k, a, "right")] = sample.right_t[..., ::-1].copy()
+            if hints:
+                disparity = confident_disparity(sample.left_t, sample.right_t)
+                self.images[(k, a, "hint")] = disparity.astype(np.float16)
+            if truth and sample.depth_mm is not None:
+                self.images[(k, a, "depth")] = sample.depth_mm.astype(np.float16)
 
     def get(self, k: int, row: int, eye: str) -> np.ndarray:
         return self.images[(k, row, eye)]
+
+    def has(self, k: int, row: int, eye: str) -> bool:
+        return (k, row, eye) in self.images
 
 
 def to_tensor(image: np.ndarray) -> torch.Tensor:
@@ -105,14 +128,28 @@ class DepthPoseData(torch.utils.data.Dataset):
     """Samples ``(left_t, left_t1, right_t, K, baseline_mm, pose, pose_true)`` for depth+pose
     training; `pose` is the target pose vector from the (smoothed) tracker trajectory and
     `pose_true` the one from the true poses (NaN when the session has none), both ``X_{t→t+1}``
-    in the rectified left camera."""
+    in the rectified left camera. With `hints`, ``hint_px`` (1, H, W): the classical stereo
+    disparity of left_t (0 = none); with `truth`, ``depth_true`` (1, H, W) mm (0 = none,
+    all 0 where the session has no truth)."""
 
-    def __init__(self, pairs: StereoPairDataset, *, pose_filter_s: float, stereo: bool) -> None:
+    def __init__(
+        self,
+        pairs: StereoPairDataset,
+        *,
+        pose_filter_s: float,
+        stereo: bool,
+        hints: bool = False,
+        truth: bool = False,
+    ) -> None:
         if len(pairs) == 0:
             raise InferenceUsageError("no frame pairs with poses at both ends in this split")
+        if hints and not stereo:
+            raise InferenceUsageError("depth hints come from the stereo pair: train --stereo")
         self.pairs = pairs
-        self.stereo = stereo
-        self.store = FrameStore(pairs, ("left", "right") if stereo else ("left",))
+        self.stereo, self.hints, self.truth = stereo, hints, truth
+        self.store = FrameStore(
+            pairs, ("left", "right") if stereo else ("left",), hints=hints, truth=truth
+        )
         smoothed = [smooth_trajectory(s.t_ns, s.T_world_cam, pose_filter_s) for s in pairs.sessions]
         self.poses = np.zeros((len(pairs), 6), np.float32)
         self.poses_true = np.full((len(pairs), 6), np.nan, np.float32)
@@ -171,6 +208,17 @@ class DepthPoseData(torch.utils.data.Dataset):
         }
         if self.stereo:
             item["right_t"] = to_tensor(self.store.get(k, a, "right"))
+        if self.hints:
+            item["hint_px"] = torch.from_numpy(self.store.get(k, a, "hint").astype(np.float32))[
+                None
+            ]
+        if self.truth:
+            depth = (
+                self.store.get(k, a, "depth").astype(np.float32)
+                if self.store.has(k, a, "depth")
+                else np.zeros(item["left_t"].shape[1:], np.float32)
+            )
+            item["depth_true"] = torch.from_numpy(depth)[None]
         return item
 
 
@@ -253,10 +301,12 @@ def split_pairs(
     block_s: float,
     every: int,
     with_gt: bool = False,
+    smoothing_s: float = 0.0,
 ) -> tuple[StereoPairDataset, StereoPairDataset]:
     """(training, validation) pairs: whole sessions named in `val_sessions` for validation, or
-    else every `every`-th block of `block_s` seconds of each session (`capture.dataset`'s
-    splits never mix neighbouring frames). Refuses an empty side."""
+    else every `every`-th block of `block_s` seconds of each session (`split_by_time`, with a
+    guard gap of the pose smoothing's reach, 3·`smoothing_s`, plus `stride` frames). Refuses
+    an empty side."""
     from capture.dataset import split_by_session
 
     if val_sessions:
@@ -269,8 +319,11 @@ def split_pairs(
             [s for s in sessions if s.path.name not in names], stride=stride, with_gt=with_gt
         )
     else:
-        train, val = StereoPairDataset(sessions, stride=stride, with_gt=with_gt).split_by_time(
-            block_s, every
+        train, val = split_by_time(
+            StereoPairDataset(sessions, stride=stride, with_gt=with_gt),
+            block_s,
+            every,
+            reach_s=3 * smoothing_s,
         )
     for name, split in (("training", train), ("validation", val)):
         if len(split) == 0:
@@ -281,3 +334,38 @@ def split_pairs(
                 "--val-sessions"
             )
     return train, val
+
+
+def split_by_time(
+    pairs: StereoPairDataset, block_s: float, every: int, *, reach_s: float = 0.0
+) -> tuple[StereoPairDataset, StereoPairDataset]:
+    """(training, validation): of each session, the pairs inside every `every`-th block of
+    `block_s` seconds (the last of each `every`) are validation; a training pair keeps both
+    its frames at least the *guard* away from every validation block, the guard being
+    `reach_s` (how far in time a training target reads poses: the smoothing's reach) plus the
+    pair's own span (`stride` frames). Without the guard, training frames a few frames from a
+    validation frame, and targets smoothed over poses inside validation blocks, leak the
+    validation data into training."""
+    if block_s <= 0 or every < 2:
+        raise InferenceUsageError(f"need block_s > 0 and every >= 2, got {block_s}, {every}")
+    train, val = [], []
+    for k, a, b in pairs.pairs:
+        t = pairs.sessions[k].t_ns
+        t_a, t_b = (t[a] - t[0]) / 1e9, (t[b] - t[0]) / 1e9
+        block = math.floor(t_a / block_s)
+        if block == math.floor(t_b / block_s) and block % every == every - 1:
+            val.append((k, a, b))
+        elif all(_to_validation_s(x, block_s, every) >= reach_s + (t_b - t_a) for x in (t_a, t_b)):
+            train.append((k, a, b))
+    return pairs.subset(train), pairs.subset(val)
+
+
+def _to_validation_s(t_s: float, block_s: float, every: int) -> float:
+    """Seconds from session time `t_s` to the nearest validation block (0 inside one)."""
+    block = math.floor(t_s / block_s)
+    below = block - (block + 1) % every  # the validation block at or below this one
+    distances = []
+    for j in (below, below + every):
+        if j >= 0:
+            distances.append(max(j * block_s - t_s, t_s - (j + 1) * block_s, 0.0))
+    return min(distances)

@@ -3,10 +3,19 @@ Adam, batch 18, 30 epochs, colour jitter with p = 0.5; the `stereo` variant warp
 image (known baseline) and the next left image, `mono` only the next left image; the
 self-supervised-only baseline drops ``L_pose`` (its pose errors are still logged).
 
+Beyond the paper (each a config field, the paper's setting in brackets): the angle terms of
+the pose loss on a 20 mm lever arm (`angle_lever_mm`, [1]: see `inference.losses.pose`), Depth
+Hints from classical stereo (`hints`, [off]), a warm-up + cosine learning-rate schedule
+(`schedule`, [step]) and, optionally, every scale judged at the input size
+(`full_resolution`, as Monodepth2).
+
 Logged per epoch (train and validation): ``total``, ``photometric``, ``smoothness``,
-``translation`` and ``angle`` (the paper's ``L_Trl``, ``L_Ang`` against the supervision
-targets), ``trans_err_mm`` / ``rot_err_deg`` (RMS against the same targets) and, where the
-sessions keep true poses, ``trans_err_true_mm`` / ``rot_err_true_deg``.
+``hints`` (and ``hint_share``), ``translation`` and ``angle`` (the paper's ``L_Trl``,
+``L_Ang`` against the supervision targets), ``trans_err_mm`` / ``rot_err_deg`` (RMS against
+the same targets) and, where the sessions keep true poses, ``trans_err_true_mm`` /
+``rot_err_true_deg`` with the error of predicting no motion beside them
+(``trans_no_motion_mm`` / ``rot_no_motion_deg``); where they keep true depth (validation),
+``depth_abs_rel`` and ``depth_a1`` (δ < 1.25), metric, without median scaling.
 """
 
 from __future__ import annotations
@@ -27,7 +36,7 @@ from inference.nets.depth import DepthNet
 from inference.nets.pose import PoseNet
 from inference.nets.profiles import PROFILES, build_depth_net, build_pose_net
 from inference.train.augment import jitter_batch
-from inference.train.config import DictConfig
+from inference.train.config import DEVICES, SCHEDULES, DictConfig
 
 KIND = "depth-pose"
 
@@ -50,15 +59,21 @@ class DepthPoseConfig(DictConfig):
     batch_size: int = 18
     lr: float = 1e-4
     lr_step_epochs: int = 15
+    schedule: str = "step"
+    warmup_steps: int = 0
     seed: int = 0
     stride: int = 3
     pose_filter_s: float = 0.15
+    angle_lever_mm: float = 20.0
+    hints: bool = False
+    full_resolution: bool = False
     jitter_p: float = 0.5
-    val_block_s: float = 4.0
-    val_every: int = 5
+    val_block_s: float = 3.0
+    val_every: int = 4
     val_sessions: tuple[str, ...] = ()
     encoder_weights: str | None = None
     max_steps: int | None = None
+    device: str = "auto"
 
     def __post_init__(self) -> None:
         def check(name: str, ok: bool, wanted: str) -> None:
@@ -72,6 +87,11 @@ class DepthPoseConfig(DictConfig):
         check("batch_size", self.batch_size >= 1, ">= 1")
         check("lr", self.lr > 0, "> 0")
         check("lr_step_epochs", self.lr_step_epochs >= 1, ">= 1")
+        check("schedule", self.schedule in SCHEDULES, f"one of {SCHEDULES}")
+        check("warmup_steps", self.warmup_steps >= 0, ">= 0")
+        check("angle_lever_mm", self.angle_lever_mm > 0, "> 0")
+        check("hints", not self.hints or self.stereo, "off for --mono (hints are stereo)")
+        check("device", self.device in DEVICES, f"one of {DEVICES}")
         check("stride", self.stride >= 1, ">= 1")
         check("pose_filter_s", self.pose_filter_s >= 0, ">= 0")
         check("jitter_p", 0 <= self.jitter_p <= 1, "in [0, 1]")
@@ -101,6 +121,13 @@ def _rms_rotation_deg(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 class DepthPoseObjective(nn.Module):
     """The two nets and the loss of one step (see module)."""
 
+    LOGGED = (
+        "total", "photometric", "smoothness", "automask", "hints", "hint_share",
+        "translation", "angle", "trans_err_mm", "rot_err_deg", "trans_err_true_mm",
+        "rot_err_true_deg", "trans_no_motion_mm", "rot_no_motion_deg", "depth_abs_rel",
+        "depth_a1",
+    )  # fmt: skip
+
     def __init__(self, depth_net: DepthNet, pose_net: PoseNet, config: DepthPoseConfig) -> None:
         super().__init__()
         self.depth_net, self.pose_net, self.config = depth_net, pose_net, config
@@ -116,16 +143,26 @@ class DepthPoseObjective(nn.Module):
             net_t, net_t1 = jitter_batch(
                 [left_t, left_t1], batch["index"], seed=c.seed, epoch=epoch, p=c.jitter_p
             )
-        _, *sigmas = self.depth_net(net_t)
+        depth, *sigmas = self.depth_net(net_t)
         pose, X = self.pose_net(net_t, net_t1)
         sources, motions = [left_t1], [torch.linalg.inv(X)]
         if c.stereo:
             sources.append(batch["right_t"])
             motions.append(stereo_transform(batch["baseline_mm"]))
+        net = self.depth_net
         terms = self_supervised_loss(
-            left_t, sources, motions, sigmas, self.depth_net.depth_from_sigma, batch["K"]
+            left_t,
+            sources,
+            motions,
+            sigmas,
+            net.depth_from_sigma,
+            batch["K"],
+            full_resolution=c.full_resolution,
+            hint_disparity=batch.get("hint_px") if c.hints else None,
+            disparity_from_sigma=net.disparity_from_sigma,
+            focal_baseline=net.focal_baseline,
         )
-        pose_terms = supervised_pose_loss(pose, batch["pose"])
+        pose_terms = supervised_pose_loss(pose, batch["pose"], angle_lever_mm=c.angle_lever_mm)
         total = terms.total + (pose_terms["pose"] if c.supervised else 0.0)
         out = {
             "total": total,
@@ -137,13 +174,33 @@ class DepthPoseObjective(nn.Module):
             "trans_err_mm": (pose[:, 3:] - batch["pose"][:, 3:]).norm(dim=1).pow(2).mean().sqrt(),
             "rot_err_deg": _rms_rotation_deg(pose[:, :3].detach(), batch["pose"][:, :3]),
         }
+        if terms.hints is not None:
+            out["hints"], out["hint_share"] = terms.hints, terms.hint_share
         true = batch["pose_true"]
         ok = ~torch.isnan(true[:, 0])
         if ok.any():
             p, t = pose[ok].detach(), true[ok]
             out["trans_err_true_mm"] = (p[:, 3:] - t[:, 3:]).norm(dim=1).pow(2).mean().sqrt()
             out["rot_err_true_deg"] = _rms_rotation_deg(p[:, :3], t[:, :3])
+            out["trans_no_motion_mm"] = t[:, 3:].norm(dim=1).pow(2).mean().sqrt()
+            out["rot_no_motion_deg"] = _rms_rotation_deg(torch.zeros_like(t[:, :3]), t[:, :3])
+        if "depth_true" in batch:
+            out.update(depth_figures(depth.detach(), batch["depth_true"]))
         return out
+
+
+def depth_figures(depth_mm: torch.Tensor, true_mm: torch.Tensor) -> dict[str, torch.Tensor]:
+    """``depth_abs_rel`` and ``depth_a1`` (δ < 1.25) of a batch's metric depth (mm) over the
+    pixels with truth (true > 0), no median scaling; empty when no pixel has truth."""
+    ok = true_mm > 0
+    if not ok.any():
+        return {}
+    pred, true = depth_mm[ok], true_mm[ok]
+    ratio = pred / true
+    return {
+        "depth_abs_rel": ((pred - true).abs() / true).mean(),
+        "depth_a1": (torch.maximum(ratio, 1 / ratio) < 1.25).float().mean(),
+    }
 
 
 def build_nets(
@@ -180,7 +237,7 @@ def train_depth_pose(
     from inference.train.distributed import Distributed
     from inference.train.loop import start_run
 
-    dist = Distributed.from_env("cpu")
+    dist = Distributed.from_env(config.device)
     torch.manual_seed(config.seed)
     opened = sessions_for_training([str(s) for s in sessions], need_poses=True, need_labels=False)
     train_pairs, val_pairs = split_pairs(
@@ -189,9 +246,11 @@ def train_depth_pose(
         stride=config.stride,
         block_s=config.val_block_s,
         every=config.val_every,
+        smoothing_s=config.pose_filter_s,
     )
-    train = DepthPoseData(train_pairs, pose_filter_s=config.pose_filter_s, stereo=config.stereo)
-    val = DepthPoseData(val_pairs, pose_filter_s=config.pose_filter_s, stereo=config.stereo)
+    settings = {"pose_filter_s": config.pose_filter_s, "stereo": config.stereo}
+    train = DepthPoseData(train_pairs, **settings, hints=config.hints)
+    val = DepthPoseData(val_pairs, **settings, hints=config.hints, truth=True)
     if dist.is_main:
         error = train.target_error()
         if error is not None:

@@ -11,6 +11,8 @@ from dataclasses import dataclass
 import torch
 import torch.distributed as dist
 
+from inference.errors import InferenceUsageError
+
 
 @dataclass(frozen=True)
 class Distributed:
@@ -27,13 +29,15 @@ class Distributed:
         return self.world_size > 1
 
     @classmethod
-    def from_env(cls, device: str | None = None) -> Distributed:
-        """Join the process group when launched by torchrun; `device` ("cpu", "cuda") defaults
-        to CUDA when available (the local rank's GPU)."""
+    def from_env(cls, device: str = "auto") -> Distributed:
+        """Join the process group when launched by torchrun; `device` "cpu", "cuda" (the local
+        rank's GPU) or "auto" (CUDA when torch sees a GPU, else the CPU)."""
         world = int(os.environ.get("WORLD_SIZE", "1"))
         rank = int(os.environ.get("RANK", "0"))
         local = int(os.environ.get("LOCAL_RANK", "0"))
-        name = device or ("cuda" if torch.cuda.is_available() else "cpu")
+        if device == "cuda" and not torch.cuda.is_available():
+            raise InferenceUsageError("--device cuda: torch sees no CUDA GPU on this machine")
+        name = device if device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu")
         dev = torch.device(f"cuda:{local}") if name == "cuda" else torch.device(name)
         if dev.type == "cuda":
             torch.cuda.set_device(dev)
@@ -41,14 +45,21 @@ class Distributed:
             dist.init_process_group("nccl" if dev.type == "cuda" else "gloo")
         return cls(rank, world, dev)
 
-    def all_mean(self, values: dict[str, float]) -> dict[str, float]:
-        """Averages of per-rank figures (identity on one process)."""
-        if not self.active or not values:
-            return values
-        keys = sorted(values)
-        t = torch.tensor([values[k] for k in keys], dtype=torch.float64, device=self.device)
-        dist.all_reduce(t)
-        return {k: float(v) / self.world_size for k, v in zip(keys, t.tolist(), strict=True)}
+    def all_mean(
+        self, sums: dict[str, tuple[float, int]], keys: tuple[str, ...]
+    ) -> dict[str, float]:
+        """Each of `keys`' mean over every process's (sum, count) in `sums`: a process that
+        has not logged a key (no truth in its share, or only non-finite values) adds nothing
+        to it, and a key no process logged is left out. Every process reduces the same fixed
+        `keys`, in the same order, so the collective always matches."""
+        unknown = sorted(set(sums) - set(keys))
+        if unknown:
+            raise InferenceUsageError(f"logged keys {unknown} are not among the objective's {keys}")
+        table = [[*sums.get(k, (0.0, 0))] for k in keys]
+        t = torch.tensor(table, dtype=torch.float64, device=self.device).reshape(-1, 2)
+        if self.active:
+            dist.all_reduce(t)
+        return {k: float(s / n) for k, (s, n) in zip(keys, t.tolist(), strict=True) if n > 0}
 
     def barrier(self) -> None:
         if self.active:

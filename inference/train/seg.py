@@ -2,7 +2,10 @@
 RGB → 36 bands inside the graph) with softmax cross-entropy, SGD, and the 6× augmentation of
 `inference.train.data.SegData`. Trained in-distribution (cadaver-like sessions) as in the paper.
 
-Logged per epoch: ``ce`` (= ``total``) and ``accuracy`` (pixel accuracy), train and validation.
+Logged per epoch: ``ce`` (= ``total``), ``accuracy`` (pixel accuracy), ``miou`` (the mean IoU
+of the four tissues, background left out, as the model cards give it) and ``iou_<class>``,
+train and validation; the IoUs come from intersection and union counts summed over the epoch,
+not from per-batch ratios.
 """
 
 from __future__ import annotations
@@ -17,9 +20,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from hw.classes import CLASS_NAMES
 from inference.errors import InferenceUsageError
 from inference.nets.profiles import PROFILES
-from inference.train.config import DictConfig
+from inference.train.config import DEVICES, SCHEDULES, DictConfig
 
 KIND = "seg"
 
@@ -34,13 +38,16 @@ class SegConfig(DictConfig):
     lr: float = 0.05
     momentum: float = 0.9
     lr_step_epochs: int = 20
+    schedule: str = "step"
+    warmup_steps: int = 0
     seed: int = 0
     stride: int = 1
     augment: bool = True
-    val_block_s: float = 4.0
-    val_every: int = 5
+    val_block_s: float = 3.0
+    val_every: int = 4
     val_sessions: tuple[str, ...] = ()
     max_steps: int | None = None
+    device: str = "auto"
 
     def __post_init__(self) -> None:
         for name, ok, wanted in (
@@ -50,6 +57,9 @@ class SegConfig(DictConfig):
             ("lr", self.lr > 0, "> 0"),
             ("momentum", 0 <= self.momentum < 1, "in [0, 1)"),
             ("lr_step_epochs", self.lr_step_epochs >= 1, ">= 1"),
+            ("schedule", self.schedule in SCHEDULES, f"one of {SCHEDULES}"),
+            ("warmup_steps", self.warmup_steps >= 0, ">= 0"),
+            ("device", self.device in DEVICES, f"one of {DEVICES}"),
             ("stride", self.stride >= 1, ">= 1"),
             ("val_block_s", self.val_block_s > 0, "> 0"),
             ("val_every", self.val_every >= 2, ">= 2"),
@@ -62,9 +72,31 @@ class SegConfig(DictConfig):
 
 
 class SegObjective(nn.Module):
+    LOGGED = (
+        "total",
+        "ce",
+        "accuracy",
+        *(f"{part}_{c}" for c in range(1, len(CLASS_NAMES)) for part in ("inter", "union")),
+    )
+
     def __init__(self, net: nn.Module) -> None:
         super().__init__()
         self.net = net
+
+    @staticmethod
+    def finish_epoch(stats: dict[str, float]) -> dict[str, float]:
+        """The epoch's means → the logged figures: ``miou`` and ``iou_<class>`` from the
+        intersection/union counts (dropped), the rest as they are."""
+        out = {k: v for k, v in stats.items() if not k.startswith(("inter_", "union_"))}
+        ious = []
+        for c in range(1, len(CLASS_NAMES)):
+            union = stats.get(f"union_{c}", 0.0)
+            if union > 0:
+                ious.append(stats.get(f"inter_{c}", 0.0) / union)
+                out[f"iou_{CLASS_NAMES[c]}"] = ious[-1]
+        if ious:
+            out["miou"] = sum(ious) / len(ious)
+        return out
 
     def nets(self) -> dict[str, nn.Module]:
         return {"seg": self.net}
@@ -75,8 +107,13 @@ class SegObjective(nn.Module):
         images, labels = batch
         logits = self.net(images)
         ce = F.cross_entropy(logits, labels)
-        accuracy = (logits.detach().argmax(1) == labels).float().mean()
-        return {"total": ce, "ce": ce, "accuracy": accuracy}
+        predicted = logits.detach().argmax(1)
+        out = {"total": ce, "ce": ce, "accuracy": (predicted == labels).float().mean()}
+        for c in range(1, len(CLASS_NAMES)):
+            p, t = predicted == c, labels == c
+            out[f"inter_{c}"] = (p & t).float().sum()
+            out[f"union_{c}"] = (p | t).float().sum()
+        return out
 
 
 def build_seg_net(profile: str) -> nn.Module:
@@ -99,7 +136,7 @@ def train_seg(
     from inference.train.distributed import Distributed
     from inference.train.loop import start_run
 
-    dist = Distributed.from_env("cpu")
+    dist = Distributed.from_env(config.device)
     torch.manual_seed(config.seed)
     opened = sessions_for_training([str(s) for s in sessions], need_poses=False, need_labels=True)
     train_pairs, val_pairs = split_pairs(

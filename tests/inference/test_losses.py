@@ -59,21 +59,36 @@ def test_edge_aware_smoothness_by_hand():
     assert math.isclose(float(edge_aware_smoothness(7 * disparity, flat)), 1.2, rel_tol=1e-6)
 
 
-def test_supervised_pose_loss_by_hand():
+@pytest.mark.parametrize("lever_mm", [1.0, 20.0])
+def test_supervised_pose_loss_by_hand(lever_mm):
     true = torch.tensor([[0.0, 0.0, 0.1, 1.0, 0.0, 0.0]])
     pred = torch.tensor([[0.0, 0.2, 0.0, 0.0, 2.0, 0.0]])
-    terms = supervised_pose_loss(pred, true)
+    terms = supervised_pose_loss(pred, true, angle_lever_mm=lever_mm)
     w = np.array([0.5, 0.5, 1.0])
     trl = np.linalg.norm(w * (np.array([1, 0, 0]) - np.array([0, 2, 0])))
     trl_unit = np.linalg.norm(w * (np.array([1, 0, 0]) - np.array([0, 1, 0])))
-    ang = np.linalg.norm(np.array([0, 0, 0.1]) - np.array([0, 0.2, 0]))
+    ang = lever_mm * np.linalg.norm(np.array([0, 0, 0.1]) - np.array([0, 0.2, 0]))
     ang_unit = math.sqrt(2)
     assert math.isclose(float(terms["translation_mm"]), trl, rel_tol=1e-6)
     assert math.isclose(float(terms["translation_unit"]), trl_unit, rel_tol=1e-6)
-    assert math.isclose(float(terms["angle_rad"]), ang, rel_tol=1e-6)
+    assert math.isclose(float(terms["angle_mm"]), ang, rel_tol=1e-6)
     assert math.isclose(float(terms["angle_unit"]), ang_unit, rel_tol=1e-6)
     assert math.isclose(float(terms["pose"]), trl + trl_unit + ang + ang_unit, rel_tol=1e-6)
     assert float(supervised_pose_loss(true, true)["pose"]) < 1e-6
+
+
+def test_the_angle_lever_gives_rotation_the_gradient_of_the_translation_it_equals():
+    """A rotation error of θ and a translation error of 20θ mm move a point at 20 mm by the
+    same amount; with the lever they pull the pose head equally, in the paper's radians the
+    rotation pulls 20x less."""
+    true = torch.zeros(1, 6)
+    for lever, ratio in ((20.0, 1.0), (1.0, 1 / 20)):
+        pred = torch.tensor([[0.01, 0.0, 0.0, 0.0, 0.0, 0.2]], requires_grad=True)
+        terms = supervised_pose_loss(pred, true, angle_lever_mm=lever)
+        (terms["angle_mm"] + terms["translation_mm"]).backward()
+        rotation_pull = float(pred.grad[0, 0]) * 0.01  # per unit of relative error
+        translation_pull = float(pred.grad[0, 5]) * 0.2
+        assert rotation_pull / translation_pull == pytest.approx(ratio, rel=1e-5)
 
 
 def test_warp_of_a_fronto_parallel_plane_shifts_by_the_disparity():
