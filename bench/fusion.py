@@ -10,10 +10,16 @@ fused at `--voxel-mm` (0.25 mm) with true poses. Prints one JSON line, e.g.::
      "label_acc_gt": 0.997, "fscore_gt": {...}, "peak_mb": 900, ...}
 
 - ``plain_ms``: Open3D's own pipeline for one frame — `compute_unique_block_coordinates` and
-  `integrate` (tsdf, weight, colour; the same attribute types as ours) — median over frames;
-- ``semantic_ms``: `SemanticVolume.blocks_for` + `integrate` (the same, plus the class
-  evidence) on the same frames in the same run, interleaved with the plain one frame by frame
-  (which goes first alternates), median; ``ratio`` = semantic_ms / plain_ms;
+  `integrate` — on a plain TSDF grid (tsdf and weight only, float32), median over frames;
+- ``plain_colour_ms``: the same with a colour attribute (tsdf, weight, colour: the attribute
+  types of ours);
+- ``semantic_ms``: `SemanticVolume.blocks_for` + `integrate` (tsdf, weight, colour, plus the
+  class evidence: label counts) on the same frames in the same run, and ``semantic_probs_ms``
+  with softmax probabilities (summed log-probabilities, what `--depth network` fuses; the
+  probabilities are the one-hot labels softened to 0.9), all four interleaved frame by frame
+  (the order rotates), medians; ``ratio`` = semantic_ms / plain_ms (the target),
+  ``ratio_probs`` = semantic_probs_ms / plain_ms, ``ratio_colour`` = semantic_ms /
+  plain_colour_ms;
 - ``mesh_s``: extracting the chunk's labelled mesh (`SemanticVolume.extract_mesh`);
 - ``chamfer_mm_gt``, ``fscore_gt``, ``label_acc_gt``: `inference.fusion.evaluate` scores of
   that mesh against the phantom, the truth restricted to what the frames saw;
@@ -22,7 +28,8 @@ fused at `--voxel-mm` (0.25 mm) with true poses. Prints one JSON line, e.g.::
 - ``load_avg``: the 1-minute load average before and after (read the times with it on a shared
   machine).
 
-Targets (DESIGN.md §8): ratio ≤ 1.5, chamfer_mm_gt ≤ 0.05, label_acc_gt ≥ 0.97.
+Targets (DESIGN.md §8): ratio ≤ 1.5 (against plain TSDF integration), chamfer_mm_gt ≤ 0.05,
+label_acc_gt ≥ 0.97.
 
 Run: ``.venv/bin/python bench/fusion.py [--frames N] [--voxel-mm V] [--threads T]``.
 """
@@ -64,24 +71,34 @@ def rectified_camera() -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
     return rectifier.K, rectifier.R1, rectifier.size
 
 
-def plain_grid(config: VolumeConfig) -> o3d.t.geometry.VoxelBlockGrid:
+def plain_grid(config: VolumeConfig, colour: bool) -> o3d.t.geometry.VoxelBlockGrid:
+    """Open3D's grid with tsdf and weight, float32 both (its depth-only integrate takes no
+    other weight type); with `colour`, our attribute types (uint16 weight and colour)."""
+    names, types, channels = ["tsdf", "weight"], [o3d.core.float32, o3d.core.float32], [1, 1]
+    if colour:
+        names, types, channels = [*names, "color"], [o3d.core.float32, o3d.core.uint16,
+                                                     o3d.core.uint16], [1, 1, 3]  # fmt: skip
     return o3d.t.geometry.VoxelBlockGrid(
-        ("tsdf", "weight", "color"), (o3d.core.float32, o3d.core.uint16, o3d.core.uint16),
-        ((1), (1), (3)), config.voxel_mm, config.block_resolution, config.capacity_blocks,
-        o3d.core.Device("CPU:0"),
+        tuple(names), tuple(types), tuple(channels), config.voxel_mm, config.block_resolution,
+        config.capacity_blocks, o3d.core.Device("CPU:0"),
     )  # fmt: skip
 
 
 def plain_integrate(grid: o3d.t.geometry.VoxelBlockGrid, config: VolumeConfig,
-                    depth: np.ndarray, colour: np.ndarray, K: np.ndarray,
+                    depth: np.ndarray, colour: np.ndarray | None, K: np.ndarray,
                     T_world_cam: np.ndarray) -> None:  # fmt: skip
+    """Open3D's own pipeline for one frame (without `colour`: depth only)."""
     depth_image = o3d.t.geometry.Image(o3d.core.Tensor(depth))
-    colour_image = o3d.t.geometry.Image(o3d.core.Tensor(colour.astype(np.float32)))
     intrinsic = o3d.core.Tensor(K)
     extrinsic = o3d.core.Tensor(np.linalg.inv(T_world_cam))
     blocks = grid.compute_unique_block_coordinates(
         depth_image, intrinsic, extrinsic, 1.0, config.depth_max_mm, config.trunc_voxels
     )
+    if colour is None:
+        grid.integrate(blocks, depth_image, intrinsic, extrinsic, 1.0, config.depth_max_mm,
+                       config.trunc_voxels)  # fmt: skip
+        return
+    colour_image = o3d.t.geometry.Image(o3d.core.Tensor(colour.astype(np.float32)))
     grid.integrate(blocks, depth_image, colour_image, intrinsic, extrinsic, 1.0,
                    config.depth_max_mm, config.trunc_voxels)  # fmt: skip
 
@@ -110,17 +127,25 @@ def main() -> None:
         frames.append((depth, labels, class_rgb(labels.reshape(-1)).reshape(*labels.shape, 3)))
 
     config = VolumeConfig(voxel_mm=args.voxel_mm, threads=args.threads)
-    plain = plain_grid(config)
-    volume = SemanticVolume(config)
-    seconds: dict[str, list[float]] = {"plain": [], "semantic": []}
+    plain, plain_colour = plain_grid(config, colour=False), plain_grid(config, colour=True)
+    volume, volume_probs = SemanticVolume(config), SemanticVolume(config, "log_probs")
+    names = ("plain", "plain_colour", "semantic", "semantic_probs")
+    seconds: dict[str, list[float]] = {name: [] for name in names}
     for i, ((depth, labels, colour), T) in enumerate(zip(frames, poses, strict=True)):
-        for name in ("plain", "semantic") if i % 2 == 0 else ("semantic", "plain"):
+        probs = np.where(np.arange(config.n_classes)[:, None, None] == labels, 0.9,
+                         0.1 / (config.n_classes - 1)).astype(np.float32)  # fmt: skip
+        for name in names[i % 4 :] + names[: i % 4]:
             start = time.perf_counter()
             if name == "plain":
-                plain_integrate(plain, config, depth, colour, K, T)
-            else:
+                plain_integrate(plain, config, depth, None, K, T)
+            elif name == "plain_colour":
+                plain_integrate(plain_colour, config, depth, colour, K, T)
+            elif name == "semantic":
                 volume.integrate(volume.blocks_for(depth, K, T), depth, colour, K, T,
                                  labels=labels)  # fmt: skip
+            else:
+                volume_probs.integrate(volume_probs.blocks_for(depth, K, T), depth, colour, K, T,
+                                       probs=probs)  # fmt: skip
             seconds[name].append(time.perf_counter() - start)
     start = time.perf_counter()
     mesh = volume.extract_mesh()
@@ -128,12 +153,14 @@ def main() -> None:
     seen = seen_surface(truth, K, [f[0] for f in frames], poses, config.depth_max_mm,
                         spacing_mm=config.voxel_mm)  # fmt: skip
     scores = score_map(mesh, truth, seen)
-    plain_ms, semantic_ms = (1e3 * np.median(seconds[k]) for k in ("plain", "semantic"))
+    ms = {name: float(1e3 * np.median(seconds[name])) for name in names}
     print(json.dumps({
         "bench": "fusion", "frames": args.frames, "voxel_mm": args.voxel_mm,
         "threads": args.threads, "image": list(size),
-        "plain_ms": round(float(plain_ms), 2), "semantic_ms": round(float(semantic_ms), 2),
-        "ratio": round(float(semantic_ms / plain_ms), 3), "mesh_s": round(mesh_s, 3),
+        **{f"{name}_ms": round(ms[name], 2) for name in names},
+        "ratio": round(ms["semantic"] / ms["plain"], 3),
+        "ratio_probs": round(ms["semantic_probs"] / ms["plain"], 3),
+        "ratio_colour": round(ms["semantic"] / ms["plain_colour"], 3), "mesh_s": round(mesh_s, 3),
         "chamfer_mm_gt": round(scores.chamfer_mm, 4), "fscore_gt": scores.fscore,
         "label_acc_gt": round(scores.label_accuracy, 4), "vertices": scores.vertices,
         "blocks": volume.active_blocks, "capacity_blocks": volume.capacity,

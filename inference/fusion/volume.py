@@ -20,9 +20,10 @@ move. (A 256² frame of the knee at 0.25 mm touches ~1300 blocks; a 200-frame sw
 Evidence update (`integrate`). Open3D integrates tsdf, weight and colour in C++; then every
 voxel of the frame's blocks is projected with numpy on zero-copy views of the grid's buffers:
 the projective coordinates of a voxel are those of its block's corner plus those of its offset
-in the block (one broadcast add per coordinate), the depth and the pixel under it are looked up
-with `cv2.remap` (nearest pixel), and the voxels within the truncation band,
-``|depth − z| < trunc``, get one vote for the pixel's class (or its log-probabilities). That is
+in the block (one broadcast add per coordinate), the depth under it is looked up with
+`cv2.remap` (nearest pixel), and the voxels within the truncation band, ``|depth − z| <
+trunc``, get one vote for the class of that pixel (or its log-probabilities), which is looked
+up for those voxels alone (rounded as the remap rounds: a band holds ~1/3 of the voxels). That is
 the set of voxels whose TSDF the frame moved, less the free space in front of the band.
 
 Pixel centres: our pixel (u, v) has its centre at (u, v) (OpenCV); Open3D's integrate truncates
@@ -216,20 +217,23 @@ class SemanticVolume:
         keys, index = blocks.numpy(), buffer_index.numpy()
         evidence = self.evidence_view().reshape(-1, c.n_classes)
         counts = self.evidence == "counts"
+        width = depth_mm.shape[1]
         if counts:
-            source = np.ascontiguousarray(labels, np.uint8)
-        else:
-            source = np.log(np.maximum(probs.reshape(c.n_classes, -1), LOG_PROB_FLOOR))
+            source = np.ascontiguousarray(labels, np.uint8).reshape(-1)
+        else:  # a row of C log-probabilities a pixel
+            rows_c = np.ascontiguousarray(probs.reshape(c.n_classes, -1).T)
+            source = np.log(np.maximum(rows_c, LOG_PROB_FLOOR))
 
         def vote(part: int, rows: slice) -> None:
             voxel, selected, u, v = self._voxels_in_band(keys[rows], index[rows], depth_mm, K,
                                                          T_world_cam, part)  # fmt: skip
+            # the pixel under each selected voxel, rounded as cv2.remap's nearest rounds
+            column = np.rint(u.reshape(-1)[selected]).astype(np.int64)
+            pixel = np.rint(v.reshape(-1)[selected]).astype(np.int64) * width + column
             if counts:
-                label = cv2.remap(source, u, v, cv2.INTER_NEAREST)
-                evidence.reshape(-1)[voxel * c.n_classes + label.reshape(-1)[selected]] += 1
+                evidence.reshape(-1)[voxel * c.n_classes + source[pixel]] += 1
             else:
-                pixel = cv2.remap(_pixel_ids(*depth_mm.shape), u, v, cv2.INTER_NEAREST)
-                evidence[voxel] += source[:, pixel.reshape(-1)[selected].astype(np.int64)].T
+                evidence[voxel] += source[pixel]
 
         parts = min(c.threads, len(keys) // _MIN_BLOCKS_A_THREAD) if c.threads > 1 else 1
         if parts <= 1:
@@ -341,13 +345,3 @@ def _open3d_intrinsics(K: np.ndarray) -> o3d.core.Tensor:
 
 def _extrinsic(T_world_cam: np.ndarray) -> o3d.core.Tensor:
     return o3d.core.Tensor(np.linalg.inv(np.asarray(T_world_cam, np.float64)))
-
-
-_PIXEL_IDS: dict[tuple[int, int], np.ndarray] = {}
-
-
-def _pixel_ids(h: int, w: int) -> np.ndarray:
-    """(H, W) float32 image of flat pixel indices (exact below 2²⁴ pixels)."""
-    if (h, w) not in _PIXEL_IDS:
-        _PIXEL_IDS[(h, w)] = np.arange(h * w, dtype=np.float32).reshape(h, w)
-    return _PIXEL_IDS[(h, w)]
