@@ -47,23 +47,38 @@ def replay_all(session: Path) -> list:
         return list(source)
 
 
+class SlowDisk(DiskIO):
+    """Every `os.write` 20 ms late: the writers are still at work when the frames are queued."""
+
+    def __init__(self) -> None:
+        super().__init__(durable=False)
+
+    def _write(self, fd, data):
+        time.sleep(0.02)
+        return os.write(fd, data)
+
+
 def test_a_closed_session_replays_checks_and_says_complete(tmp_path):
     calib = calibration(tmp_path / "calib")
-    rec = record(tmp_path / "s", 30, gt=True, calib=calib)
-    status = rec.status()
+    rec = record(tmp_path / "s", 30, gt=True, calib=calib, disk=SlowDisk())
+    status = rec.status()  # the writers still move its counts (they did on a loaded machine)
     manifest = rec.close()
+    final = rec.status()  # nothing moves them now
     assert manifest.state == "complete" and manifest.counts.frames == 30
     assert manifest.counts.poses == 30 - 4 and manifest.refused_poses == {"NO_SAMPLE_AFTER": 4}
     assert manifest.counts.dropped_frames == 2 and manifest.counts.gt_frames == 30
     assert manifest.gt["poses"] is True and manifest.gt["pose_frames"] == 30  # refused too
     assert layout.GT_POSES_TUM in manifest.files
     assert set(manifest.calibration) == {"stereo.yaml", "handeye.yaml", "time_offset.yaml"}
-    # the status before close, a snapshot of moving counts: never more frames committed and
-    # waiting than were accepted (the rest are in the writers' hands)
+    # the status before close, a snapshot of moving counts: bounded by what was accepted, never
+    # equal to it by promise (never more frames committed and waiting than were accepted, the
+    # rest are in the writers' hands; refusals and drops are counted as frames are committed)
     assert status.frames + status.queue_depth <= 30
+    assert status.refused <= 4 and status.dropped <= 2
     assert status.failure is None
     assert status.queue_capacity == RecorderConfig().queue_frames and not status.behind
-    assert status.refused == 4 and status.dropped == 2
+    # after close the counts are final and agree with the manifest
+    assert (final.frames, final.queue_depth, final.refused, final.dropped) == (30, 0, 4, 2)
     free = shutil.disk_usage(tmp_path).free
     assert status.disk_free_bytes is not None and abs(status.disk_free_bytes - free) < 2**30
     line = format_status(status)  # and the line says those numbers

@@ -296,13 +296,25 @@ def test_frame_counter_wraps_without_loss(make_sim) -> None:
 
 
 def test_slow_consumer_loses_the_oldest_samples_counted(make_sim) -> None:
+    """The counts are read once the reader has stopped: read while it runs, `samples` and
+    `queue_dropped` move between two reads (a sample is counted before it is queued or pushes
+    the oldest out), and the first `get` leaves room for one more without a drop."""
     sim = make_sim()
-    with Tracker(sim.path, dataclasses.replace(FAST, queue_size=10)) as tracker:
+    emitted: list = []  # every sample the reader delivered, in order (appended by its thread)
+    config = dataclasses.replace(FAST, queue_size=10)
+    with Tracker(sim.path, config, on_sample=emitted.append) as tracker:
         time.sleep(1.0)
         newest_first = tracker.get(timeout=1)
-        assert tracker.stats.queue_dropped == tracker.stats.samples - 10 >= 25
-    assert newest_first is not None
-    assert newest_first.frame >= tracker.stats.samples - 11  # the oldest were dropped
+        rest = stop_and_drain(tracker, [])
+    stats = tracker.stats
+    assert newest_first is not None and len(rest) <= 10
+    # every sample delivered was taken by the consumer or dropped, and counted
+    assert stats.samples == len(emitted) == stats.queue_dropped + 1 + len(rest)
+    # the oldest were dropped: everything before the first sample taken, 1 s of 40 Hz less the
+    # 10 the queue holds
+    assert [s is newest_first for s in emitted].index(True) >= 25
+    newest = emitted[len(emitted) - len(rest) :]
+    assert all(a is b for a, b in zip(rest, newest, strict=True))  # the last ones delivered
 
 
 def test_lifecycle_misuse_is_a_usage_error(make_sim) -> None:
