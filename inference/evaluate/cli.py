@@ -63,6 +63,8 @@ def _evaluate(args: argparse.Namespace) -> int:
             summary["ate_chunk_mm"] = round(s["pose"]["ate_per_chunk"]["mean_rmse_mm"], 3)
         if "seg" in s:
             summary["miou"] = round(s["seg"]["miou"], 4)
+        if s["seen_by"]:
+            summary["seen_by"] = [f"{seen['kind']} ({seen['role']})" for seen in s["seen_by"]]
         print(json.dumps(summary))
     print(f"figures: {args.out / 'figures.json'}")
     return 0

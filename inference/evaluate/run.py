@@ -1,14 +1,18 @@
 """`arthromap evaluate`: trained checkpoints scored on recorded simulated sessions against
 their ground truth (true depth, labels and camera poses, never the noisy tracker).
 
-Per session, with a depth+pose checkpoint: depth metrics on every frame (metric, no median
-scaling: `metrics.DepthAccumulator`); the pose net's relative motions over pairs `stride` frames
+Per session, with a depth+pose checkpoint: depth metrics on every frame with true depth, posed
+by the tracker or not (`frames.TruthFrames`; metric, no median scaling:
+`metrics.DepthAccumulator`); the pose net's relative motions over pairs `stride` frames
 apart (the training stride) chained into a trajectory of the rectified left camera, scored by
 ATE after SE(3) alignment over the whole sequence and per chunk of `chunk` frames, and RPE; the
 tracker's own poses scored the same way for scale; the self-supervised losses on the test pairs
 (photometric, translation, angle, as during training). With a segmentation checkpoint:
-per-class IoU, mIoU and the confusion matrix. Writes ``figures.json``, TUM files of the
-estimated, tracked and true trajectories (evo reads them) and PNGs.
+per-class IoU, mIoU and the confusion matrix over every frame with true labels. Writes
+``figures.json``, TUM files of the estimated, tracked and true trajectories (evo reads them)
+and PNGs. A session that a checkpoint was trained or validated on (same checksum,
+`inference.evaluate.held_out`) is scored all the same, under a loud warning, and marked so in
+the figures.
 """
 
 from __future__ import annotations
@@ -16,13 +20,15 @@ from __future__ import annotations
 import sys
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, TextIO
 
 import numpy as np
 import torch
 
 from hw.classes import CLASS_NAMES
 from inference.errors import InferenceDataError, InferenceUsageError
+from inference.evaluate.frames import TruthFrames
+from inference.evaluate.held_out import seen_sessions, warn
 
 BATCH = 8
 
@@ -38,11 +44,11 @@ def _batches(n: int) -> list[range]:
     return [range(i, min(n, i + BATCH)) for i in range(0, n, BATCH)]
 
 
-def open_for_evaluation(session_path: Path) -> tuple[Any, Any]:
-    """The session at `session_path` and its pairs of consecutive frames with ground truth
-    (`capture.dataset.Session`, `StereoPairDataset`); an `InferenceDataError` when it has no
-    true poses (not simulated) or no frames with poses."""
-    from capture.dataset import Session, StereoPairDataset
+def open_for_evaluation(session_path: Path) -> tuple[Any, TruthFrames]:
+    """The session at `session_path` (`capture.dataset.Session`) and its frames with true depth
+    or labels (`TruthFrames`: every such frame, posed by the tracker or not); an
+    `InferenceDataError` when it has no true poses (not simulated) or no frame with truth."""
+    from capture.dataset import Session
 
     session = Session(session_path)
     if not session.has_pose_gt.any():
@@ -50,15 +56,15 @@ def open_for_evaluation(session_path: Path) -> tuple[Any, Any]:
             f"{session_path}: no true camera poses (gt/poses.tum); "
             "evaluate needs a simulated session"
         )
-    frames = StereoPairDataset([session], stride=1, with_gt=True)
+    frames = TruthFrames(session)
     if len(frames) == 0:
-        raise InferenceDataError(f"{session_path}: no frames with poses")
+        raise InferenceDataError(f"{session_path}: no frames with true depth or labels (gt/)")
     return session, frames
 
 
 def evaluate_session(
-    session: Any, frames: Any, out: Path, *, depth_pose: tuple | None, seg: tuple | None,
-    chunk: int,
+    session: Any, frames: TruthFrames, out: Path, *, depth_pose: tuple | None,
+    seg: tuple | None, chunk: int,
 ) -> dict[str, Any]:  # fmt: skip
     """Figures of one session and its `frames` (`open_for_evaluation`, see module); files go to
     ``out/<session name>/``."""
@@ -76,13 +82,13 @@ def evaluate_session(
         with torch.no_grad():
             for k, batch in enumerate(_batches(len(frames))):
                 samples = [frames[i] for i in batch]
-                rgb = torch.stack([to_tensor(s.left_t[..., ::-1]) for s in samples])
+                rgb = torch.stack([to_tensor(s.left_rgb) for s in samples])
                 depth = depth_net(rgb)[0][:, 0].numpy()
                 for s, d in zip(samples, depth, strict=True):
                     if s.depth_mm is not None:
                         acc.update(d, s.depth_mm)
                 if k % 5 == 0 and len(examples) < 3 and samples[0].depth_mm is not None:
-                    examples.append((samples[0].left_t[..., ::-1], depth[0], samples[0].depth_mm))
+                    examples.append((samples[0].left_rgb, depth[0], samples[0].depth_mm))
         figures["depth"] = acc.result()
         if examples:
             plots.plot_depth_examples(*map(list, zip(*examples, strict=True)), folder / "depth.png")
@@ -94,12 +100,12 @@ def evaluate_session(
         with torch.no_grad():
             for batch in _batches(len(frames)):
                 samples = [frames[i] for i in batch]
-                rgb = torch.stack([to_tensor(s.left_t[..., ::-1]) for s in samples])
+                rgb = torch.stack([to_tensor(s.left_rgb) for s in samples])
                 labels = seg_net(rgb).argmax(1).numpy().astype(np.uint8)
                 for s, p in zip(samples, labels, strict=True):
                     if s.labels is not None:
                         acc.update(p, s.labels)
-        figures["seg"] = acc.result()
+        figures["seg"] = {**acc.result(), "frames": frames.label_frames}
         plots.plot_confusion(
             np.asarray(figures["seg"]["confusion"]), CLASS_NAMES, folder / "confusion.png"
         )
@@ -193,13 +199,17 @@ def evaluate(
     depth_pose_ckpt: Path | None,
     seg_ckpt: Path | None,
     chunk: int = 100,
-    log=sys.stderr,
+    log: TextIO | None = None,
 ) -> dict[str, Any]:
     """Score the checkpoints on every session; writes ``out/figures.json`` and per-session
     folders. `out` must be absent or empty; it is checked first, and made only once the
-    checkpoints and every session have been read."""
+    checkpoints and every session have been read. A session a checkpoint was trained or
+    validated on gets a warning on `log` (before and after the work) and its ``seen_by``
+    (`held_out.SeenSession.as_dict`) in the figures."""
     from inference.train.checkpoint import load_depth_pose, load_seg
     from inference.train.run import check_new_run, prepare_new, write_json
+
+    log = sys.stderr if log is None else log
 
     if depth_pose_ckpt is None and seg_ckpt is None:
         raise InferenceUsageError("give --depth-pose CHECKPOINT and/or --seg CHECKPOINT")
@@ -209,16 +219,24 @@ def evaluate(
     depth_pose = None if depth_pose_ckpt is None else load_depth_pose(depth_pose_ckpt)
     seg = None if seg_ckpt is None else load_seg(seg_ckpt)
     opened = [open_for_evaluation(Path(path)) for path in sessions]
+    loaded = ((depth_pose_ckpt, depth_pose), (seg_ckpt, seg))
+    states = {path: nets[0] for path, nets in loaded if nets is not None}
+    seen = seen_sessions([session.path for session, _ in opened], states)
+    warn(seen, log)
     prepare_new(out)
     result: dict[str, Any] = {
         "depth_pose_checkpoint": None if depth_pose_ckpt is None else str(depth_pose_ckpt),
         "seg_checkpoint": None if seg_ckpt is None else str(seg_ckpt),
+        "scored_on_seen_data": bool(seen),
         "sessions": [],
     }
     for session, frames in opened:
         print(f"evaluating {session.path} ...", file=log, flush=True)
-        result["sessions"].append(
-            evaluate_session(session, frames, out, depth_pose=depth_pose, seg=seg, chunk=chunk)
+        figures = evaluate_session(
+            session, frames, out, depth_pose=depth_pose, seg=seg, chunk=chunk
         )
+        figures["seen_by"] = [s.as_dict() for s in seen if s.path == session.path]
+        result["sessions"].append(figures)
+    warn(seen, log)  # again, after the progress lines, beside the figures
     write_json(out / "figures.json", result)
     return result
