@@ -1,6 +1,6 @@
 """The tissue classes of every label map in arthromap: ids, names and the paper's colours.
 
-The one table of the project (DESIGN §3). It sits in `hw`, the lowest layer, because the
+The one table of the project (`docs/conventions.md`). It sits in `hw`, the lowest layer, because the
 simulator (`hw.sim.phantom`) labels its knee with it; capture, the networks, the ONNX export
 and runtime, fusion and the outputs all read it from here. numpy only.
 

@@ -5,12 +5,16 @@ Nothing here touches a port, a thread or a clock. The driver feeds received byte
 `CommandReader` and takes `Command`s out. Typed reply bodies (BX, TX, PHSR, ...) are decoded
 and encoded in `hw.ndi.replies`.
 
-Wire facts (Aurora API guide; `shared/reference/ndi-combined-api.md`):
+Wire facts (NDI's Aurora API Guide; the repository's summary is ``docs/ndi-protocol.md``):
 - command, format 1: ``NAME:params`` + CRC16 (4 uppercase hex) + CR, the CRC covering
-  everything before it; format 2: ``NAME params`` + CR, no CRC;
-- text reply: body + CRC16 (4 hex) + CR, lines separated by LF inside;
-- binary reply (BX only): ``C4 A5`` | body length (u16 LE) | header CRC (u16 LE) | body |
-  body CRC (u16 LE), never terminated by CR (0x0D occurs inside floats).
+  everything before it, the colon included (``INIT:E3A5``); format 2: ``NAME params`` + CR, no
+  CRC (typed by hand);
+- text reply: body + CRC16 (4 hex) + CR, lines separated by LF inside, CR only at the end;
+- binary reply (BX only): ``C4 A5`` | body length (u16 LE) | header CRC (u16 LE, over those
+  four bytes) | body | body CRC (u16 LE), never terminated by CR (0x0D occurs inside floats),
+  so a reply is told binary or text by its first two bytes; an error answer to BX is text;
+- CRC16 is CRC-16/ARC: reflected polynomial 0xA001, initial value 0, no final XOR (the check
+  value of ``123456789`` is 0xBB3D).
 """
 
 from __future__ import annotations

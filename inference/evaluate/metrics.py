@@ -4,8 +4,8 @@ Both accumulators keep sums (and, for depth, a log-depth histogram) rather than 
 evaluation over thousands of frames runs in constant memory, and both are *pixel-weighted*: a
 metric is the mean over every valid pixel of every frame seen, not the mean of per-frame means.
 
-Depth maps are float arrays in millimetres with 0 = invalid (DESIGN.md §3); labels are uint8
-classes (0 background, 1 cartilage, 2 meniscus, 3 ACL, 4 other).
+Depth maps are float arrays in millimetres with 0 = invalid (`docs/conventions.md`); labels
+are uint8 classes (0 background, 1 cartilage, 2 meniscus, 3 ACL, 4 other).
 
 Example::
 

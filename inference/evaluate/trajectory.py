@@ -1,8 +1,8 @@
 """Trajectory errors of estimated camera poses against ground truth (pure numpy + scipy).
 
-Poses are (N, 4, 4) float64 ``T_world_cam`` (DESIGN.md §3: maps points from the camera into the
-world, translations in mm), one per frame, estimate and ground truth already associated row by
-row (the same frames in the same order); times are int64 ns.
+Poses are (N, 4, 4) float64 ``T_world_cam`` (`docs/conventions.md`: maps points from the
+camera into the world, translations in mm), one per frame, estimate and ground truth already
+associated row by row (the same frames in the same order); times are int64 ns.
 
 - `ate`: absolute trajectory error of the positions after a rigid (optionally similarity)
   alignment of the estimate onto the ground truth — the numbers `evo_ape tum gt.tum est.tum -a`

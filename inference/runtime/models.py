@@ -1,8 +1,8 @@
-"""Loading an exported model and checking it before use (DESIGN §10): the bytes are ONNX and
-pass `onnx.checker`, the metadata follows `inference.runtime.contract` and names the expected
-net, its values pass `inference.runtime.metadata_values`, the session's inputs and outputs have
-the contract's names, types and shapes, and (for a depth model) its camera agrees with the
-rig's (`check_rig`). Every failure is a `ModelError` naming the file.
+"""Loading an exported model and checking it before use (a file is untrusted): the bytes are
+ONNX and pass `onnx.checker`, the metadata follows `inference.runtime.contract` and names the
+expected net, its values pass `inference.runtime.metadata_values`, the session's inputs and
+outputs have the contract's names, types and shapes, and (for a depth model) its camera agrees
+with the rig's (`check_rig`). Every failure is a `ModelError` naming the file.
 """
 
 from __future__ import annotations

@@ -5,7 +5,7 @@ sessions (depth, seg and pose run one after the other for every frame).
   may use); ``inter_op_num_threads`` 1 (the graphs are chains, nothing to run side by side);
 - graph optimisation ``ORT_ENABLE_ALL`` (done when the session is made, on this machine);
 - ``session.intra_op.allow_spinning = 0``: idle threads sleep instead of spinning, so the
-  sessions do not steal each other's cores (DESIGN §11: 387 → 265 ms for three nets on 2 cores);
+  sessions do not steal each other's cores (measured: 387 → 265 ms for three nets on 2 cores);
 - ``CUDAExecutionProvider`` first when this onnxruntime has it, then the CPU.
 """
 
