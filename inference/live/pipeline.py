@@ -247,10 +247,11 @@ class LivePipeline:
                 camera, readers = self._start_devices()
                 started = time.monotonic()
                 assert self._sync is not None
-                end_s = None if self.config.seconds is None else started + self.config.seconds
+                wait_s = self.devices.first_frame_wait_s  # seconds of camera time: from then
+                end_s = (None if self.config.seconds is None
+                         else started + wait_s + self.config.seconds)  # fmt: skip
                 ended = self._sync.run(
-                    end_s=end_s, stall_s=self.config.stall_s,
-                    first_frame_wait_s=self.devices.first_frame_wait_s,
+                    end_s=end_s, stall_s=self.config.stall_s, first_frame_wait_s=wait_s,
                     tick=lambda: self._tick(started), tick_every_s=self.config.status_every_s,
                 )  # fmt: skip
                 if ended == "stopped" and not self.control.failures:
