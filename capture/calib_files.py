@@ -437,11 +437,14 @@ def write_rig_truth(folder: str | Path, truth: RigTruth) -> Path:
 class StereoRectifier(Protocol):
     """What the dataset reader needs from a rectifier: rectified (left, right) of a raw pair,
     the rectified intrinsics `K` (3×3, both eyes), `baseline_mm`, `R1` (rotation from the raw
-    left camera into the rectified one), `size` (w, h), and ground truth mapped alike."""
+    left camera into the rectified one), `T_cam_rect` (4×4, the rect frame in the raw left
+    camera: rotation ``R1ᵀ``, so ``T_world_rect = T_world_cam @ T_cam_rect``), `size` (w, h),
+    and ground truth mapped alike."""
 
     K: np.ndarray
     baseline_mm: float
     R1: np.ndarray
+    T_cam_rect: np.ndarray
     size: tuple[int, int]
     fingerprint: str
 
@@ -468,6 +471,7 @@ class RemapRectifier:
         self.K = rectification.K
         self.baseline_mm = rectification.baseline_mm
         self.R1 = np.asarray(rectification.R1, np.float64)
+        self.T_cam_rect = rectification.T_cam_rect
         self.size = (int(size[0]), int(size[1]))
         self.fingerprint = c.fingerprint(self.size)
         self._nearest = cv2.initUndistortRectifyMap(

@@ -46,6 +46,8 @@ class Rectification:
 
     @property
     def T_cam_rect(self) -> np.ndarray:
+        """The rectified left camera in the raw left one (4×4, rotation ``R1ᵀ``, no
+        translation): ``T_world_rect = T_world_cam @ T_cam_rect``. The one place it is built."""
         pose = np.eye(4)
         pose[:3, :3] = self.R1.T
         return pose

@@ -33,13 +33,6 @@ from inference.evaluate.held_out import seen_sessions, warn
 BATCH = 8
 
 
-def _rect_poses(T_world_cam: np.ndarray, R1: np.ndarray) -> np.ndarray:
-    """``T_world_rect = T_world_cam · T_cam_rect`` for (N, 4, 4) poses (NaN rows stay NaN)."""
-    T_cam_rect = np.eye(4)
-    T_cam_rect[:3, :3] = R1.T
-    return T_world_cam @ T_cam_rect
-
-
 def _batches(n: int) -> list[range]:
     return [range(i, min(n, i + BATCH)) for i in range(0, n, BATCH)]
 
@@ -132,7 +125,7 @@ def _pose_figures(
     pairs = StereoPairDataset(
         [session], stride=stride, pairs=[(0, a, a + stride) for a in keep[:-1]]
     )
-    R1 = pairs.rectifier(0).R1
+    T_cam_rect = pairs.rectifier(0).T_cam_rect  # T_world_rect = T_world_cam @ T_cam_rect
     X = []
     with torch.no_grad():
         images = {}
@@ -143,9 +136,9 @@ def _pose_figures(
             a = torch.stack([images[i][0] for i in batch])
             b = torch.stack([images[i][1] for i in batch])
             X.append(pose_net(a, b)[1].double().numpy())
-    T_gt = _rect_poses(session.T_world_cam_gt[keep], R1)
+    T_gt = session.T_world_cam_gt[keep] @ T_cam_rect
     T_est = trajectory.chain_relative(np.concatenate(X), T_gt[0])
-    T_tracker = _rect_poses(session.T_world_cam[keep], R1)
+    T_tracker = session.T_world_cam[keep] @ T_cam_rect  # NaN rows stay NaN
     t_ns = session.t_ns[keep]
     trajectory.write_tum(folder / "estimated.tum", t_ns, T_est)
     trajectory.write_tum(folder / "truth.tum", t_ns, T_gt)

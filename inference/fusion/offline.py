@@ -134,8 +134,7 @@ def rectified_frames(session: Any, rectifier: Any) -> Iterator[RectifiedFrame]:
     """The frames of a `capture.dataset.Session` rectified by `rectifier` (a
     `capture.calib_files.StereoRectifier`), with the tracker pose, and ground truth where the
     session has it, all in the rectified left camera (see the module docstring)."""
-    T_cam_rect = np.eye(4)
-    T_cam_rect[:3, :3] = np.asarray(rectifier.R1).T
+    T_cam_rect = rectifier.T_cam_rect
     for row in range(len(session)):
         left, right = rectifier.apply(*session.images(row))
         depth, labels = session.gt_depth_mm(row), session.gt_labels(row)

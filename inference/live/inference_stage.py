@@ -36,8 +36,7 @@ class InferenceStage:
                  counters: LiveCounters, control: RunControl) -> None:  # fmt: skip
         self.pose_source, self.depth_source, self.nets = pose, depth, nets
         self.rectifier = rectifier
-        self.T_cam_rect = np.eye(4)
-        self.T_cam_rect[:3, :3] = np.asarray(rectifier.R1).T
+        self.T_cam_rect = rectifier.T_cam_rect
         self.T_sensor_rect = np.asarray(T_sensor_cam, np.float64) @ self.T_cam_rect
         self.K = np.asarray(rectifier.K, np.float64)
         self.baseline_mm = float(rectifier.baseline_mm)
