@@ -3,15 +3,12 @@
 from __future__ import annotations
 
 import re
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from hw.classes import CLASS_COLOURS_BGR, CLASS_NAMES, N_CLASSES, class_records
-
-ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("arthromap", "hw", "sync", "capture", "inference", "bench", "examples")
+from tests.source_scan import PACKAGES, modules_matching
 
 
 def test_the_table_is_the_papers_and_cannot_be_changed_in_place() -> None:
@@ -26,10 +23,4 @@ def test_the_table_is_the_papers_and_cannot_be_changed_in_place() -> None:
 
 def test_no_other_module_defines_class_names_or_colours() -> None:
     definition = re.compile(r"^\s*(CLASS_NAMES|CLASS_COLOU?RS\w*)\s*=", re.MULTILINE)
-    owners = sorted(
-        str(path.relative_to(ROOT))
-        for package in PACKAGES
-        for path in (ROOT / package).rglob("*.py")
-        if definition.search(path.read_text(encoding="utf-8"))
-    )
-    assert owners == ["hw/classes.py"]
+    assert modules_matching(definition, (*PACKAGES, "bench", "examples")) == ["hw/classes.py"]

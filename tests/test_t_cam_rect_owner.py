@@ -5,26 +5,16 @@ it, and evaluation, offline fusion and the live run take it from there."""
 from __future__ import annotations
 
 import re
-from pathlib import Path
 
 import numpy as np
 
 from capture.calib_files import RemapRectifier, load_calibration, write_rig_truth
 from hw.sim.rig import SimulatedRig
-
-ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("arthromap", "hw", "sync", "capture", "inference")
-BUILT_FROM_R1 = re.compile(r"R1\)?\.T\b")
+from tests.source_scan import modules_matching
 
 
 def test_only_the_rectification_builds_t_cam_rect_from_r1() -> None:
-    builders = sorted(
-        str(path.relative_to(ROOT))
-        for package in PACKAGES
-        for path in (ROOT / package).rglob("*.py")
-        if BUILT_FROM_R1.search(path.read_text(encoding="utf-8"))
-    )
-    assert builders == ["capture/calibration/rectify.py"]
+    assert modules_matching(re.compile(r"R1\)?\.T\b")) == ["capture/calibration/rectify.py"]
 
 
 def test_the_dataset_rectifier_carries_the_rectifications_t_cam_rect(tmp_path) -> None:
