@@ -292,7 +292,10 @@ class SessionRecorder:
     """See the module docstring. `T_sensor_cam` (4×4, mm) is the hand-eye transform that turns
     synchronised sensor poses into camera poses; `calibration_dir` is copied into the session;
     `planned_frames`: the frames the owner means to record (None: until stopped), which a
-    stopped recording's manifest compares with those recorded."""
+    stopped recording's manifest compares with those recorded. `truth`: the session keeps
+    ground truth (a simulated rig's): gt/ holds the depth and labels of `config.gt_eyes` and
+    gt/poses.tum; without it (a real rig, ``record --sim --no-truth``) there is no gt/ folder
+    at all and `add_frame` refuses ground truth."""
 
     def __init__(
         self,
@@ -306,6 +309,7 @@ class SessionRecorder:
         planned_frames: int | None = None,
         disk: DiskIO | None = None,
         clock: Callable[[], int] = time.monotonic_ns,
+        truth: bool = False,
     ) -> None:
         T = np.asarray(T_sensor_cam, dtype=np.float64)
         if T.shape != (4, 4) or not np.allclose(T[3], [0, 0, 0, 1]):
@@ -317,6 +321,8 @@ class SessionRecorder:
         self.path = Path(path)
         self.planned_frames = planned_frames
         self.T_sensor_cam = T
+        self.truth = truth
+        self._append_files = _APPEND_FILES + ((layout.GT_POSES_TUM,) if truth else ())
         self.config = config or RecorderConfig()
         self.calibration_dir = None if calibration_dir is None else Path(calibration_dir)
         self.disk = disk or DiskIO(durable=self.config.durable)
@@ -399,14 +405,15 @@ class SessionRecorder:
         path = self.path
         path.mkdir(parents=True, exist_ok=True)
         self._dirs = [path / eye for eye in layout.EYES] + [path / layout.PACKED_DIR]
-        for eye in self.config.gt_eyes:
+        for eye in self.config.gt_eyes if self.truth else ():
             self._dirs += [
                 path / layout.GT_DIR / eye / "depth",
                 path / layout.GT_DIR / eye / "labels",
             ]
         for folder in self._dirs:
             folder.mkdir(parents=True, exist_ok=False)
-        (path / layout.GT_DIR).mkdir(exist_ok=True)
+        if self.truth:
+            (path / layout.GT_DIR).mkdir(exist_ok=True)
         calibration = self._copy_calibration()
         heads = {
             layout.FRAMES_CSV: ",".join(layout.FRAME_COLUMNS),
@@ -416,10 +423,11 @@ class SessionRecorder:
             layout.CHECKSUMS_CSV: ",".join(layout.CHECKSUM_COLUMNS),
             layout.GT_POSES_TUM: layout.GT_POSES_TUM_HEADER,
         }
-        for name, head in heads.items():
+        for name in self._append_files:
             self._fds[name] = self.disk.open_append(path / name)
-            self.disk.write_all(self._fds[name], (head + "\n").encode())
-        self.disk.fsync_dir(path / layout.GT_DIR)  # gt/poses.tum's entry (the session's: below)
+            self.disk.write_all(self._fds[name], (heads[name] + "\n").encode())
+        if self.truth:  # gt/poses.tum's entry (the session's: below)
+            self.disk.fsync_dir(path / layout.GT_DIR)
         now = self.clock()
         self._manifest = Manifest(
             software={"name": "arthromap", "version": __version__,
@@ -499,7 +507,7 @@ class SessionRecorder:
             self._close_fds()
             if state == "complete":
                 try:
-                    files = {name: _digest(self.path / name) for name in _APPEND_FILES}
+                    files = {name: _digest(self.path / name) for name in self._append_files}
                 except OSError as exc:
                     state, why = "interrupted", f"the files' digests could not be taken: {exc}"
         # a stuck writer may hold the lock, stuck in a system call: then counts are not moving
@@ -625,6 +633,10 @@ class SessionRecorder:
         the frame's size, depth floating-point mm and labels uint8. A frame with `encoded`
         JPEGs (an MJPG camera's) is stored as those bytes (``.jpg``), any other as PNG."""
         self._check_recording()
+        if gt is not None and not self.truth:
+            raise SessionUsageError(f"{self.path}: add_frame: ground truth given for frame "
+                                    f"{self._next_index}, but the session keeps none (a "
+                                    "recorder opened with truth=False has no gt/)")  # fmt: skip
         _check_arrays(frame, T_world_sensor, gt)
         reason_name = getattr(reason, "name", str(reason))
         if T_world_sensor is None and reason_name == "OK":
@@ -869,8 +881,9 @@ class SessionRecorder:
                                     gt=gt, settings=settings, image=image, **changes)  # fmt: skip
 
 
+# every session's append-only files (a session with truth adds gt/poses.tum)
 _APPEND_FILES = (layout.FRAMES_CSV, layout.SYNC_CSV, layout.POSES_TUM, layout.TRACKER_CSV,
-                 layout.CHECKSUMS_CSV, layout.GT_POSES_TUM)  # fmt: skip
+                 layout.CHECKSUMS_CSV)  # fmt: skip
 
 
 def _described(array: np.ndarray) -> str:

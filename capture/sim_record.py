@@ -120,7 +120,7 @@ def record_simulated(
     )
     recorder = SessionRecorder(
         out, calibration.T_sensor_cam, config=recorder_config, calibration_dir=calibration_dir,
-        devices=_devices(rig_config, rig.sensor_handle, truth),
+        devices=_devices(rig_config, rig.sensor_handle, truth), truth=truth,
         settings={"sync": {"offset_ns": calibration.time_offset_ns,
                            "max_wait_ns": synchronizer.max_wait_ns,
                            "max_gap_ns": synchronizer.max_gap_ns}},

@@ -62,7 +62,7 @@ def record(path, n: int, *, config: RecorderConfig | None = None, refuse_every: 
     with `gt`, ground-truth depth and labels of the left eye and the true pose
     `T_world_cam_true(i)` of every frame (refused ones too)."""
     rec = SessionRecorder(path, T_SENSOR_CAM, config=config or RecorderConfig(durable=False),
-                          calibration_dir=calib, disk=disk)  # fmt: skip
+                          calibration_dir=calib, disk=disk, truth=gt)  # fmt: skip
     rec.open()
     j = 0
     for i in range(n):

@@ -209,11 +209,11 @@ def test_disk_full_manifest_says_interrupted(tmp_path):
     assert check_session(tmp_path / "s").ok
 
 
-def _kill_at_random(tmp_path: Path, run: int, durable: bool) -> Path:
+def _kill_at_random(tmp_path: Path, run: int, durable: bool, truth: bool) -> Path:
     out = tmp_path / f"run{run}"
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     proc = subprocess.Popen([sys.executable, "-m", "tests.capture.killed_recorder", str(out),
-                             "1" if durable else "0"], cwd=ROOT, env=env,
+                             "1" if durable else "0", "1" if truth else "0"], cwd=ROOT, env=env,
                             stdout=subprocess.PIPE)  # fmt: skip
     assert proc.stdout.readline().strip() == b"ready"
     time.sleep(random.Random(run).uniform(0.3, 1.5))
@@ -225,7 +225,8 @@ def _kill_at_random(tmp_path: Path, run: int, durable: bool) -> Path:
 @pytest.mark.slow
 @pytest.mark.parametrize("run", range(5))
 def test_sigkill_at_any_instant_leaves_every_indexed_frame_readable(tmp_path, run):
-    out = _kill_at_random(tmp_path, run, durable=run % 2 == 0)
+    truth = run != 3  # run 3 records as a real rig does: no truth, no gt/
+    out = _kill_at_random(tmp_path, run, durable=run % 2 == 0, truth=truth)
     records = read_frames_csv(out)
     assert records, "the recorder was killed before indexing anything; lengthen the wait"
     frames = replay_all(out)
@@ -242,6 +243,7 @@ def test_sigkill_at_any_instant_leaves_every_indexed_frame_readable(tmp_path, ru
     manifest = read_manifest(out)
     assert manifest.state == "interrupted" and manifest.counts.frames == len(after)
     assert len(replay_all(out)) == len(after)
+    assert (out / layout.GT_DIR).is_dir() == truth and (manifest.gt is not None) == truth
 
 
 def test_a_folder_that_cannot_be_created_is_a_clear_error(tmp_path):

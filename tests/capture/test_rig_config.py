@@ -207,6 +207,14 @@ def test_record_config_records_frames_and_samples_and_passes_the_check(recorded)
 
 
 @pytest.mark.slow
+def test_a_real_rig_session_has_no_gt_folder(recorded):
+    path, rc, _ = recorded
+    manifest = Session(path).manifest
+    assert rc == 0 and manifest.state == "complete" and manifest.gt is None
+    assert not (path / "gt").exists() and "gt/poses.tum" not in manifest.files
+
+
+@pytest.mark.slow
 def test_the_session_keeps_the_effective_rig_config(recorded):
     path, _, rig_file = recorded
     manifest = Session(path).manifest

@@ -90,9 +90,11 @@ def small_frame(i: int) -> StereoFrame:
     return frame(i, SIZE)
 
 
-def recorder(path: Path, disk: DiskIO | None = None, **config) -> SessionRecorder:
+def recorder(path: Path, disk: DiskIO | None = None, truth: bool = False,
+             **config) -> SessionRecorder:  # fmt: skip
     config.setdefault("durable", False)
-    return SessionRecorder(path, T_SENSOR_CAM, config=RecorderConfig(**config), disk=disk)
+    return SessionRecorder(path, T_SENSOR_CAM, config=RecorderConfig(**config), disk=disk,
+                           truth=truth)  # fmt: skip
 
 
 # -- 4. a failed close says what happened, and says it again -----------------------------------
@@ -131,7 +133,8 @@ def test_a_stuck_writer_is_named_and_its_files_stay_open_until_it_ends(tmp_path)
         rec.add_frame(small_frame(i), None, T_world_cam(i))
     assert disk.blocked.wait(30)
     recording = real_fds()
-    assert recording == before + 6 + 1  # the six append-only files and the PNG being written
+    # the five append-only files of a session without truth and the PNG being written
+    assert recording == before + 5 + 1
     with pytest.raises(WriterStuckError, match="session-writer-0") as caught:
         rec.close()
     assert isinstance(caught.value, TimeoutError)
@@ -223,7 +226,7 @@ def _bad(kind: str) -> tuple[StereoFrame, GroundTruth | None, np.ndarray]:
 )
 def test_add_frame_refuses_arrays_of_the_wrong_shape_or_dtype_naming_them(tmp_path, kind,
                                                                           message):  # fmt: skip
-    rec = recorder(tmp_path / "s").open()
+    rec = recorder(tmp_path / "s", truth=True).open()
     bad, gt, pose = _bad(kind)
     with pytest.raises(SessionUsageError, match=message):
         rec.add_frame(bad, None, pose, gt=gt)
@@ -234,7 +237,7 @@ def test_add_frame_refuses_arrays_of_the_wrong_shape_or_dtype_naming_them(tmp_pa
 def test_depth_beyond_the_uint16_range_is_written_as_invalid(tmp_path):
     depth = np.full((SIZE, SIZE), 10.0, np.float32)
     depth[0, :6] = [300.0, np.inf, np.nan, -5.0, 255.99, 256.0]
-    rec = recorder(tmp_path / "s").open()
+    rec = recorder(tmp_path / "s", truth=True).open()
     rec.add_frame(small_frame(0), None, T_world_cam(0), gt=GroundTruth({"left": depth}))
     assert rec.close().state == "complete"
     units = cv2.imread(str(layout.gt_path(tmp_path / "s", "left", "depth", 0)),

@@ -124,7 +124,8 @@ def record_session(folder: Path, phantom: Phantom, poses: list[np.ndarray],
     calibration = write_rig_truth(folder / "calibration", truth)
     renderer = StereoRenderer(phantom, rig, seed=1, threads=1)
     recorder = SessionRecorder(folder / "session", T_sensor_cam, calibration_dir=calibration,
-                               config=RecorderConfig(durable=False), devices=devices)  # fmt: skip
+                               config=RecorderConfig(durable=False), devices=devices,
+                               truth=True)  # fmt: skip
     with recorder:
         for i, T in enumerate(poses):
             stereo = renderer.render(T)

@@ -36,11 +36,11 @@ def test_a_session_without_truth_is_what_a_real_rig_records(no_truth_session, tm
     manifest = session.manifest
     assert manifest.gt is None and manifest.counts.gt_frames == 0
     assert set(manifest.devices) == {"tracker", "camera"}  # no simulated_rig: no phantom to score
-    gt_files = [p for p in (no_truth_session / "gt").rglob("*") if p.is_file()]
-    assert [p.name for p in gt_files] == ["poses.tum"]  # the header alone, as record --config
-    assert len((no_truth_session / "gt" / "poses.tum").read_text().splitlines()) == 1
+    assert not (no_truth_session / "gt").exists()  # no gt/ at all, as record --config writes
+    assert "gt/poses.tum" not in manifest.files and manifest.state == "complete"
     assert not session.has_pose_gt.any() and session.gt_depth_mm(0) is None
     assert main(["dataset", "check", str(no_truth_session)]) == 0
+    assert "40 frames checked: OK" in capsys.readouterr().out
     assert main(["dataset", "info", str(no_truth_session)]) == 0
     assert main(["dataset", "export-tum", str(no_truth_session), str(tmp_path / "p.tum")]) == 0
     assert (
