@@ -4,10 +4,11 @@ Each package that owns a command has a `cli` module with `register(subparsers)`.
 import only argparse at module level; the work (and heavy imports such as torch or open3d) is
 imported by the handler when the subcommand runs, so `arthromap --help` stays fast.
 
-The edge (DESIGN.md, STYLE.md habit 18): `number` makes argparse types that refuse a value out
-of range before any device or file is touched; `main` turns an error of one of the packages'
-hierarchies (`ERROR_ROOTS`), OpenCV's or the system's that a handler let through into one line
-on stderr and exit status 1, and exits quietly when the reader of its output has gone away.
+The edge (`docs/conventions.md`, Errors and Configuration and safety): `number` makes argparse
+types that refuse a value out of range before any device or file is touched; `main` turns an
+error of one of the packages' hierarchies (`ERROR_ROOTS`), OpenCV's or the system's that a
+handler let through into one line on stderr and exit status 1, and exits quietly when the
+reader of its output has gone away.
 """
 
 from __future__ import annotations

@@ -15,7 +15,7 @@ Records `--seconds` (8: 200 frames) of the simulated cadaver knee without truth,
 - ``load_avg``: the 1-minute load average before and after (read the figures with it on a
   shared machine).
 
-Target (DESIGN.md §8): network_fps ≥ 20 on 2 cores.
+Target (`docs/measurements.md`): network_fps ≥ 20 on 2 cores.
 
 Run: ``.venv/bin/python bench/fuse.py [--seconds S] [--session DIR] [--threads T]``.
 """

@@ -16,7 +16,7 @@ Prints the status lines and the report folder on stderr and one JSON line on std
                    first quarter of the run (flat: a few MB)
   chamfer_mm, fscore, label_acc   the maps against the phantom
   stages_ms        mean ms per frame of each stage
-With outputs (DESIGN.md §8: a client or a viewer costs the pipeline <= 5 % of processed_fps):
+With outputs (`docs/measurements.md`: a client or a viewer costs <= 5 % of processed_fps):
   --igtl PORT      an OpenIGTLink server on 127.0.0.1:PORT, watched by examples/igtl_client.py
                    (pyigtl's client, the side 3D Slicer plays) in a process of its own; it
                    stands for Slicer on another machine, so it runs at the lowest priority

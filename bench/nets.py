@@ -24,7 +24,7 @@ torch runs with ``OMP_WAIT_POLICY=PASSIVE`` (unless set otherwise), the counterp
 sessions' no-spinning: with OpenMP's default active wait, 2 torch threads took ~660 ms instead
 of ~50 ms for the realtime depth net here at load 3.
 
-Targets (DESIGN.md §8): realtime_total_ms ≤ 40, ratio ≤ 0.75.
+Targets (`docs/measurements.md`): realtime_total_ms ≤ 40, ratio ≤ 0.75.
 
 Run: ``.venv/bin/python bench/nets.py [--profiles realtime,paper] [--repeats N] [--threads T]
 [--depth-pose CKPT --seg CKPT]``.

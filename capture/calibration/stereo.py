@@ -1,6 +1,7 @@
 """Stereo calibration: each eye on its own, then the pair with the intrinsics held fixed.
 
-The one-shot joint solve lands in different minima across OpenCV versions (DESIGN §11), so
+The one-shot joint solve lands in different minima across OpenCV versions (an RMS of 0.63,
+1.75 and 0.60 px on the same corners with 4.6, 4.14 and 5.1: `docs/measurements.md`), so
 `calibrate_stereo` runs `calibrateCamera` per eye, drops views whose error stands out, and then
 `stereoCalibrate` with `CALIB_FIX_INTRINSIC` and the *same* distortion flags as the mono step
 (without `CALIB_RATIONAL_MODEL` there the 8-coefficient vector is truncated to 5). Models:

@@ -1,6 +1,6 @@
 """``[HOST:]PORT`` as the commands' listener options take it (``--igtl``, ``--viewer
-serve:``): a listener on 127.0.0.1 unless a host is given (DESIGN.md §10). No I/O, no pyigtl:
-cheap enough for a command's argument checks."""
+serve:``): a listener on 127.0.0.1 unless a host is given (`docs/conventions.md`). No I/O,
+no pyigtl: cheap enough for a command's argument checks."""
 
 from __future__ import annotations
 

@@ -1,6 +1,7 @@
-"""Semantic TSDF fusion and chunked 3D maps of the knee (DESIGN.md §2, the paper's "3D semantic
-mapping"): depth, labels and camera poses from any source fused into Open3D voxel blocks with
-per-voxel class evidence, one labelled map per chunk of frames.
+"""Semantic TSDF fusion and chunked 3D maps of the knee (the paper's "3D semantic mapping"),
+after the networks in the `inference` layer (`docs/conventions.md`): depth, labels and camera
+poses from any source fused into Open3D voxel blocks with per-voxel class evidence, one
+labelled map per chunk of frames.
 
 Modules, one job each: `types` (the dataclasses that flow between the inference stages),
 `volume` (the semantic TSDF), `chunks` (chunking and skipped frames), `sources` (where depth,

@@ -1,5 +1,5 @@
 """Pictures of a map: the labelled mesh ray cast on the CPU (Open3D `RaycastingScene`) from a
-few viewpoints, in the paper's class colours (DESIGN §3) or the image colour.
+few viewpoints, in the paper's class colours (`hw.classes`) or the image colour.
 
 Viewpoints (`map_views`):
 

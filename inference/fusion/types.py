@@ -1,11 +1,11 @@
-"""What flows between the inference stages (DESIGN.md §2): frozen dataclasses of numpy arrays,
-so that any source (ground truth, a recorded session, the networks) can feed any consumer.
+"""What flows between the inference stages: frozen dataclasses of numpy arrays, so that any
+source (ground truth, a recorded session, the networks) can feed any consumer.
 
-Conventions (DESIGN.md §3): millimetres; ``T_a_b`` (4×4 float64) maps points from frame b into
-frame a; ``cam`` here is the *rectified* left camera (OpenCV optical axes: x right, y down,
-z forward); images are RGB uint8 (H, W, 3); depth is z-depth in mm along the rectified optical
-axis, float32, 0 = invalid; labels are uint8 classes 0 background, 1 cartilage, 2 meniscus,
-3 ACL, 4 other. Pixel (u, v) has its centre at (u, v), as in OpenCV.
+Conventions (`docs/conventions.md`): millimetres; ``T_a_b`` (4×4 float64) maps points from
+frame b into frame a; ``cam`` here is the *rectified* left camera (OpenCV optical axes: x
+right, y down, z forward); images are RGB uint8 (H, W, 3); depth is z-depth in mm along the
+rectified optical axis, float32, 0 = invalid; labels are uint8 classes 0 background,
+1 cartilage, 2 meniscus, 3 ACL, 4 other. Pixel (u, v) has its centre at (u, v), as in OpenCV.
 
 Only numpy here: the runtime, the live pipeline and fusion share these types.
 """

@@ -2,7 +2,7 @@
 
 Same interface as `ResNetEncoder`: five feature maps at 1/2, 1/4, 1/8, 1/16 and 1/32 of the
 input, widths in ``channels``. A plain 3×3 convolution at full resolution dominates a small
-ResNet's cost on a CPU (DESIGN §11: a 16-24-48-96-128 ResNet costs ~37 ms a frame here); a
+ResNet's cost on a CPU (`docs/measurements.md`: a 16-24-48-96-128 ResNet costs ~37 ms); a
 3×3 stride-2 stem followed by depthwise 3×3 + pointwise 1×1 pairs costs a fraction of it.
 """
 

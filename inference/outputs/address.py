@@ -1,5 +1,5 @@
 """``[HOST:]PORT`` as the live outputs' options take it: a listener on 127.0.0.1 unless a host
-is given (DESIGN.md §10). The reading is the lab endpoint's (`hw.igtl.address`); this module
+is given (`docs/conventions.md`). The reading is the lab endpoint's (`hw.igtl.address`); this module
 only gives its refusal as this package's `OutputUsageError`."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""sync's maths modules do no I/O and start no threads (DESIGN §2, STYLE habit 10): importing
+"""sync's maths modules do no I/O and start no threads (`docs/conventions.md`, Layers): importing
 them loads no simulator, driver or heavy library; their source imports none, even lazily; only
 the command layer imports the module that drives devices; and no module of sync imports capture
 (whose session files it never reads) or inference."""
