@@ -24,3 +24,8 @@ def test_the_table_is_the_papers_and_cannot_be_changed_in_place() -> None:
 def test_no_other_module_defines_class_names_or_colours() -> None:
     definition = re.compile(r"^\s*(CLASS_NAMES|CLASS_COLOU?RS\w*)\s*=", re.MULTILINE)
     assert modules_matching(definition, (*PACKAGES, "bench", "examples")) == ["hw/classes.py"]
+
+
+def test_no_other_module_defines_the_class_count() -> None:
+    definition = re.compile(r"^\s*N_CLASSES\s*(?::[^=\n]*)?=", re.MULTILINE)
+    assert modules_matching(definition, (*PACKAGES, "bench", "examples")) == ["hw/classes.py"]

@@ -4,7 +4,7 @@ After Ali et al. (the paper's segmentation network, §"Segmentation training"): 
 two 3×3 convolutions with dilation 2 and "same" padding (2), each followed by BatchNorm (our
 addition, foldable into the convolution at export) and ReLU; 2×2 max-pooling down; up by a 2×2
 transposed convolution (or bilinear upsampling and a 1×1 convolution) to half the channels,
-concatenated with the skip of the same level; a final 1×1 convolution to the classes (DESIGN §3:
+concatenated with the skip of the same level; a final 1×1 convolution to the classes (`hw.classes`:
 0 background, 1 cartilage, 2 meniscus, 3 ACL, 4 other); softmax at inference. Weights start
 He-normal (fan-in), as Keras' ``he_normal`` kernel initializer does.
 
@@ -31,14 +31,13 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from hw.classes import N_CLASSES
 from inference.nets.spectral import (
     DEFAULT_MIN_LUMINANCE,
     N_BANDS,
     SpectralFrontEnd,
     SpectralMaps,
 )
-
-N_CLASSES = 5
 
 
 @dataclass(frozen=True)
