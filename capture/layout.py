@@ -524,6 +524,19 @@ def read_tracker_csv(session: Path) -> TrackerLog:
     return read_tracker_log(Path(session) / TRACKER_CSV)
 
 
+def read_tracker_samples(session: Path) -> list[ToolSample]:
+    """Every sample of the session's tracker.csv as the driver delivered it, in arrival order
+    (a replay hands them out again); an error names the file, line and field."""
+    path = Path(session) / TRACKER_CSV
+    samples = []
+    for line_no, row in _complete_rows(path, TRACKER_COLUMNS):
+        try:
+            samples.append(sample_csv.parse_row(row))
+        except ValueError as exc:
+            raise SessionFormatError(f"{path}: line {line_no}, {exc}") from exc
+    return samples
+
+
 @dataclass(frozen=True)
 class ChecksumRow:
     path: str

@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 
 from arthromap.cli import number
+from inference.fusion.sources import DEPTH_SOURCES, POSE_SOURCES
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -34,9 +35,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         metavar="RIG.toml",
         help="the real rig of this file (see capture/rigs/example.toml)",
     )
+    source.add_argument("--replay", type=Path, metavar="SESSION",
+                        help="a recorded session, its frames and tracker samples played at the "
+                        "recorded pace (--speed X: X times it) through the same pipeline, "
+                        "with the session's own calibration")  # fmt: skip
     live.add_argument("--seconds", type=number(float, above=0), default=None,
                       help="--sim: seconds of camera frames (default 10); --config: seconds to "
-                      "run (default: until Ctrl-C)")  # fmt: skip
+                      "run (default: until Ctrl-C); --replay: seconds of the session (default: "
+                      "all)")  # fmt: skip
     live.add_argument("--models", type=Path, default=None, metavar="DIR",
                       help="folder with one *_depth.onnx, *_seg.onnx and *_pose.onnx (default: "
                       "the shipped models/)")  # fmt: skip
@@ -49,15 +55,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "simulated rig's true calibration, written to OUT/calibration)",
     )
     live.add_argument("--out", type=Path, required=True, help="output folder (new or empty)")
-    live.add_argument("--pose", choices=("tracker", "network", "gt"), default="tracker",
-                      help="camera poses: tracker (default), network (chained relative poses) "
-                      "or gt (simulation only)")  # fmt: skip
-    live.add_argument(
-        "--depth",
-        choices=("network", "gt"),
-        default="network",
-        help="depth and labels: network (default) or gt (simulation only)",
-    )
+    live.add_argument("--pose", choices=tuple(POSE_SOURCES), default="tracker",
+                      help="camera poses: tracker (default), network (the pose net chained at "
+                      "its stride), hybrid (tracker gaps bridged by it) or gt (simulation or "
+                      "a replay with truth)")  # fmt: skip
+    live.add_argument("--depth", choices=tuple(DEPTH_SOURCES), default="network",
+                      help="depth and labels: network (default) or gt (simulation or a replay "
+                      "with truth)")  # fmt: skip
     live.add_argument(
         "--chunk",
         type=number(int, least=1),
@@ -89,7 +93,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     sim.add_argument("--motion", metavar="portal|sweep", default=None,
                      help="portal: a slow sweep around the view; sweep: the same path sped up "
                      "to --speed (default: sweep at 10 mm/s)")  # fmt: skip
-    sim.add_argument("--speed", metavar="MM_S", default=None, help="--motion sweep: mm/s")
+    sim.add_argument("--speed", metavar="MM_S|X", default=None,
+                     help="--sim --motion sweep: mm/s; --replay: the pace, X times the recorded "
+                     "(default 1)")  # fmt: skip
     sim.add_argument("--view", metavar="N", default=None, help="suggested view (default 0)")
     sim.add_argument("--amplitude", metavar="MM", default=None, help="sweep amplitude, mm")
     sim.add_argument(
@@ -123,6 +129,7 @@ def run_live_command(args: argparse.Namespace) -> int:
 
     try:
         sim = None
+        replay_speed = 1.0
         if args.sim:
             from hw.sim.rig import RigConfig
 
@@ -130,16 +137,23 @@ def run_live_command(args: argparse.Namespace) -> int:
                 args.motion, args.speed = "sweep", "10"
             sim = RigConfig(look=args.look, seed=args.seed, **sim_motion_overrides(args))
         else:
-            options = ("cache", "tracker_noise", "motion", "speed", "view", "amplitude")
+            options = ("cache", "tracker_noise", "motion", "view", "amplitude")
+            options += () if args.replay is not None else ("speed",)
             given = [o for o in options if getattr(args, o) is not None]
             if given:
                 raise OptionError(f"--{given[0].replace('_', '-')}: only with --sim")
+            if args.replay is not None and args.speed is not None:
+                try:
+                    replay_speed = number(float, above=0)(args.speed)
+                except argparse.ArgumentTypeError as exc:
+                    raise OptionError(f"--speed: {exc}") from exc
         config = LiveConfig(pose=args.pose, depth=args.depth,
                             seconds=None if args.sim else args.seconds,
                             policy=ChunkPolicy(max_frames=args.chunk))  # fmt: skip
         with live_outputs(args.igtl, args.viewer, force=args.force) as outputs:
             figures = run_live(args.out, config, sim=sim, seconds=args.seconds or 10.0,
-                               rig_file=args.config, calibration_dir=args.calib,
+                               rig_file=args.config, replay=args.replay, speed=replay_speed,
+                               calibration_dir=args.calib,
                                models=args.models or DEFAULT_MODELS, cache_root=args.cache,
                                force=args.force, outputs=outputs)  # fmt: skip
     except (InferenceError, CaptureError, NdiError, EndoscopeError, SimError, OptionError,

@@ -54,7 +54,8 @@ class Devices:
     `host_ns(t_ns)`: a device receipt time on this host's `time.monotonic_ns` (the identity:
     live devices stamp on it); `sync_clock`: the clock that advances the synchroniser while
     nothing arrives (None: the arrivals alone, as a recorder's; see
-    `inference.live.sync_stage`)."""
+    `inference.live.sync_stage`); `sync`: `Synchronizer` settings to use instead of the
+    defaults (``max_wait_ns``, ``max_gap_ns``: a replay uses its recording's)."""
 
     tracker: Any
     start_camera: Callable[[], StereoSource]
@@ -69,6 +70,7 @@ class Devices:
     power_up: Callable[[], None] = lambda: None
     host_ns: Callable[[int], int] = int
     sync_clock: Callable[[], int] | None = time.monotonic_ns
+    sync: dict[str, int] = field(default_factory=dict)
 
     def close(self) -> None:
         while self.closers:
@@ -160,7 +162,7 @@ def rig_devices(rig_file: Path, calibration_dir: Path, *, syscalls: Any = None) 
     from hw.endoscope.v4l2 import V4L2StereoSource
 
     rig = load_rig_config(rig_file)
-    calibration = _load(calibration_dir)
+    calibration = load_checked_calibration(calibration_dir)
     devices = rig.camera.devices
     source = V4L2StereoSource(
         devices[0], devices[1] if len(devices) == 2 else None,
@@ -187,11 +189,12 @@ def _sim_truth(camera: StereoSource, frame: StereoFrame) -> Any:
 
 def _calibration(calibration_dir: Path | None, out: Path, rig: Any) -> RigCalibration:
     if calibration_dir is not None:
-        return _load(calibration_dir)
-    return _load(write_rig_truth(out / "calibration", rig.truth))
+        return load_checked_calibration(calibration_dir)
+    return load_checked_calibration(write_rig_truth(out / "calibration", rig.truth))
 
 
-def _load(calibration_dir: Path) -> RigCalibration:
+def load_checked_calibration(calibration_dir: Path) -> RigCalibration:
+    """The calibration of `calibration_dir`, refused without hand-eye (`T_sensor_cam`)."""
     calibration = load_calibration(calibration_dir)
     if calibration.T_sensor_cam is None:
         raise LiveUsageError(f"{calibration_dir}: no hand-eye calibration (T_sensor_cam): the "

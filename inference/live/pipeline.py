@@ -57,6 +57,7 @@ from hw.ndi.errors import NdiTimeoutError
 from hw.ndi.sample import ToolSample
 from inference.fusion.chunks import ChunkFuser, ChunkPolicy
 from inference.fusion.run_record import RunRecord, WrittenChunk
+from inference.fusion.sources import DEPTH_SOURCES, POSE_SOURCES
 from inference.fusion.types import ChunkMap, LabelledGeometry, Prediction, RectifiedFrame
 from inference.fusion.volume import VolumeConfig
 from inference.live.arrivals import ArrivalQueue
@@ -73,8 +74,8 @@ from inference.live.sync_stage import SyncStage
 from inference.live.timings import StageTimes
 from sync.synchronizer import Synchronizer
 
-POSES = ("tracker", "network", "gt")
-DEPTHS = ("network", "gt")
+POSES = tuple(POSE_SOURCES)  # the sources of `inference.fusion.sources`, as offline
+DEPTHS = tuple(DEPTH_SOURCES)
 
 
 @dataclass(frozen=True)
@@ -115,11 +116,11 @@ class LiveConfig:
 
     @property
     def needs_nets(self) -> bool:
-        return self.depth == "network" or self.pose == "network"
+        return DEPTH_SOURCES[self.depth].needs_nets or POSE_SOURCES[self.pose].needs_nets
 
     @property
     def needs_truth(self) -> bool:
-        return self.depth == "gt" or self.pose == "gt"
+        return DEPTH_SOURCES[self.depth].needs_truth or POSE_SOURCES[self.pose].needs_truth
 
 
 class LiveOutput(Protocol):
@@ -339,7 +340,7 @@ class LivePipeline:
         synchronizer = Synchronizer(handle=handle,
                                     offset_ns=self.devices.calibration.time_offset_ns,
                                     camera_period_ns=self.devices.camera_period_ns,
-                                    buffer_capacity=1024)  # fmt: skip
+                                    buffer_capacity=1024, **self.devices.sync)  # fmt: skip
         self._sync = SyncStage(synchronizer, self.arrivals, self.slot, self.counters,
                                self.control, outputs=self.outputs, host_ns=self.devices.host_ns,
                                advance_ns=self.devices.sync_clock)  # fmt: skip

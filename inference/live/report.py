@@ -24,7 +24,7 @@ Headline figures (`summary`), each defined here once:
   after the first quarter of the run);
 - for a run with truth, the maps' ``chamfer_mm``, ``fscore`` at 0.5 and 1 mm and
   ``label_acc``, pooled over the chunks (`finish_chunks`, `inference.fusion.evaluate.
-  PooledScores`: each chunk's truth samples against its own map).
+  overall_scores`, as offline ``fuse``: each chunk's truth samples against its own map).
 
 With ``--pose network``, ``drift`` gives per chunk the camera-centre error against truth at its
 first and last fused frame (mm), its growth ``drift_mm`` and ``drift_mm_per_100_frames`` =
@@ -60,14 +60,15 @@ def finish_chunks(result: LiveResult, out: Path, truth: Any, K: np.ndarray, volu
     """After the run, one chunk at a time: its picture (``chunk_NNN.png``, from its PLY read
     back) and, with `truth` (an `inference.fusion.evaluate.TruthSurface`), its scores from the
     true depth and poses the run spilled (`LiveResult.truth_files`, removed once read), pooled
-    over the chunks (`PooledScores`: each chunk's truth samples against its own map). The
+    over the chunks (`inference.fusion.evaluate.overall_scores`, the one definition offline
+    fusion uses too: each chunk's truth samples against its own map). The
     evaluation for the figures; None without truth. A chunk whose picture or scores fail
     (its PLY unreadable, say) gets the error in its summary and fails the run
     (`LiveResult.fail`); the other chunks go on."""
-    from inference.fusion.evaluate import PooledScores, score_map
+    from inference.fusion.evaluate import overall_scores, score_map
     from inference.fusion.ply import read_ply
 
-    pooled = PooledScores()
+    scored = []
     for chunk in result.chunks:
         index = chunk.summary["index"]
         path = result.truth_files.get(index)
@@ -83,7 +84,7 @@ def finish_chunks(result: LiveResult, out: Path, truth: Any, K: np.ndarray, volu
                 if seen is not None and chunk.mesh.triangles is not None:
                     scores = score_map(chunk.mesh, truth, seen)
                     chunk.summary["scores"] = scores.as_dict()
-                    pooled.add(scores)
+                    scored.append(scores)
         except Exception as exc:  # this chunk's picture or scores: the others still get theirs
             message = f"chunk {index}: {type(exc).__name__}: {exc}"
             chunk.summary["error"] = message
@@ -94,10 +95,10 @@ def finish_chunks(result: LiveResult, out: Path, truth: Any, K: np.ndarray, volu
             chunk.mesh = mesh  # let the map go again
     if truth is None:
         return None
-    overall = pooled.result()
+    overall = overall_scores(scored)
     if overall is None:
         return {"skipped": "no chunk with true poses and a mesh"}
-    return {"overall": overall.as_dict(), "chunks_scored": pooled.maps,
+    return {"overall": overall.as_dict(), "chunks_scored": len(scored),
             "pooled": "each chunk's truth samples against its own map"}  # fmt: skip
 
 
@@ -199,6 +200,7 @@ def _markdown(figures: dict[str, Any], config: LiveConfig) -> str:
         "",
         f"Poses: {config.pose}; depth and labels: {config.depth}; {figures['seconds']:.1f} s.",
         "",
+        *_replayed(figures["about"].get("devices", {})),
         "| figure | value |",
         "|---|---|",
         f"| input fps | {s['input_fps']:.2f} |",
@@ -244,6 +246,22 @@ def _markdown(figures: dict[str, Any], config: LiveConfig) -> str:
               "to fused. Files: the chunk maps (`chunk_NNN_mesh.ply`, `_points.ply`, `.png`), "
               "`trajectory.png`, `figures.json`.", ""]  # fmt: skip
     return "\n".join(lines)
+
+
+def _replayed(devices: dict[str, Any]) -> list[str]:
+    """The report's line saying that the run replayed a session, and which (none for a run
+    on devices)."""
+    replay = devices.get("replay")
+    if replay is None:
+        return []
+    rig = replay["simulated_rig"]
+    what = (f"a simulated {rig.get('look', '')} knee (seed {rig.get('seed', 0)}) with truth"
+            if rig and replay["truth"] else "a session without truth")  # fmt: skip
+    return [
+        f"Replay of `{replay['session']}` ({replay['frames']} frames recorded "
+        f"{replay['recorded_utc']}, {what}) at {replay['speed']:g}× the recorded pace.",
+        "",
+    ]
 
 
 def _counts(counts: dict[str, int]) -> str:

@@ -32,29 +32,41 @@ COMPUTE_NICE = 5  # the pipeline's nice value: below the kernel's tty work (see 
 
 
 def run_live(out: str | Path, config: LiveConfig, *, sim: Any = None, seconds: float = 10.0,
-             rig_file: Path | None = None, calibration_dir: Path | None = None,
-             models: Path = DEFAULT_MODELS, cache_root: Path | None = None, force: bool = False,
+             rig_file: Path | None = None, replay: Path | None = None, speed: float = 1.0,
+             calibration_dir: Path | None = None, models: Path = DEFAULT_MODELS,
+             cache_root: Path | None = None, force: bool = False,
              status: TextIO | None = sys.stderr, progress: TextIO | None = sys.stderr,
              syscalls: Any = None, start_margin_s: float | None = None,
              outputs: Sequence[Any] = (), view_px: int = 320) -> dict[str, Any]:  # fmt: skip
     """Run the pipeline on the simulated rig `sim` (a `hw.sim.rig.RigConfig`; `seconds` of
-    camera frames) or the real rig of `rig_file` (for ``config.seconds``, None: until Ctrl-C),
-    writing maps and the report into `out`; the report's figures. A run that failed still
-    writes its report; its figures say ``state: failed`` and why. `start_margin_s`: when the
-    simulated camera starts after the tracker's power-up (default
-    `inference.live.devices.START_MARGIN_S`); `outputs`: `LiveOutput`s watching the run
-    (OpenIGTLink, a viewer), started by their owner and closed by the pipeline."""
+    camera frames), the real rig of `rig_file` (for ``config.seconds``, None: until Ctrl-C) or
+    the recorded session `replay` at `speed` × its pace (`inference.live.replay`: its own
+    calibration; until its end or ``config.seconds``), writing maps and the report into
+    `out`; the report's figures. A run that failed still writes its report; its figures say
+    ``state: failed`` and why. `start_margin_s`: when the simulated camera starts after the
+    tracker's power-up (default `inference.live.devices.START_MARGIN_S`); `outputs`:
+    `LiveOutput`s watching the run (OpenIGTLink, a viewer), started by their owner and closed
+    by the pipeline."""
     import cv2
 
     from capture.calib_files import RemapRectifier
     from inference.live.devices import START_MARGIN_S, rig_devices, simulated_devices
 
-    if (sim is None) == (rig_file is None):
-        raise LiveUsageError("give the simulated rig or a rig file, not both or neither")
+    if sum(source is not None for source in (sim, rig_file, replay)) != 1:
+        raise LiveUsageError("give one of the simulated rig, a rig file or a session to replay")
     if rig_file is not None and calibration_dir is None:
         raise LiveUsageError("--config needs --calib (the rig's calibration folder)")
+    if replay is not None and calibration_dir is not None:
+        raise LiveUsageError("--calib: not with --replay (a replay uses the session's own "
+                             "calibration)")  # fmt: skip
     out = Path(out)
-    prepare_output(out, force, calibration_dir)
+    inputs = [("--calib", calibration_dir), ("--replay", replay)]
+    prepare_output(out, force, [(name, Path(p)) for name, p in inputs if p is not None])
+    devices = None
+    if replay is not None:
+        from inference.live.replay import replay_devices
+
+        devices = replay_devices(replay, speed)  # checked before the models load
     yield_to_devices()
     nets = load_models(models, config.onnx_threads) if config.needs_nets else None
     cv2.setNumThreads(config.threads)
@@ -63,9 +75,10 @@ def run_live(out: str | Path, config: LiveConfig, *, sim: Any = None, seconds: f
         devices = simulated_devices(sim, seconds, out, calibration_dir=calibration_dir,
                                     cache_root=cache_root, progress=progress,
                                     start_margin_s=start_margin_s or START_MARGIN_S)  # fmt: skip
-    else:
-        assert rig_file is not None and calibration_dir is not None
+    elif rig_file is not None:
+        assert calibration_dir is not None
         devices = rig_devices(rig_file, calibration_dir, syscalls=syscalls)
+    assert devices is not None
     with devices:
         rectifier = RemapRectifier(devices.calibration)
         if nets is not None:
@@ -154,17 +167,22 @@ def yield_to_devices() -> int:
     return os.nice(COMPUTE_NICE) if os.getpriority(os.PRIO_PROCESS, 0) < COMPUTE_NICE else 0
 
 
-def prepare_output(out: Path, force: bool, calibration_dir: Path | None) -> None:
+def prepare_output(out: Path, force: bool, inputs: Sequence[tuple[str, Path]] = ()) -> None:
     """`out` must be new or empty; with `force`, the files of an earlier live run there (the
     chunk maps, the report, a simulated run's calibration) are removed — nothing else, and
-    never an input: a `calibration_dir` inside `out` is refused."""
+    never an input: an input folder (`inputs`: option and path, the ``--calib`` folder, the
+    ``--replay`` session) that is `out`, is inside it or holds it is refused."""
     if out.exists() and not out.is_dir():
         raise LiveUsageError(f"--out {out}: exists and is not a folder")
-    if calibration_dir is not None:
-        calib, target = calibration_dir.resolve(), out.resolve()
-        if calib == target or target in calib.parents:
-            raise LiveUsageError(f"--calib {calibration_dir} is inside --out {out}: the run "
-                                 "writes there")  # fmt: skip
+    target = out.resolve()
+    for option, path in inputs:
+        folder = path.resolve()
+        if folder == target or target in folder.parents:
+            raise LiveUsageError(f"{option} {path} is inside --out {out}: the run writes "
+                                 "there")  # fmt: skip
+        if folder in target.parents:
+            raise LiveUsageError(f"--out {out} is inside {option} {path}: an input is never "
+                                 "written into")  # fmt: skip
     if not out.is_dir() or not any(out.iterdir()):
         return
     if not force:
