@@ -13,13 +13,14 @@ fused at `--voxel-mm` (0.25 mm) with true poses. Prints one JSON line, e.g.::
   `integrate` — on a plain TSDF grid (tsdf and weight only, float32), median over frames;
 - ``plain_colour_ms``: the same with a colour attribute (tsdf, weight, colour: the attribute
   types of ours);
-- ``semantic_ms``: `SemanticVolume.blocks_for` + `integrate` (tsdf, weight, colour, plus the
-  class evidence: label counts) on the same frames in the same run, and ``semantic_probs_ms``
-  with softmax probabilities (summed log-probabilities, what `--depth network` fuses; the
-  probabilities are the one-hot labels softened to 0.9), all four interleaved frame by frame
-  (the order rotates), medians; ``ratio`` = semantic_ms / plain_ms (the target),
-  ``ratio_probs`` = semantic_probs_ms / plain_ms, ``ratio_colour`` = semantic_ms /
-  plain_colour_ms;
+- ``semantic_ms``: `SemanticVolume.blocks_for` + `integrate` (tsdf, weight, plus the class
+  evidence: label counts; no image colour, as `fuse --colour class` fuses) on the same frames
+  in the same run, ``semantic_probs_ms`` with softmax probabilities (summed log-probabilities,
+  what `--depth network` fuses; the probabilities are the one-hot labels softened to 0.9), and
+  ``semantic_colour_ms`` with label counts and the image colour (``--colour image``), all five
+  interleaved frame by frame (the order rotates), medians; ``ratio`` = semantic_ms / plain_ms
+  (the target), ``ratio_probs`` = semantic_probs_ms / plain_ms, ``ratio_colour`` =
+  semantic_colour_ms / plain_colour_ms;
 - ``mesh_s``: extracting the chunk's labelled mesh (`SemanticVolume.extract_mesh`);
 - ``chamfer_mm_gt``, ``fscore_gt``, ``label_acc_gt``: `inference.fusion.evaluate` scores of
   that mesh against the phantom, the truth restricted to what the frames saw;
@@ -28,8 +29,8 @@ fused at `--voxel-mm` (0.25 mm) with true poses. Prints one JSON line, e.g.::
 - ``load_avg``: the 1-minute load average before and after (read the times with it on a shared
   machine).
 
-Targets (DESIGN.md §8): ratio ≤ 1.5 (against plain TSDF integration), chamfer_mm_gt ≤ 0.05,
-label_acc_gt ≥ 0.97.
+Targets (`docs/measurements.md`): ratio ≤ 1.5 (against plain TSDF integration),
+chamfer_mm_gt ≤ 0.05, label_acc_gt ≥ 0.97.
 
 Run: ``.venv/bin/python bench/fusion.py [--frames N] [--voxel-mm V] [--threads T]``.
 """
@@ -43,6 +44,7 @@ import resource
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -128,25 +130,30 @@ def main() -> None:
 
     config = VolumeConfig(voxel_mm=args.voxel_mm, threads=args.threads)
     plain, plain_colour = plain_grid(config, colour=False), plain_grid(config, colour=True)
-    volume, volume_probs = SemanticVolume(config), SemanticVolume(config, "log_probs")
-    names = ("plain", "plain_colour", "semantic", "semantic_probs")
+    class_config = replace(config, image_colour=False)
+    volumes = {"semantic": SemanticVolume(class_config),
+               "semantic_probs": SemanticVolume(class_config, "log_probs"),
+               "semantic_colour": SemanticVolume(config)}  # fmt: skip
+    names = ("plain", "plain_colour", *volumes)
     seconds: dict[str, list[float]] = {name: [] for name in names}
     for i, ((depth, labels, colour), T) in enumerate(zip(frames, poses, strict=True)):
         probs = np.where(np.arange(config.n_classes)[:, None, None] == labels, 0.9,
                          0.1 / (config.n_classes - 1)).astype(np.float32)  # fmt: skip
-        for name in names[i % 4 :] + names[: i % 4]:
+        turn = i % len(names)
+        for name in names[turn:] + names[:turn]:
             start = time.perf_counter()
             if name == "plain":
                 plain_integrate(plain, config, depth, None, K, T)
             elif name == "plain_colour":
                 plain_integrate(plain_colour, config, depth, colour, K, T)
-            elif name == "semantic":
-                volume.integrate(volume.blocks_for(depth, K, T), depth, colour, K, T,
-                                 labels=labels)  # fmt: skip
             else:
-                volume_probs.integrate(volume_probs.blocks_for(depth, K, T), depth, colour, K, T,
-                                       probs=probs)  # fmt: skip
+                volume = volumes[name]
+                evidence = {"probs": probs} if name == "semantic_probs" else {"labels": labels}
+                volume.integrate(volume.blocks_for(depth, K, T), depth,
+                                 colour if volume.config.image_colour else None, K, T,
+                                 **evidence)  # fmt: skip
             seconds[name].append(time.perf_counter() - start)
+    volume = volumes["semantic"]
     start = time.perf_counter()
     mesh = volume.extract_mesh()
     mesh_s = time.perf_counter() - start
@@ -160,7 +167,8 @@ def main() -> None:
         **{f"{name}_ms": round(ms[name], 2) for name in names},
         "ratio": round(ms["semantic"] / ms["plain"], 3),
         "ratio_probs": round(ms["semantic_probs"] / ms["plain"], 3),
-        "ratio_colour": round(ms["semantic"] / ms["plain_colour"], 3), "mesh_s": round(mesh_s, 3),
+        "ratio_colour": round(ms["semantic_colour"] / ms["plain_colour"], 3),
+        "mesh_s": round(mesh_s, 3),
         "chamfer_mm_gt": round(scores.chamfer_mm, 4), "fscore_gt": scores.fscore,
         "label_acc_gt": round(scores.label_accuracy, 4), "vertices": scores.vertices,
         "blocks": volume.active_blocks, "capacity_blocks": volume.capacity,

@@ -91,7 +91,9 @@ class FuseConfig:
     `colour` ("class" or "image"), whether to `evaluate` simulated sessions, Open3D, OpenCV and
     onnxruntime `threads` per session, `view_px` (the size of each rendered view),
     `stereo_every` (the stereo agreement compares every n-th frame) and `queue_frames` (the
-    frames posed ahead of the fusion)."""
+    frames posed ahead of the fusion). The volume keeps the image colour only for maps shown
+    in it (``colour="image"``; `volume.image_colour` is set so): class-coloured maps are the
+    same without it, and cheaper (`inference.fusion.volume`)."""
 
     pose: str = "tracker"
     depth: str = "network"
@@ -120,6 +122,9 @@ class FuseConfig:
             if getattr(self, name) < least:
                 raise FusionUsageError(f"FuseConfig.{name} must be >= {least}, got "
                                        f"{getattr(self, name)}")  # fmt: skip
+        image = self.colour == "image"
+        if self.volume.image_colour != image:
+            object.__setattr__(self, "volume", dataclasses.replace(self.volume, image_colour=image))
 
     @property
     def needs_nets(self) -> bool:

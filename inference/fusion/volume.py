@@ -11,6 +11,14 @@ sums of log-probabilities ``log max(p, 1e-4)`` when the frames come with softmax
 Bytes per voxel: 4 + 2 + 6 + 2C (counts) or 4C (log-probabilities), i.e. 11 KiB or 16 KiB per
 8³ block with C = 5.
 
+Image colour is optional (`VolumeConfig.image_colour`): a map shown in class colours needs
+none, and Open3D's integrate with the colour attribute costs ~45–55 % more than without
+(`bench/fusion.py`, 2 threads at load 5–6: 23.2 against 15.9 ms a frame). Without it the grid
+has no ``color`` and a float32 ``weight`` (Open3D's depth-only integrate takes float weights
+alone; the frame counts are exact in float32 far beyond `MAX_COUNTED_FRAMES`): bytes per voxel
+4 + 4 + 2C or 4C. The tsdf and weights, and so the mesh and its labels, are the same with and
+without it (`tests/fusion/test_volume.py`).
+
 Capacity, and the memory bound. The grid never grows: `has_room` tells whether a frame's
 blocks still fit, and the chunker closes the chunk when they do not, so a volume's memory is
 ``capacity_blocks × bytes per block`` (8192 blocks: 90 MiB with counts, 130 MiB with
@@ -70,10 +78,11 @@ def _pool(workers: int) -> ThreadPoolExecutor:
 class VolumeConfig:
     """`voxel_mm` edge of a voxel; truncation `trunc_voxels` voxels; blocks of
     `block_resolution`³ voxels; `capacity_blocks` block slots (the memory bound, see the module
-    docstring); depth beyond `depth_max_mm` is ignored; `n_classes` label classes (DESIGN §3:
+    docstring); depth beyond `depth_max_mm` is ignored; `n_classes` label classes (`hw.classes`:
     background, cartilage, meniscus, ACL, other); the class evidence of a frame is updated by
     `threads` threads, each on its own share of the frame's blocks (as Open3D's integrate uses
-    its threads: give both the same number)."""
+    its threads: give both the same number); `image_colour`: keep the running mean of the image
+    colour (the meshes' vertex colours; without it they are black, see the module docstring)."""
 
     voxel_mm: float = 0.25
     trunc_voxels: float = 4.0
@@ -82,6 +91,7 @@ class VolumeConfig:
     depth_max_mm: float = 60.0
     n_classes: int = 5
     threads: int = 1
+    image_colour: bool = True
 
     def __post_init__(self) -> None:
         def check(name: str, ok: bool, wanted: str) -> None:
@@ -111,7 +121,10 @@ class VolumeConfig:
 
     def bytes_per_block(self, evidence: Evidence = "counts") -> int:
         evidence_bytes = 2 if evidence == "counts" else 4
-        return self.block_resolution**3 * (4 + 2 + 6 + evidence_bytes * self.n_classes)
+        weight_colour_bytes = 2 + 6 if self.image_colour else 4
+        return self.block_resolution**3 * (
+            4 + weight_colour_bytes + evidence_bytes * self.n_classes
+        )
 
 
 class SemanticVolume:
@@ -124,10 +137,16 @@ class SemanticVolume:
         self.config = c = config or VolumeConfig()
         self.evidence = evidence
         evidence_dtype = o3d.core.uint16 if evidence == "counts" else o3d.core.float32
+        if c.image_colour:
+            attributes = {"tsdf": (o3d.core.float32, 1), "weight": (o3d.core.uint16, 1),
+                          "color": (o3d.core.uint16, 3)}  # fmt: skip
+        else:  # Open3D's depth-only integrate takes float32 weights alone
+            attributes = {"tsdf": (o3d.core.float32, 1), "weight": (o3d.core.float32, 1)}
+        attributes["evidence"] = (evidence_dtype, c.n_classes)
+        self._attributes = tuple(attributes)
         self._grid = o3d.t.geometry.VoxelBlockGrid(
-            ("tsdf", "weight", "color", "evidence"),
-            (o3d.core.float32, o3d.core.uint16, o3d.core.uint16, evidence_dtype),
-            ((1), (1), (3), (c.n_classes)),
+            self._attributes, tuple(t for t, _ in attributes.values()),
+            tuple(n for _, n in attributes.values()),
             c.voxel_mm, c.block_resolution, c.capacity_blocks, o3d.core.Device("CPU:0"),
         )  # fmt: skip
         r = c.block_resolution
@@ -150,8 +169,7 @@ class SemanticVolume:
     @property
     def memory_bytes(self) -> int:
         """Bytes of the voxel buffers (allocated for every slot, whether used or not)."""
-        return sum(self._grid.attribute(name).numpy().nbytes
-                   for name in ("tsdf", "weight", "color", "evidence"))  # fmt: skip
+        return sum(self._grid.attribute(name).numpy().nbytes for name in self._attributes)
 
     def evidence_view(self) -> np.ndarray:
         """The evidence buffer, (capacity, r, r, r, C), a zero-copy view (fetched anew: Open3D
@@ -178,7 +196,7 @@ class SemanticVolume:
         self,
         blocks: o3d.core.Tensor,
         depth_mm: np.ndarray,
-        colour_rgb: np.ndarray,
+        colour_rgb: np.ndarray | None,
         K: np.ndarray,
         T_world_cam: np.ndarray,
         *,
@@ -186,13 +204,17 @@ class SemanticVolume:
         probs: np.ndarray | None = None,
     ) -> None:
         """Fuse one frame into `blocks` (from `blocks_for`, checked with `has_room`): depth
-        (H, W) float32 mm (0 = invalid), colour (H, W, 3) uint8 RGB, the intrinsics `K` and the
-        camera pose `T_world_cam`; `labels` (H, W) uint8 for counts, `probs` (C, H, W) float32
-        for log-probabilities."""
+        (H, W) float32 mm (0 = invalid), colour (H, W, 3) uint8 RGB (read only with
+        `VolumeConfig.image_colour`; None otherwise), the intrinsics `K` and the camera pose
+        `T_world_cam`; `labels` (H, W) uint8 for counts, `probs` (C, H, W) float32 for
+        log-probabilities."""
         if self.evidence == "counts" and labels is None:
             raise FusionUsageError("a counts volume integrates labels: labels is None")
         if self.evidence == "log_probs" and probs is None:
             raise FusionUsageError("a log_probs volume integrates probabilities: probs is None")
+        if self.config.image_colour and colour_rgb is None:
+            raise FusionUsageError("a volume with image colour integrates colour: colour_rgb is "
+                                   "None")  # fmt: skip
         if probs is not None and probs.shape[0] != self.config.n_classes:
             raise FusionUsageError(f"probs has {probs.shape[0]} classes, the volume "
                                    f"{self.config.n_classes}")  # fmt: skip
@@ -209,10 +231,13 @@ class SemanticVolume:
         if not len(blocks):  # no valid depth: nothing to fuse
             return
         c = self.config
-        colour = o3d.t.geometry.Image(o3d.core.Tensor(np.asarray(colour_rgb, np.float32)))
-        self._grid.integrate(blocks, _depth_image(depth_mm), colour, _open3d_intrinsics(K),
-                             _extrinsic(T_world_cam), 1.0, c.depth_max_mm,
-                             c.trunc_voxels)  # fmt: skip
+        depth, camera = _depth_image(depth_mm), (_open3d_intrinsics(K), _extrinsic(T_world_cam))
+        if c.image_colour:
+            colour = o3d.t.geometry.Image(o3d.core.Tensor(np.asarray(colour_rgb, np.float32)))
+            self._grid.integrate(blocks, depth, colour, *camera, 1.0, c.depth_max_mm,
+                                 c.trunc_voxels)  # fmt: skip
+        else:
+            self._grid.integrate(blocks, depth, *camera, 1.0, c.depth_max_mm, c.trunc_voxels)
         buffer_index, _ = self._grid.hashmap().find(blocks)
         keys, index = blocks.numpy(), buffer_index.numpy()
         evidence = self.evidence_view().reshape(-1, c.n_classes)
@@ -221,7 +246,7 @@ class SemanticVolume:
         if counts:
             source = np.ascontiguousarray(labels, np.uint8).reshape(-1)
         else:  # a row of C log-probabilities a pixel
-            rows_c = np.ascontiguousarray(probs.reshape(c.n_classes, -1).T)
+            rows_c = np.ascontiguousarray(probs.reshape(c.n_classes, -1).T, np.float32)
             source = np.log(np.maximum(rows_c, LOG_PROB_FLOOR))
 
         def vote(part: int, rows: slice) -> None:
@@ -233,7 +258,7 @@ class SemanticVolume:
             if counts:
                 evidence.reshape(-1)[voxel * c.n_classes + source[pixel]] += 1
             else:
-                evidence[voxel] += source[pixel]
+                _add_rows(evidence, voxel, source, pixel)
 
         parts = min(c.threads, len(keys) // _MIN_BLOCKS_A_THREAD) if c.threads > 1 else 1
         if parts <= 1:
@@ -314,7 +339,7 @@ class SemanticVolume:
     def extract_mesh(self, min_observations: int = 1) -> LabelledGeometry:
         """The mesh of the zero crossing among voxels seen by at least `min_observations`
         frames (marching cubes: its vertices lie on voxel edges), with labels (`labels_at`),
-        image colours and normals."""
+        image colours (black without `VolumeConfig.image_colour`) and normals."""
         if min_observations < 1:
             raise FusionUsageError(f"min_observations must be >= 1, got {min_observations}")
         threshold = min_observations - 0.5  # Open3D keeps weights strictly above it
@@ -324,12 +349,27 @@ class SemanticVolume:
             return LabelledGeometry(empty, np.zeros(0, np.uint8), np.zeros((0, 3), np.uint8),
                                     empty, np.zeros((0, 3), np.int32))  # fmt: skip
         vertices = mesh.vertex.positions.numpy().astype(np.float32)
-        colours = np.clip(np.rint(mesh.vertex.colors.numpy()), 0, 255).astype(np.uint8)
+        if self.config.image_colour:
+            colours = np.clip(np.rint(mesh.vertex.colors.numpy()), 0, 255).astype(np.uint8)
+        else:
+            colours = np.zeros((len(vertices), 3), np.uint8)
         return LabelledGeometry(
             vertices, self.labels_at(vertices), colours,
             mesh.vertex.normals.numpy().astype(np.float32),
             mesh.triangle.indices.numpy().astype(np.int32),
         )  # fmt: skip
+
+
+def _add_rows(table: np.ndarray, at: np.ndarray, values: np.ndarray, of: np.ndarray) -> None:
+    """``table[at] += values[of]`` for distinct indices `at` (a frame's voxels are), with
+    C-contiguous (N, C) float32 `table` and `values`: each row moved as one opaque record
+    (`np.take` on a void view), about 2× the speed of numpy's fancy row indexing on the
+    log-probability evidence here, with the same sums bit for bit."""
+    record = np.dtype((np.void, table.shape[1] * table.itemsize))
+    rows = table.view(record).reshape(-1)
+    summed = np.take(rows, at).view(table.dtype).reshape(-1, table.shape[1])
+    summed += np.take(values.view(record).reshape(-1), of).view(values.dtype).reshape(summed.shape)
+    rows[at] = summed.view(record).reshape(-1)
 
 
 def _depth_image(depth_mm: np.ndarray) -> o3d.t.geometry.Image:

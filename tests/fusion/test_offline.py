@@ -44,3 +44,28 @@ def test_rectified_truth_fused_in_the_rectified_camera_lands_on_the_phantom(ball
     # the raw camera's pose (the rectifier's rotation, ~0.5°, left out) lands beside it
     raw = score_map(fuse(frames, lambda f: f.T_world_cam_true @ R1), truth, seen)
     assert raw.accuracy_mm > 2 * scores.accuracy_mm
+
+
+def test_class_coloured_maps_are_the_same_without_the_image_colour(ball_session, tmp_path):
+    """A class-coloured run keeps no image colour in its volume; its maps are those of an
+    image-coloured run (which integrates the colour) but for the vertex colours."""
+    from inference.fusion.offline import FuseConfig, fuse_session
+    from inference.fusion.ply import read_ply
+    from inference.fusion.render import class_rgb
+    from inference.fusion.volume import VolumeConfig
+
+    maps = {}
+    for colour in ("class", "image"):
+        config = FuseConfig(depth="gt", pose="tracker", colour=colour, evaluate=False,
+                            volume=VolumeConfig(image_colour=colour == "class"))  # fmt: skip
+        assert config.volume.image_colour is (colour == "image")  # set by the colour, always
+        fuse_session(ball_session, tmp_path / colour, config)
+        maps[colour] = {p.name: read_ply(p) for p in sorted((tmp_path / colour).glob("*.ply"))}
+    assert len(maps["class"]) == 2 and maps["class"].keys() == maps["image"].keys()
+    for name, ours in maps["class"].items():
+        theirs = maps["image"][name]
+        assert len(ours) > 1000, name
+        for field in ("vertices", "labels", "triangles"):
+            assert np.array_equal(getattr(ours, field), getattr(theirs, field)), (name, field)
+        assert np.array_equal(ours.colours, class_rgb(ours.labels))
+        assert theirs.colours.any() and not np.array_equal(theirs.colours, ours.colours)

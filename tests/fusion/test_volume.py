@@ -156,6 +156,37 @@ def test_blocks_and_voxels_are_those_of_open3d_s_own_pipeline():
         assert ours.shape == theirs.shape and np.array_equal(ours, theirs)
 
 
+@pytest.mark.parametrize("evidence", ["counts", "log_probs"])
+def test_without_the_image_colour_the_map_is_the_same_and_smaller(evidence):
+    # Open3D's depth-only integrate (float32 weights) moves tsdf and weight exactly as its
+    # integrate with colour (uint16 weights): the same mesh, labels and evidence bit for bit
+    truth = ball_truth()
+    rng = np.random.default_rng(1)
+    volumes = [SemanticVolume(VolumeConfig(voxel_mm=0.25, image_colour=image), evidence)
+               for image in (True, False)]  # fmt: skip
+    for i, T in enumerate(around(BALL_CENTRE, 14.0, 4, spread_deg=30.0)):
+        frame, prediction = view(truth, T, i)
+        probs = rng.dirichlet(np.ones(5), SIZE[::-1]).transpose(2, 0, 1).astype(np.float32)
+        probs = None if evidence == "counts" else probs
+        fuse(volumes[0], frame, prediction, probs)
+        volumes[1].integrate(volumes[1].blocks_for(prediction.depth_mm, frame.K, T),
+                             prediction.depth_mm, None, frame.K, T, labels=prediction.labels,
+                             probs=probs)  # fmt: skip
+    coloured, plain = (v.extract_mesh() for v in volumes)
+    assert len(coloured) > 2000 and coloured.colours.any()
+    for name in ("vertices", "labels", "normals", "triangles"):
+        assert np.array_equal(getattr(coloured, name), getattr(plain, name)), name
+    assert not plain.colours.any()  # no image colour kept: black
+    assert np.array_equal(volumes[0].evidence_view(), volumes[1].evidence_view())
+    with_colour, without = (v.config.bytes_per_block(evidence) for v in volumes)
+    assert without == with_colour - 4 * 8**3  # weight 4 bytes instead of 2 + colour 6
+    assert volumes[1].memory_bytes == volumes[1].capacity * without
+    with pytest.raises(FusionUsageError, match="colour_rgb is None"):
+        volumes[0].integrate(volumes[0].blocks_for(prediction.depth_mm, frame.K, T),
+                             prediction.depth_mm, None, frame.K, T, labels=prediction.labels,
+                             probs=probs)  # fmt: skip
+
+
 def test_the_capacity_is_a_hard_bound():
     frame, prediction = next(plane_views([1]))
     volume = SemanticVolume(VolumeConfig(voxel_mm=0.5, capacity_blocks=64))
