@@ -137,9 +137,11 @@ def test_a_chunk_that_cannot_be_read_back_fails_the_run_and_the_report_is_writte
 @pytest.mark.slow
 def test_the_camera_drops_are_those_of_the_frames_the_run_read(tmp_path, monkeypatch):
     """Issue 21, item 2: a 25 fps camera with a 16-frame source queue, a run of 1 s, and 2 s of
-    closing (a slow last chunk): the camera is closed when the run stops reading, so the drops
-    it counts are exactly the frames missing among those the run read — not the ~34 frames its
-    queue would drop while the stages finished."""
+    closing (a slow last chunk): the camera is closed when the run stops reading (once its
+    reader's 0.2 s read time-out has passed), so the drops it counts are the frames missing
+    among those the run read, plus at most those of the ~5 frames it captured in that time-out
+    (a busy machine's fake kernel drops frames too) — not the ~34 frames its queue would drop
+    while the stages finished (45 before the fix)."""
     slow_finish(monkeypatch, 2.0)
     camera = FakeCamera("/dev/video0", formats=(FakeFormat("MJPG", ((768, 384),), (25,)),),
                         frame_source=sbs_frame)  # fmt: skip
@@ -148,7 +150,7 @@ def test_the_camera_drops_are_those_of_the_frames_the_run_read(tmp_path, monkeyp
     cam, dropped = figures["camera"], figures["dropped"]
     received = figures["frames"]["frames_received"]
     missing = cam["last_sequence"] - cam["first_sequence"] + 1 - received
-    assert dropped.get("camera", 0) + dropped.get("camera_queue", 0) == missing
+    assert missing <= dropped.get("camera", 0) + dropped.get("camera_queue", 0) <= missing + 6
     assert cam["delivered"] == received + dropped.get("arrivals", 0)
     assert figures["tracker"]["queue_dropped"] == 0
     accounting_holds(figures)
