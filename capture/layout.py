@@ -1,4 +1,4 @@
-"""The recorded session's index files, their row formats and strict readers (DESIGN.md §6):
+"""The recorded session's index files, their row formats and strict readers:
 the one module that defines, writes (a row at a time) and reads each of them.
 
 ::
@@ -558,7 +558,7 @@ def read_checksums(session: Path) -> dict[str, ChecksumRow]:
 
 
 def check_relative(source: Path, rel: str, where: str) -> None:
-    """A path named by a session file must stay inside the session (DESIGN.md §10)."""
+    """A path named by a session file must stay inside the session (`docs/conventions.md`)."""
     parts = Path(rel).parts
     if not rel or Path(rel).is_absolute() or ".." in parts or "\\" in rel or "\0" in rel:
         raise SessionFormatError(f"{source}: {where}: path {rel!r} leaves the session folder")
