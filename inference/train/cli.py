@@ -71,6 +71,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="judge every scale at the input size, as Monodepth2 (off: at its own size)",
     )
     dp.add_argument(
+        "--self-supervised-sessions",
+        nargs="+",
+        metavar="NAME",
+        help="sessions among --data that give self-supervised samples only (every frame pair, "
+        "no pose loss): unlabelled target-domain video",
+    )
+    dp.add_argument(
+        "--init",
+        type=Path,
+        metavar="CHECKPOINT",
+        help="start from this depth-pose checkpoint's nets (fine-tuning)",
+    )
+    dp.add_argument(
         "--encoder-weights",
         type=Path,
         metavar="FILE",
@@ -251,10 +264,12 @@ def _depth_pose(args: argparse.Namespace) -> int:
 
     if args.self_supervised_only:
         args.supervised = False
-    if args.encoder_weights is not None:
-        args.encoder_weights = str(args.encoder_weights)
+    for name in ("encoder_weights", "init"):
+        if getattr(args, name) is not None:
+            setattr(args, name, str(getattr(args, name)))
     names = (*COMMON, "stereo", "supervised", "stride", "pose_filter_s", "encoder_weights",
-             "angle_lever_mm", "hints", "full_resolution")  # fmt: skip
+             "angle_lever_mm", "hints", "full_resolution", "self_supervised_sessions",
+             "init")  # fmt: skip
     return _run(args, "depth-pose", DepthPoseConfig, names, train_depth_pose)
 
 

@@ -128,9 +128,10 @@ class DepthPoseData(torch.utils.data.Dataset):
     """Samples ``(left_t, left_t1, right_t, K, baseline_mm, pose, pose_true)`` for depth+pose
     training; `pose` is the target pose vector from the (smoothed) tracker trajectory and
     `pose_true` the one from the true poses (NaN when the session has none), both ``X_{t→t+1}``
-    in the rectified left camera. With `hints`, ``hint_px`` (1, H, W): the classical stereo
-    disparity of left_t (0 = none); with `truth`, ``depth_true`` (1, H, W) mm (0 = none,
-    all 0 where the session has no truth)."""
+    in the rectified left camera; `pose` is NaN for the pairs of sessions named in `unposed`
+    (self-supervised samples) and pairs the tracker did not pose. With `hints`, ``hint_px``
+    (1, H, W): the classical stereo disparity of left_t (0 = none); with `truth`,
+    ``depth_true`` (1, H, W) mm (0 = none, all 0 where the session has no truth)."""
 
     def __init__(
         self,
@@ -140,6 +141,7 @@ class DepthPoseData(torch.utils.data.Dataset):
         stereo: bool,
         hints: bool = False,
         truth: bool = False,
+        unposed: Sequence[str] = (),
     ) -> None:
         if len(pairs) == 0:
             raise InferenceUsageError("no frame pairs with poses at both ends in this split")
@@ -151,12 +153,14 @@ class DepthPoseData(torch.utils.data.Dataset):
             pairs, ("left", "right") if stereo else ("left",), hints=hints, truth=truth
         )
         smoothed = [smooth_trajectory(s.t_ns, s.T_world_cam, pose_filter_s) for s in pairs.sessions]
-        self.poses = np.zeros((len(pairs), 6), np.float32)
+        self.poses = np.full((len(pairs), 6), np.nan, np.float32)
         self.poses_true = np.full((len(pairs), 6), np.nan, np.float32)
         self.motion_true = np.full(len(pairs), np.nan)
         for i, (k, a, b) in enumerate(pairs.pairs):
             R1 = pairs.rectifier(k).R1
-            self.poses[i] = pose_vector(relative_motion(smoothed[k][a], smoothed[k][b], R1))
+            posed = not np.isnan(smoothed[k][a][0, 0]) and not np.isnan(smoothed[k][b][0, 0])
+            if posed and pairs.sessions[k].path.name not in unposed:
+                self.poses[i] = pose_vector(relative_motion(smoothed[k][a], smoothed[k][b], R1))
             gt = getattr(pairs.sessions[k], "T_world_cam_gt", None)
             if gt is not None and not np.isnan(gt[a, 0, 0]) and not np.isnan(gt[b, 0, 0]):
                 T = relative_motion(gt[a], gt[b], R1)
@@ -180,7 +184,7 @@ class DepthPoseData(torch.utils.data.Dataset):
 
     def target_error(self) -> TargetAccuracy | None:
         """The supervision targets against the truth (None without true poses)."""
-        ok = ~np.isnan(self.poses_true[:, 0])
+        ok = ~np.isnan(self.poses_true[:, 0]) & ~np.isnan(self.poses[:, 0])
         if not ok.any():
             return None
         dt = self.poses[ok, 3:] - self.poses_true[ok, 3:]
@@ -302,29 +306,33 @@ def split_pairs(
     every: int,
     with_gt: bool = False,
     smoothing_s: float = 0.0,
+    need_poses: bool = True,
+    unposed: Sequence[str] = (),
 ) -> tuple[StereoPairDataset, StereoPairDataset]:
     """(training, validation) pairs: whole sessions named in `val_sessions` for validation, or
     else every `every`-th block of `block_s` seconds of each session (`split_by_time`, with a
-    guard gap of the pose smoothing's reach, 3·`smoothing_s`, plus `stride` frames). Refuses
-    an empty side."""
+    guard gap of the pose smoothing's reach, 3·`smoothing_s`, plus `stride` frames). Without
+    `need_poses` (segmentation), every frame pair is taken, posed by the tracker or not; so
+    too in the sessions named in `unposed` (self-supervised samples, whose tracker poses are
+    not used). Refuses an empty side."""
     from capture.dataset import split_by_session
+
+    def pairs(chosen: Sequence[Session]) -> StereoPairDataset:
+        taken = []
+        for k, s in enumerate(chosen):
+            posed = need_poses and s.path.name not in unposed
+            ok = s.has_pose
+            taken += [(k, i, i + stride) for i in range(len(s) - stride)
+                      if not posed or (ok[i] and ok[i + stride])]  # fmt: skip
+        return StereoPairDataset(chosen, stride=stride, with_gt=with_gt, pairs=taken)
 
     if val_sessions:
         train_paths, _ = split_by_session([s.path for s in sessions], val_sessions)
         names = {p.name for p in train_paths}
-        train = StereoPairDataset(
-            [s for s in sessions if s.path.name in names], stride=stride, with_gt=with_gt
-        )
-        val = StereoPairDataset(
-            [s for s in sessions if s.path.name not in names], stride=stride, with_gt=with_gt
-        )
+        train = pairs([s for s in sessions if s.path.name in names])
+        val = pairs([s for s in sessions if s.path.name not in names])
     else:
-        train, val = split_by_time(
-            StereoPairDataset(sessions, stride=stride, with_gt=with_gt),
-            block_s,
-            every,
-            reach_s=3 * smoothing_s,
-        )
+        train, val = split_by_time(pairs(sessions), block_s, every, reach_s=3 * smoothing_s)
     for name, split in (("training", train), ("validation", val)):
         if len(split) == 0:
             rule = list(val_sessions) or f"every {every}th block of {block_s} s"

@@ -49,7 +49,11 @@ class DepthPoseConfig(DictConfig):
     trajectory is smoothed with for the pose targets (see `inference.train.data`); validation:
     every `val_every`-th block of `val_block_s` seconds of each session, or whole sessions
     named in `val_sessions`; `encoder_weights`: a torchvision ResNet state dict for the depth and
-    pose encoders (``paper`` profile); `max_steps`: batches per epoch (None: all).
+    pose encoders (``paper`` profile); `max_steps`: batches per epoch (None: all);
+    `self_supervised_sessions`: sessions (folder names among the data) that give
+    self-supervised samples only — every frame pair, posed or not, and no pose loss (the
+    target domain's video without poses or truth); `init`: a depth-pose checkpoint whose nets
+    start the run (fine-tuning, with a new optimiser and schedule).
     """
 
     profile: str = "realtime"
@@ -68,6 +72,8 @@ class DepthPoseConfig(DictConfig):
     hints: bool = False
     full_resolution: bool = False
     jitter_p: float = 0.5
+    self_supervised_sessions: tuple[str, ...] = ()
+    init: str | None = None
     val_block_s: float = 3.0
     val_every: int = 4
     val_sessions: tuple[str, ...] = ()
@@ -162,18 +168,23 @@ class DepthPoseObjective(nn.Module):
             disparity_from_sigma=net.disparity_from_sigma,
             focal_baseline=net.focal_baseline,
         )
-        pose_terms = supervised_pose_loss(pose, batch["pose"], angle_lever_mm=c.angle_lever_mm)
-        total = terms.total + (pose_terms["pose"] if c.supervised else 0.0)
+        target = batch["pose"]
+        has_target = ~torch.isnan(target[:, 0])
         out = {
-            "total": total,
             "photometric": terms.photometric,
             "smoothness": terms.smoothness,
             "automask": terms.automask,
-            "translation": pose_terms["translation"],
-            "angle": pose_terms["angle"],
-            "trans_err_mm": (pose[:, 3:] - batch["pose"][:, 3:]).norm(dim=1).pow(2).mean().sqrt(),
-            "rot_err_deg": _rms_rotation_deg(pose[:, :3].detach(), batch["pose"][:, :3]),
         }
+        total = terms.total
+        if has_target.any():
+            p, t = pose[has_target], target[has_target]
+            pose_terms = supervised_pose_loss(p, t, angle_lever_mm=c.angle_lever_mm)
+            if c.supervised:
+                total = total + pose_terms["pose"] * has_target.float().mean()
+            out["translation"], out["angle"] = pose_terms["translation"], pose_terms["angle"]
+            out["trans_err_mm"] = (p[:, 3:] - t[:, 3:]).norm(dim=1).pow(2).mean().sqrt()
+            out["rot_err_deg"] = _rms_rotation_deg(p[:, :3].detach(), t[:, :3])
+        out["total"] = total
         if terms.hints is not None:
             out["hints"], out["hint_share"] = terms.hints, terms.hint_share
         true = batch["pose_true"]
@@ -201,6 +212,22 @@ def depth_figures(depth_mm: torch.Tensor, true_mm: torch.Tensor) -> dict[str, to
         "depth_abs_rel": ((pred - true).abs() / true).mean(),
         "depth_a1": (torch.maximum(ratio, 1 / ratio) < 1.25).float().mean(),
     }
+
+
+def _initialise(depth_net: DepthNet, pose_net: PoseNet, path: Path, profile: str) -> None:
+    """The nets' weights from the depth-pose checkpoint at `path` (`init`), refusing one of
+    another profile or one made for another rectified camera."""
+    from inference.train.checkpoint import load_checkpoint, load_weights
+
+    state = load_checkpoint(path, kind=KIND, profile=profile)
+    focal = float(state["rectified"]["K"][0][0])
+    if abs(focal - float(depth_net.focal_px)) > 0.01 * float(depth_net.focal_px):
+        raise InferenceUsageError(
+            f"--init {path}: trained for a rectified focal length of {focal:.6g} px, these "
+            f"sessions have {float(depth_net.focal_px):.6g} px"
+        )
+    load_weights(path, state, "depth", depth_net)
+    load_weights(path, state, "pose", pose_net)
 
 
 def build_nets(
@@ -239,16 +266,30 @@ def train_depth_pose(
 
     dist = Distributed.from_env(config.device)
     torch.manual_seed(config.seed)
-    opened = sessions_for_training([str(s) for s in sessions], need_poses=True, need_labels=False)
+    unposed = config.self_supervised_sessions
+    names = [Path(s).name for s in sessions]
+    unknown = sorted(set(unposed) - set(names))
+    if unknown:
+        raise InferenceUsageError(
+            f"--self-supervised-sessions {unknown} are not among the --data sessions {names}"
+        )
+    posed = [str(s) for s in sessions if Path(s).name not in unposed]
+    opened = {s.path.name: s for s in sessions_for_training(posed, need_poses=True,
+                                                            need_labels=False)}  # fmt: skip
+    others = [str(s) for s in sessions if Path(s).name in unposed]
+    opened |= {s.path.name: s for s in sessions_for_training(others, need_poses=False,
+                                                             need_labels=False)}  # fmt: skip
+    opened_list = [opened[n] for n in names]
     train_pairs, val_pairs = split_pairs(
-        opened,
+        opened_list,
         config.val_sessions,
         stride=config.stride,
         block_s=config.val_block_s,
         every=config.val_every,
         smoothing_s=config.pose_filter_s,
+        unposed=unposed,
     )
-    settings = {"pose_filter_s": config.pose_filter_s, "stereo": config.stereo}
+    settings = {"pose_filter_s": config.pose_filter_s, "stereo": config.stereo, "unposed": unposed}
     train = DepthPoseData(train_pairs, **settings, hints=config.hints)
     val = DepthPoseData(val_pairs, **settings, hints=config.hints, truth=True)
     if dist.is_main:
@@ -268,6 +309,8 @@ def train_depth_pose(
     depth_net, pose_net = build_nets(
         config, focal_px=float(train.K[0, 0]), baseline_mm=train.baseline_mm
     )
+    if config.init and resume is None:
+        _initialise(depth_net, pose_net, Path(config.init), config.profile)
     objective = DepthPoseObjective(depth_net, pose_net, config)
     optimizer = torch.optim.Adam(objective.parameters(), lr=config.lr)
     rectified = {"K": train.K.tolist(), "baseline_mm": train.baseline_mm, "metric": config.metric}
@@ -278,7 +321,7 @@ def train_depth_pose(
         val,
         config=config,
         kind=KIND,
-        sessions=opened,
+        sessions=opened_list,
         out=out,
         dist=dist,
         resume=resume,

@@ -146,6 +146,7 @@ def train_seg(
         block_s=config.val_block_s,
         every=config.val_every,
         with_gt=True,
+        need_poses=False,
     )
     train = SegData(train_pairs, augment=config.augment, seed=config.seed)
     val = SegData(val_pairs, augment=False, seed=config.seed)
