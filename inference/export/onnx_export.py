@@ -165,8 +165,8 @@ def seg_export(net: nn.Module, profile: str, training: Mapping[str, Any]) -> Net
 def training_metadata(path: Path, state: Mapping[str, Any]) -> dict[str, Any]:
     """What the models say of their training, with no path of the machine that trained them:
     the checkpoint's file name (``best.pt``, ``checkpoint.pt``), run id, epoch, step, config
-    (the files it names, ``encoder_weights`` and ``init``, by their names only) and the sessions trained on by
-    name and checksum (`inference.train.run.session_digest`)."""
+    (the files it names, ``encoder_weights`` and ``init``, by their names only) and the
+    sessions trained on by name and checksum (`inference.train.run.session_digest`)."""
     config = dict(state["config"])
     for name in ("encoder_weights", "init"):  # files the run read: by their names only
         if config.get(name):
