@@ -435,11 +435,11 @@ def write_rig_truth(folder: str | Path, truth: RigTruth) -> Path:
 
 # -- rectification --------------------------------------------------------------------------------
 class StereoRectifier(Protocol):
-    """What the dataset reader needs from a rectifier: rectified (left, right) of a raw pair,
-    the rectified intrinsics `K` (3×3, both eyes), `baseline_mm`, `R1` (rotation from the raw
-    left camera into the rectified one), `T_cam_rect` (4×4, the rect frame in the raw left
-    camera: rotation ``R1ᵀ``, so ``T_world_rect = T_world_cam @ T_cam_rect``), `size` (w, h),
-    and ground truth mapped alike."""
+    """What the dataset reader needs from a rectifier: rectified (left, right) of a raw pair
+    (`apply_eye`: one eye of it), the rectified intrinsics `K` (3×3, both eyes), `baseline_mm`,
+    `R1` (rotation from the raw left camera into the rectified one), `T_cam_rect` (4×4, the
+    rect frame in the raw left camera: rotation ``R1ᵀ``, so ``T_world_rect = T_world_cam @
+    T_cam_rect``), `size` (w, h), and ground truth mapped alike."""
 
     K: np.ndarray
     baseline_mm: float
@@ -449,6 +449,8 @@ class StereoRectifier(Protocol):
     fingerprint: str
 
     def apply(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]: ...
+
+    def apply_eye(self, eye: str, image: np.ndarray) -> np.ndarray: ...
 
     def depth(self, depth_mm: np.ndarray) -> np.ndarray: ...
 
@@ -484,6 +486,10 @@ class RemapRectifier:
 
     def apply(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return self._rectifier.apply(left, right)
+
+    def apply_eye(self, eye: str, image: np.ndarray) -> np.ndarray:
+        """One eye's raw image rectified (`eye`: "left" or "right")."""
+        return self._rectifier.apply_eye(eye, image)
 
     def depth(self, depth_mm: np.ndarray) -> np.ndarray:
         raw = cv2.remap(np.asarray(depth_mm, np.float32), *self._nearest, cv2.INTER_NEAREST)

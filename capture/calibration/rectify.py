@@ -119,17 +119,21 @@ class Rectifier:
             left, right = frame.left, frame.right
         else:
             left, right = frame
+        return self.apply_eye("left", left), self.apply_eye("right", right)
+
+    def apply_eye(self, eye: str, image: np.ndarray) -> np.ndarray:
+        """The rectified image of one `eye` ("left" or "right"), for a reader that needs only
+        one eye of a frame."""
         expected = self.calibration.image_size
-        for image in (left, right):
-            if (image.shape[1], image.shape[0]) != tuple(expected):
-                raise ValueError(
-                    f"Rectifier: frame is {image.shape[1]}×{image.shape[0]}, the calibration "
-                    f"is for {expected[0]}×{expected[1]}"
-                )
-        return tuple(  # type: ignore[return-value]
-            cv2.remap(image, m1, m2, cv2.INTER_LINEAR)
-            for image, (m1, m2) in zip((left, right), self._maps, strict=True)
-        )
+        if (image.shape[1], image.shape[0]) != tuple(expected):
+            raise ValueError(
+                f"Rectifier: frame is {image.shape[1]}×{image.shape[0]}, the calibration "
+                f"is for {expected[0]}×{expected[1]}"
+            )
+        if eye not in ("left", "right"):
+            raise ValueError(f"Rectifier: eye must be 'left' or 'right', got {eye!r}")
+        m1, m2 = self._maps[("left", "right").index(eye)]
+        return cv2.remap(image, m1, m2, cv2.INTER_LINEAR)
 
     def rectify_points(self, eye: str, pixels: np.ndarray) -> np.ndarray:
         """Rectified pixel positions (N, 2) of raw distorted pixels of `eye` (left/right)."""

@@ -135,18 +135,27 @@ class FuseConfig:
 
 
 # -- reading ------------------------------------------------------------------------------------
-def rectified_frames(session: Any, rectifier: Any) -> Iterator[RectifiedFrame]:
+def rectified_frames(session: Any, rectifier: Any,
+                     right_every: int = 1) -> Iterator[RectifiedFrame]:  # fmt: skip
     """The frames of a `capture.dataset.Session` rectified by `rectifier` (a
     `capture.calib_files.StereoRectifier`), with the tracker pose, and ground truth where the
-    session has it, all in the rectified left camera (see the module docstring)."""
+    session has it, all in the rectified left camera (see the module docstring). The right eye
+    is read and rectified for every `right_every`-th frame from the first (the frames the stereo
+    agreement compares), None on the others: the nets and the fusion read the left eye alone,
+    and a PNG eye costs ~7 ms to decode here."""
+    if right_every < 1:
+        raise FusionUsageError(f"rectified_frames: right_every must be >= 1, got {right_every}")
     T_cam_rect = rectifier.T_cam_rect
     for row in range(len(session)):
-        left, right = rectifier.apply(*session.images(row))
+        if row % right_every:
+            left, right = rectifier.apply_eye("left", session.image(row, "left")), None
+        else:
+            left, right = rectifier.apply(*session.images(row))
         depth, labels = session.gt_depth_mm(row), session.gt_labels(row)
         yield RectifiedFrame(
             t_ns=int(session.t_ns[row]), index=int(session.frames[row].index),
             left=np.ascontiguousarray(left[..., ::-1]),
-            right=np.ascontiguousarray(right[..., ::-1]),
+            right=None if right is None else np.ascontiguousarray(right[..., ::-1]),
             K=np.asarray(rectifier.K, np.float64), baseline_mm=float(rectifier.baseline_mm),
             T_world_cam=session.T_world_cam[row] @ T_cam_rect if session.has_pose[row] else None,
             depth_mm=None if depth is None else rectifier.depth(depth),
@@ -218,7 +227,7 @@ def fuse_session(path: str | Path, out_dir: str | Path, config: FuseConfig,
     record = RunRecord()
 
     def posed_frames() -> Iterator[Posed]:
-        for frame in rectified_frames(session, rectifier):
+        for frame in rectified_frames(session, rectifier, right_every=config.stereo_every):
             prediction = depth_source.predict(frame)
             agreement.add(frame, prediction)
             yield from pose_source.push(frame, prediction)

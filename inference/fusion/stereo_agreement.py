@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from inference.fusion.errors import FusionUsageError
 from inference.fusion.types import Prediction, RectifiedFrame
 
 _HIST_BINS = 60
@@ -32,6 +33,9 @@ def sgbm_depth(frame: RectifiedFrame) -> np.ndarray:
     (see the module docstring); 0 elsewhere."""
     from inference.stereo.sgbm import confident_disparity
 
+    if frame.right is None:
+        raise FusionUsageError(f"stereo agreement: frame {frame.index} was read without its "
+                               "right eye")  # fmt: skip
     disparity = confident_disparity(frame.left, frame.right)
     f_B = float(frame.K[0, 0]) * float(frame.baseline_mm)
     return np.where(disparity > 0, f_B / np.maximum(disparity, 1e-3), 0).astype(np.float32)
@@ -40,8 +44,8 @@ def sgbm_depth(frame: RectifiedFrame) -> np.ndarray:
 @dataclass
 class StereoAgreement:
     """Collects the comparison over a session (`add` each frame), `result` the figures and
-    `plot` the figure. `every`: compare every `every`-th frame given (the matcher costs
-    ~10–15 ms a pair)."""
+    `plot` the figure. `every`: compare every `every`-th frame given, from the first (the
+    matcher costs ~10–15 ms a pair; those frames need their right eye)."""
 
     every: int = 5
     frames: list[int] = field(default_factory=list)

@@ -40,7 +40,9 @@ def _check(name: str, array: np.ndarray | None, shape: tuple[int | None, ...],
 @dataclass(frozen=True, eq=False)
 class RectifiedFrame:
     """One rectified stereo frame. `t_ns` host time, `index` the session's frame index;
-    `left`/`right` RGB uint8 (H, W, 3); `K` the rectified intrinsics (3×3, both eyes);
+    `left`/`right` RGB uint8 (H, W, 3), `right` None where the reader left it out (no consumer
+    of that frame needs it: `inference.fusion.offline.rectified_frames`); `K` the rectified
+    intrinsics (3×3, both eyes);
     `baseline_mm`; `T_world_cam` the rectified left camera's pose from the tracker (None
     without one). Ground truth when simulated: `depth_mm` (H, W) float32, `labels` (H, W)
     uint8 and `T_world_cam_true`, each None when absent."""
@@ -48,7 +50,7 @@ class RectifiedFrame:
     t_ns: int
     index: int
     left: np.ndarray
-    right: np.ndarray
+    right: np.ndarray | None
     K: np.ndarray
     baseline_mm: float
     T_world_cam: np.ndarray | None = None

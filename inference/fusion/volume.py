@@ -249,9 +249,12 @@ class SemanticVolume:
             rows_c = np.ascontiguousarray(probs.reshape(c.n_classes, -1).T, np.float32)
             source = np.log(np.maximum(rows_c, LOG_PROB_FLOOR))
 
+        valid = (depth_mm > 0) & (depth_mm <= c.depth_max_mm)
+        depth_in_band = np.where(valid, depth_mm, _INVALID_DEPTH).astype(np.float32)
+
         def vote(part: int, rows: slice) -> None:
-            voxel, selected, u, v = self._voxels_in_band(keys[rows], index[rows], depth_mm, K,
-                                                         T_world_cam, part)  # fmt: skip
+            voxel, selected, u, v = self._voxels_in_band(keys[rows], index[rows], depth_in_band,
+                                                         K, T_world_cam, part)  # fmt: skip
             # the pixel under each selected voxel, rounded as cv2.remap's nearest rounds
             column = np.rint(u.reshape(-1)[selected]).astype(np.int64)
             pixel = np.rint(v.reshape(-1)[selected]).astype(np.int64) * width + column
@@ -275,14 +278,17 @@ class SemanticVolume:
             self._work[(name, part)] = array
         return array[: shape[0]]
 
-    def _voxels_in_band(self, keys: np.ndarray, buffer_index: np.ndarray, depth_mm: np.ndarray,
-                        K: np.ndarray, T_world_cam: np.ndarray, part: int = 0
+    def _voxels_in_band(self, keys: np.ndarray, buffer_index: np.ndarray,
+                        depth_in_band: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray,
+                        part: int = 0
                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
         """The voxels of the blocks `keys` whose depth difference to the pixel under them is
         within the band: (their linear index in the grid's buffers, their flat index among the
         blocks' voxels), and the pixel coordinates (u, v) of all the blocks' voxels, (M, r³)
         float32 maps for `cv2.remap` (valid until the next frame; `part` names the work
-        buffers, one set per thread)."""
+        buffers, one set per thread). `depth_in_band`: the frame's depth (H, W) float32 mm,
+        its invalid pixels (0, or beyond `depth_max_mm`) far outside any band (one map a frame,
+        shared by the threads)."""
         c = self.config
         P = K @ np.linalg.inv(T_world_cam)[:3]  # world mm → (u z, v z, z)
         corner = (keys * c.block_mm) @ P[:, :3].T + P[:, 3]  # (M, 3)
@@ -299,9 +305,7 @@ class SemanticVolume:
         cv2.multiply(v, inv_z, dst=v)
         behind = corner[:, 2] + offset[:, 2].min() <= 0  # blocks reaching behind the camera
         u[behind] = -1.0
-        valid = (depth_mm > 0) & (depth_mm <= c.depth_max_mm)
-        source = np.where(valid, depth_mm, _INVALID_DEPTH).astype(np.float32)
-        under = cv2.remap(source, u, v, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
+        under = cv2.remap(depth_in_band, u, v, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
                           borderValue=float(_INVALID_DEPTH))  # fmt: skip
         cv2.absdiff(under, z, dst=under)
         selected = np.flatnonzero(under < c.trunc_mm)

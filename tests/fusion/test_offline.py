@@ -4,6 +4,7 @@ labels remapped, poses turned into the rectified camera — fused, they land on 
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from capture.calib_files import RemapRectifier
 from capture.dataset import Session
@@ -69,3 +70,25 @@ def test_class_coloured_maps_are_the_same_without_the_image_colour(ball_session,
             assert np.array_equal(getattr(ours, field), getattr(theirs, field)), (name, field)
         assert np.array_equal(ours.colours, class_rgb(ours.labels))
         assert theirs.colours.any() and not np.array_equal(theirs.colours, ours.colours)
+
+
+def test_the_right_eye_is_read_only_for_the_frames_the_stereo_agreement_compares(ball_session):
+    from inference.fusion.errors import FusionUsageError
+    from inference.fusion.stereo_agreement import StereoAgreement
+
+    session = Session(ball_session)
+    rectifier = RemapRectifier(session.calibration())
+    every = list(rectified_frames(session, rectifier))
+    thinned = list(rectified_frames(session, rectifier, right_every=3))
+    assert [f.right is not None for f in thinned] == [True, False, False, True]
+    for full, thin in zip(every, thinned, strict=True):
+        assert np.array_equal(full.left, thin.left) and full.left.flags.c_contiguous
+        assert thin.right is None or np.array_equal(full.right, thin.right)
+    agreement = StereoAgreement(every=3)
+    for frame in thinned:  # compares rows 0 and 3: the frames with their right eye
+        agreement.add(frame, TrueDepth().predict(frame))
+    assert agreement.frames == [0, 3] and agreement.result()["pixels_compared"] > 1000
+    with pytest.raises(FusionUsageError, match="frame 1 was read without its right eye"):
+        StereoAgreement(every=1).add(thinned[1], TrueDepth().predict(thinned[1]))
+    with pytest.raises(FusionUsageError, match="right_every must be >= 1, got 0"):
+        next(rectified_frames(session, rectifier, right_every=0))
