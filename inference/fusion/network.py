@@ -1,7 +1,9 @@
-"""The networks of a fusion run: the models folder (``--models``, default the shipped
+"""The networks of a mapping run: the models folder (``--models``, default the shipped
 `models/`) loaded as a `inference.runtime.frame_nets.FrameNets`, the depth model checked
-against the session's rectified camera (`inference.runtime.models.check_rig`: focal length
-and baseline within 1 %)."""
+against the session's rectified camera when one is given (`inference.runtime.models.check_rig`:
+focal length and baseline within 1 %). The one place that finds a folder's model files:
+offline fusion loads its nets with `load_nets`, and a caller with no rig to check against
+(the live pipeline's ``--models``) calls ``load_nets(folder, threads=n)``."""
 
 from __future__ import annotations
 
@@ -33,10 +35,12 @@ def model_files(folder: str | Path) -> list[Path]:
     return paths
 
 
-def load_nets(folder: str | Path, K: np.ndarray, baseline_mm: float, threads: int) -> Any:
-    """The `FrameNets` of `folder` (`model_files`), checked against the rig's rectified `K`
-    (3×3) and `baseline_mm`; `threads`: onnxruntime intra-op threads. The runtime's errors
-    (bad model, another camera) pass through: they name the file."""
+def load_nets(folder: str | Path, *, threads: int, K: np.ndarray | None = None,
+              baseline_mm: float | None = None) -> Any:  # fmt: skip
+    """The `FrameNets` of `folder` (`model_files`); with the rig's rectified `K` (3×3, px) and
+    `baseline_mm` (both or neither), the depth model is checked against them. `threads`:
+    onnxruntime intra-op threads. The runtime's errors (bad model, another camera) pass
+    through: they name the file."""
     from inference.runtime.frame_nets import FrameNets
 
     return FrameNets.load(*model_files(folder), threads=threads, K=K, baseline_mm=baseline_mm)

@@ -285,7 +285,9 @@ def _nets(config: FuseConfig, rectifier: Any) -> Any:
     from inference.fusion.network import SHIPPED_MODELS, load_nets
 
     folder = SHIPPED_MODELS if config.models is None else Path(config.models)
-    return load_nets(folder, rectifier.K, rectifier.baseline_mm, config.threads)
+    return load_nets(
+        folder, threads=config.threads, K=rectifier.K, baseline_mm=rectifier.baseline_mm
+    )
 
 
 _END = object()

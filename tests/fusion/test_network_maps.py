@@ -120,7 +120,7 @@ def test_stride_chained_network_poses_drift_less_than_every_frame(gap_session, t
     session = Session(gap_session)
     rectifier = RemapRectifier(session.calibration())
     frames = list(rectified_frames(session, rectifier))
-    nets = load_nets(SHIPPED_MODELS, rectifier.K, rectifier.baseline_mm, threads=1)
+    nets = load_nets(SHIPPED_MODELS, threads=1, K=rectifier.K, baseline_mm=rectifier.baseline_mm)
     assert nets.pose_stride_frames > 1
     chain = StrideChain(1, pose_net_motion(nets))
     poses = [T for f in frames for _, T in chain.push(f.index, f.left, f.T_world_cam)]
