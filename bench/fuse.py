@@ -15,7 +15,11 @@ Records `--seconds` (8: 200 frames) of the simulated cadaver knee without truth,
 - ``load_avg``: the 1-minute load average before and after (read the figures with it on a
   shared machine).
 
-Target (`docs/measurements.md`): network_fps ≥ 20 on 2 cores.
+Target (`docs/measurements.md`): network_fps ≥ 20 on 2 cores. Measured on one recorded
+196-frame session, alternating with the code before the class-coloured volume and the right eye
+read only where compared (2 threads, load 5.7-6.8): 12.7 / 15.2 / 14.8 before, 17.6 / 19.1 /
+16.7 after. Of ~11 s, ~1.3 s is importing onnx and loading the models and ~1.5 s the trajectory
+and stereo figures (matplotlib), whatever the number of frames.
 
 Run: ``.venv/bin/python bench/fuse.py [--seconds S] [--session DIR] [--threads T]``.
 """

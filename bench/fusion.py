@@ -30,7 +30,10 @@ fused at `--voxel-mm` (0.25 mm) with true poses. Prints one JSON line, e.g.::
   machine).
 
 Targets (`docs/measurements.md`): ratio ≤ 1.5 (against plain TSDF integration),
-chamfer_mm_gt ≤ 0.05, label_acc_gt ≥ 0.97.
+chamfer_mm_gt ≤ 0.05, label_acc_gt ≥ 0.97. Measured alternating with the volume that always
+kept the image colour (2 threads, load 6.4-6.6): ratio 2.05 / 2.11 before, 1.63 / 1.56 after;
+ratio_probs 2.83 / 2.77 before, 1.97 / 1.90 after; the same chamfer_mm_gt (0.0102) and
+label_acc_gt (0.9974).
 
 Run: ``.venv/bin/python bench/fusion.py [--frames N] [--voxel-mm V] [--threads T]``.
 """
