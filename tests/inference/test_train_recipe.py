@@ -266,3 +266,35 @@ def test_configs_read_back_the_lists_json_keeps():
     config = DepthPoseConfig(val_sessions=("p1",))
     assert isinstance(config, DictConfig)
     assert DepthPoseConfig.from_dict(json.loads(json.dumps(config.as_dict()))) == config
+
+
+def test_fine_tuning_on_unlabelled_target_video_starts_from_a_checkpoint(
+    trained_runs, printed_sessions, cadaver_sessions, tmp_path, capsys
+):
+    """``--init`` starts from a run's nets; ``--self-supervised-sessions`` takes every frame
+    pair of those sessions, posed or not, with no pose loss (the cadaver look's video)."""
+    dp, _ = trained_runs
+    out = tmp_path / "tuned"
+    cadaver = cadaver_sessions[0]
+    args = ["train", "depth-pose", "--data", str(printed_sessions[0]), str(cadaver),
+            "--self-supervised-sessions", cadaver.name, "--init", str(dp / "checkpoint.pt"),
+            "--val-sessions", printed_sessions[0].name, "--epochs", "1", "--batch-size", "2",
+            "--max-steps", "2", "--out", str(out)]  # fmt: skip
+    assert main(args) == 0
+    from capture.dataset import Session
+    from inference.train.checkpoint import load_checkpoint, load_depth_pose
+
+    unposed_pairs = len(Session(cadaver)) - 3
+    assert f"{unposed_pairs} training" in capsys.readouterr().err
+    start = load_checkpoint(dp / "checkpoint.pt", kind="depth-pose")["models"]["depth"]
+    _, tuned, _ = load_depth_pose(out / "checkpoint.pt")
+    moved = [k for k, v in tuned.state_dict().items() if k in start and v.dtype.is_floating_point
+             and not torch.equal(v, start[k])]  # fmt: skip
+    assert moved  # it trained from the run's weights...
+    _, fresh, _ = load_depth_pose(dp / "checkpoint.pt")
+    first = next(iter(k for k in fresh.state_dict() if k.endswith("weight")))
+    assert torch.allclose(tuned.state_dict()[first], fresh.state_dict()[first], atol=0.05)
+    bad = [*args[:-1], str(tmp_path / "bad")]
+    bad[bad.index(cadaver.name, bad.index("--self-supervised-sessions"))] = "nowhere"
+    assert main(bad) == 2
+    assert "--self-supervised-sessions ['nowhere'] are not among" in capsys.readouterr().err
