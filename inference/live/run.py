@@ -18,13 +18,14 @@ from pathlib import Path
 from typing import Any, TextIO
 
 from capture.calib_files import HANDEYE_YAML, STEREO_YAML, TIME_OFFSET_YAML
+from inference.fusion.network import NET_FILES
 from inference.fusion.run_record import CHUNK_PATTERNS, write_chunk
 from inference.live.errors import LiveOutputExistsError, LiveUsageError
 from inference.live.pipeline import LiveConfig, LivePipeline
 from inference.live.report import REPORT_FILES, finish_chunks, write_report
 
 DEFAULT_MODELS = Path(__file__).resolve().parents[2] / "models"
-NET_KINDS = ("depth", "seg", "pose")
+
 # what a simulated run writes into OUT/calibration (`capture.calib_files.write_rig_truth`)
 CALIBRATION_FILES = (STEREO_YAML, HANDEYE_YAML, TIME_OFFSET_YAML)
 TRUTH_DIR = ".truth"  # a simulated run's spilled truth, while it runs (removed once scored)
@@ -104,7 +105,7 @@ def run_live(out: str | Path, config: LiveConfig, *, sim: Any = None, seconds: f
                 truth_dir.rmdir()
         about = {"devices": devices.description, "out": str(out),
                  "models": None if nets is None else {k: str(getattr(nets, k).source)
-                                                      for k in NET_KINDS}}  # fmt: skip
+                                                      for k in NET_FILES}}  # fmt: skip
         return write_report(result, out, config, about=about, evaluation=evaluation)
 
 
@@ -203,20 +204,16 @@ def prepare_output(out: Path, force: bool, inputs: Sequence[tuple[str, Path]] = 
 
 def load_models(folder: Path, threads: int) -> Any:
     """The depth, seg and pose models of `folder` (one ``*_depth.onnx``, ``*_seg.onnx`` and
-    ``*_pose.onnx`` each), checked (`inference.runtime`)."""
-    from inference.runtime.frame_nets import FrameNets
+    ``*_pose.onnx`` each: `inference.fusion.network.load_nets`, the one finder of a folder's
+    models), checked (`inference.runtime`); the depth model is checked against the rig once
+    its calibration is read."""
+    from inference.fusion.errors import FusionUsageError
+    from inference.fusion.network import load_nets
 
-    if not folder.is_dir():
-        raise LiveUsageError(f"--models {folder}: no such folder")
-    paths = []
-    for kind in NET_KINDS:
-        found = sorted(folder.glob(f"*_{kind}.onnx"))
-        if len(found) != 1:
-            have = ", ".join(p.name for p in found) or "none"
-            raise LiveUsageError(f"--models {folder}: needs exactly one *_{kind}.onnx, found "
-                                 f"{have}")  # fmt: skip
-        paths.append(found[0])
-    return FrameNets.load(*paths, threads=threads)
+    try:
+        return load_nets(folder, threads=threads)
+    except FusionUsageError as exc:
+        raise LiveUsageError(str(exc)) from exc
 
 
 @contextlib.contextmanager
