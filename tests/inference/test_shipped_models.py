@@ -1,7 +1,8 @@
 """The models shipped in `models/`: they load through the runtime, fit the simulated rig's
-calibration, stay a few MB, say in their metadata the run their card names, and on held-out
-cadaver-like frames (a session none of them was trained on) score close to the figures their
-card reports for the longer held-out sequence."""
+calibration, stay a few MB, say in their metadata the run their card names (by run id and
+session checksums, never a machine path), and on the tests' own short cadaver-like session
+(recorded here, so none of the models was trained on it; the cards' figures are on knees no
+training used) score close to the figures their card reports for the longer held-out one."""
 
 from __future__ import annotations
 
@@ -21,13 +22,14 @@ from tests.inference.machine_paths import machine_paths, model_metadata
 MODELS = Path(__file__).resolve().parents[2] / "models"
 NETS = ("depth", "pose", "seg")
 MAX_MB = 5.0
-# Held-out pairs here: 12 of one short session against the card's ~290 of c3; the margins are
-# what a short, different sweep moves the figures by (measured: abs-rel 0.19 against the card's
-# 0.24, pixel accuracy 0.837 against 0.841, translation RMSE 1.68 against 1.41 mm), below what a
-# broken model or input costs (an untrained depth net, σ ≈ 0.5, gives f·B / 40.5 px ≈ 4.6 mm
-# everywhere: abs-rel ≈ 0.8 at 20 mm). The pose bound is loose
-# by nature: assuming no motion errs by the true motion, 15 mm/s × 0.12 s = 1.8 mm a pair here,
-# and the shipped pose net is only a little better than that.
+# Pairs here: 12 of one short session against the card's ~295 of hc; the margins are what a
+# short, different sweep moves the figures by (measured with the models of this release:
+# abs-rel 0.115 against the card's 0.159, pixel accuracy 0.948 against 0.933, translation RMSE
+# 1.18 against 1.07 mm; with the previous ones 0.19 / 0.24, 0.837 / 0.841, 1.66 / 1.41), below
+# what a broken model or input costs (an untrained depth net, σ ≈ 0.5, gives f·B / 40.5 px ≈
+# 4.6 mm everywhere: abs-rel ≈ 0.8 at 20 mm). The pose bound is loose by nature: assuming no
+# motion errs by the true motion, 15 mm/s × 0.12 s = 1.8 mm a pair here, and the shipped pose
+# net is 0.76× that error on held-out knees.
 ABS_REL_MARGIN, ACCURACY_MARGIN, TRANSLATION_MARGIN_MM = 0.12, 0.12, 0.5
 
 
@@ -41,13 +43,17 @@ def card(net: str) -> dict:
 
 @pytest.fixture(scope="module")
 def held_out(cadaver_sessions):
-    """(nets checked against the session's rig, the session's frame pairs 3 apart)."""
+    """(nets checked against the session's rig, the session's frame pairs at the pose model's
+    stride). Every pair is taken, posed by the tracker or not: the figures compare with the
+    truth alone (a loaded machine's tracker can miss frames of so short a session)."""
     session = Session(cadaver_sessions[0])
     rectifier = RemapRectifier(session.calibration())
     nets = FrameNets.load(*(MODELS / f"realtime_{n}.onnx" for n in ("depth", "seg", "pose")),
                           threads=1, K=rectifier.K, baseline_mm=rectifier.baseline_mm)  # fmt: skip
-    assert nets.pose_stride_frames == card("pose")["training"]["stride_frames"]
-    return nets, StereoPairDataset([session], stride=nets.pose_stride_frames, with_gt=True)
+    stride = nets.pose_stride_frames
+    assert stride == card("pose")["training"]["stride_frames"]
+    every = [(0, i, i + stride) for i in range(len(session) - stride)]
+    return nets, StereoPairDataset([session], stride=stride, with_gt=True, pairs=every)
 
 
 def test_each_model_is_small_and_comes_from_the_run_its_card_names(held_out):
@@ -84,11 +90,6 @@ def test_held_out_figures_match_the_cards(held_out):
     assert rmse <= pose_card["rpe_rmse_mm"] + TRANSLATION_MARGIN_MM
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="issue 21 item 16: the shipped models were exported before the exporter stopped "
-    "writing machine paths; re-exporting them makes this pass (then drop this mark)",
-)
 def test_shipped_metadata_names_no_machine_paths():
     found = {net: machine_paths(model_metadata(MODELS / f"realtime_{net}.onnx")) for net in NETS}
     assert found == {net: [] for net in NETS}
