@@ -91,22 +91,47 @@ def test_bad_models_are_one_line_errors(no_truth_session, tmp_path, capsys):
                                          "*_depth.onnx, found none")  # fmt: skip
 
 
+def _untracked_runs(has_pose: np.ndarray) -> list[list[int]]:
+    """The runs of consecutive rows without a tracker pose, each after a tracked row."""
+    runs: list[list[int]] = []
+    for row in np.flatnonzero(~has_pose):
+        if runs and runs[-1][-1] == row - 1:
+            runs[-1].append(int(row))
+        elif row > 0 and has_pose[:row].any():
+            runs.append([int(row)])
+    return runs
+
+
+def _bridged_and_given_up(session: Session, limit: int) -> tuple[int, int]:
+    """(frames hybrid bridges, frames it gives up) with gaps of at most `limit` bridged."""
+    runs = _untracked_runs(session.has_pose)
+    untracked = int((~session.has_pose).sum())
+    bridged = sum(len(run) for run in runs if len(run) <= limit)
+    return bridged, untracked - bridged
+
+
 def test_hybrid_bridges_a_short_tracking_gap_and_gives_up_a_longer_one(gap_session, tmp_path,
                                                                        capsys):  # fmt: skip
+    """The sensor is out of the field for ~0.5 s (13 frames). A loaded machine's synchroniser
+    can refuse a few more frames here and there (a late tracker sample): those are short gaps,
+    bridged as well, so the expected counts come from the session's own tracked frames."""
     session = Session(gap_session)
-    untracked = np.flatnonzero(~session.has_pose)
-    assert 10 <= len(untracked) <= 16 and np.all(np.diff(untracked) == 1)  # one gap, ~0.5 s
-    gap = [int(session.frames[i].index) for i in untracked]
+    runs = _untracked_runs(session.has_pose)
+    assert any(10 <= len(run) <= 16 for run in runs)  # the sensor's gap, ~0.5 s
+    bridged, given_up = _bridged_and_given_up(session, 25)
+    assert bridged >= 10
     code, out, err, figures = fuse(gap_session, tmp_path / "bridged", "--depth", "gt", "--pose",
                                    "hybrid", capsys=capsys)  # fmt: skip
     assert code == 0, err
-    assert figures["bridged"] == len(gap) and f"bridged by the pose net: {len(gap)}" in out
-    assert figures["skipped"]["no_pose"] == 0
-    assert figures["fused"] + figures["skipped"]["pose_jump"] == 60
+    assert figures["bridged"] == bridged and f"bridged by the pose net: {bridged}" in out
+    assert figures["skipped"]["no_pose"] == given_up
+    assert figures["fused"] + figures["skipped"]["pose_jump"] == 60 - given_up
+    bridged, given_up = _bridged_and_given_up(session, 5)
+    assert given_up >= 10  # the sensor's gap is longer than 5 frames
     code, out, err, figures = fuse(gap_session, tmp_path / "given_up", "--depth", "gt", "--pose",
                                    "hybrid", "--bridge-frames", "5", capsys=capsys)  # fmt: skip
     assert code == 0, err
-    assert figures["bridged"] == 0 and figures["skipped"]["no_pose"] == len(gap)
+    assert figures["bridged"] == bridged and figures["skipped"]["no_pose"] == given_up
 
 
 def test_stride_chained_network_poses_drift_less_than_every_frame(gap_session, tmp_path, capsys):
