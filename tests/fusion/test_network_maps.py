@@ -117,7 +117,8 @@ def test_hybrid_bridges_a_short_tracking_gap_and_gives_up_a_longer_one(gap_sessi
     bridged as well, so the expected counts come from the session's own tracked frames."""
     session = Session(gap_session)
     runs = _untracked_runs(session.has_pose)
-    assert any(10 <= len(run) <= 16 for run in runs)  # the sensor's gap, ~0.5 s
+    # the sensor's gap, ~0.5 s (13 frames; a refusal beside it can lengthen its run)
+    assert 10 <= max(map(len, runs)) <= 25
     bridged, given_up = _bridged_and_given_up(session, 25)
     assert bridged >= 10
     code, out, err, figures = fuse(gap_session, tmp_path / "bridged", "--depth", "gt", "--pose",
