@@ -81,16 +81,18 @@ DEPTHS = tuple(DEPTH_SOURCES)
 @dataclass(frozen=True)
 class LiveConfig:
     """One run: the `pose` and `depth` sources (`inference.live.inference_stage`); `seconds`
-    of camera time (None: until the stream ends or `stop`); the fusion `volume` and chunk
-    `policy`; `stall_s`, how long a device may deliver nothing; `first_sample_timeout_s` for
-    the tracker's first sample; `fusion_queue` frames between inference and fusion; Open3D and
+    of camera time (None: until the stream ends or `stop`); the fusion `volume` (without the
+    image colour: every map a live run writes or streams is in class colours, and Open3D's
+    depth-only integrate costs ~30 % less, `inference.fusion.volume`) and chunk `policy`;
+    `stall_s`, how long a device may deliver nothing; `first_sample_timeout_s` for the
+    tracker's first sample; `fusion_queue` frames between inference and fusion; Open3D and
     OpenCV `threads`, and onnxruntime's `onnx_threads`; `status_every_s` between status
     lines; `partial_every_s` between partial maps for the outputs that want them."""
 
     pose: str = "tracker"
     depth: str = "network"
     seconds: float | None = None
-    volume: VolumeConfig = field(default_factory=VolumeConfig)
+    volume: VolumeConfig = field(default_factory=lambda: VolumeConfig(image_colour=False))
     policy: ChunkPolicy = field(default_factory=ChunkPolicy)
     stall_s: float = 2.0
     first_sample_timeout_s: float = 10.0
