@@ -76,7 +76,9 @@ def test_fuse_with_the_networks_maps_a_session_without_truth(no_truth_session, t
                                      "--chunk", "20", capsys=capsys)  # fmt: skip
         assert code == 0, err
         assert figures["fused"] + sum(figures["skipped"].values()) == 40
-        assert figures["fused"] > 0 and figures["bridged"] == 0  # no tracking gap here
+        # no sensor gap here; frames a loaded machine's synchroniser refused are bridged
+        bridged = _bridged_and_given_up(Session(no_truth_session), 25)[0] if pose == "hybrid" else 0
+        assert figures["fused"] > 0 and figures["bridged"] == bridged
     for option in ("--depth", "--pose"):
         code, out, err, _ = fuse(no_truth_session, tmp_path / f"gt{option}", option, "gt",
                                  capsys=capsys)  # fmt: skip
