@@ -96,11 +96,11 @@ class FrameStore:
         self.images: dict[tuple[int, int, str], np.ndarray] = {}
         pairs = pairs.subset(pairs.pairs)
         pairs.with_gt = truth
+        starts: set[tuple[int, int]] = set()  # frames read as a pair's t (every eye, hint, truth)
         for i, (k, a, b) in enumerate(tqdm(pairs.pairs, desc="frames", unit="pair", leave=False)):
-            if all(key in self.images for key in ((k, a, e) for e in eyes)) and (
-                (k, b, "left") in self.images
-            ):
+            if (k, a) in starts and (k, b, "left") in self.images:
                 continue
+            starts.add((k, a))
             sample = pairs[i]
             self.images[(k, a, "left")] = sample.left_t[..., ::-1].copy()
             self.images[(k, b, "left")] = sample.left_t1[..., ::-1].copy()
