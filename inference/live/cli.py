@@ -125,6 +125,7 @@ def run_live_command(args: argparse.Namespace) -> int:
     from inference.errors import InferenceError
     from inference.fusion.chunks import ChunkPolicy
     from inference.live.pipeline import LiveConfig
+    from inference.live.replay import REPLAY_FUSION_QUEUE
     from inference.live.run import DEFAULT_MODELS, live_outputs, run_live
 
     try:
@@ -149,7 +150,8 @@ def run_live_command(args: argparse.Namespace) -> int:
                     raise OptionError(f"--speed: {exc}") from exc
         config = LiveConfig(pose=args.pose, depth=args.depth,
                             seconds=None if args.sim else args.seconds,
-                            policy=ChunkPolicy(max_frames=args.chunk))  # fmt: skip
+                            policy=ChunkPolicy(max_frames=args.chunk),
+                            fusion_queue=REPLAY_FUSION_QUEUE if args.replay else 1)  # fmt: skip
         with live_outputs(args.igtl, args.viewer, force=args.force) as outputs:
             figures = run_live(args.out, config, sim=sim, seconds=args.seconds or 10.0,
                                rig_file=args.config, replay=args.replay, speed=replay_speed,

@@ -49,6 +49,11 @@ from inference.live.devices import SOURCE_QUEUE, Devices, load_checked_calibrati
 from inference.live.errors import LiveUsageError
 
 SYNC_SETTINGS = ("offset_ns", "max_wait_ns", "max_gap_ns")  # the manifest's settings.sync keys
+# A replay's frames between the networks and fusion (`LiveConfig.fusion_queue`; a live rig's 1).
+# Nobody waits on a replay's latency, and a chunk's close stalls fusion for 0.3-0.7 s here: with
+# 4 frames queued, an 8 s session at load ~1 fused 184 and 187 of 197 frames at the recorded
+# pace (177 and 185 with 1), at a p95 latency of 161-171 ms (125-188 with 1).
+REPLAY_FUSION_QUEUE = 4
 DEFAULT_MAX_WAIT_NS = 100_000_000  # `sync.synchronizer.Synchronizer`'s, for older manifests
 
 
