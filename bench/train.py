@@ -15,6 +15,12 @@ order) because the machine's speed drifts from hour to hour: ``channels_last`` (
 images in NHWC) and ``bf16`` (CPU autocast). ``load_avg`` before and after: read the figures
 with it.
 
+Measured (realtime profile, batch 8, 2 threads, load 0.4–1.6, two runs side by side):
+depth-pose 1.23 steps/s in fp32 (forward 494 ms — the nets and the losses' warps —, backward
+304, data 9, optimiser 8), 1.14–1.21 channels-last, 0.39 bf16; seg 2.5–2.7 fp32, 2.3–3.1
+channels-last, 0.53 bf16. This CPU has no fast bf16, and channels-last gains nothing for the
+depth-pose step: the training stays fp32, NCHW.
+
 Run: ``.venv/bin/python bench/train.py [--profiles realtime,paper] [--steps N] [--threads T]
 [--variants fp32,channels_last,bf16]``.
 """
