@@ -124,9 +124,10 @@ def run_live_command(args: argparse.Namespace) -> int:
     from hw.sim.errors import SimError
     from inference.errors import InferenceError
     from inference.fusion.chunks import ChunkPolicy
+    from inference.fusion.network import SHIPPED_MODELS
     from inference.live.pipeline import LiveConfig
     from inference.live.replay import REPLAY_FUSION_QUEUE
-    from inference.live.run import DEFAULT_MODELS, live_outputs, run_live
+    from inference.live.run import live_outputs, run_live
 
     try:
         sim = None
@@ -156,7 +157,7 @@ def run_live_command(args: argparse.Namespace) -> int:
             figures = run_live(args.out, config, sim=sim, seconds=args.seconds or 10.0,
                                rig_file=args.config, replay=args.replay, speed=replay_speed,
                                calibration_dir=args.calib,
-                               models=args.models or DEFAULT_MODELS, cache_root=args.cache,
+                               models=args.models or SHIPPED_MODELS, cache_root=args.cache,
                                force=args.force, outputs=outputs)  # fmt: skip
     except (InferenceError, CaptureError, NdiError, EndoscopeError, SimError, OptionError,
             cv2.error, OSError) as exc:  # fmt: skip

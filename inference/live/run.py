@@ -18,13 +18,11 @@ from pathlib import Path
 from typing import Any, TextIO
 
 from capture.calib_files import HANDEYE_YAML, STEREO_YAML, TIME_OFFSET_YAML
-from inference.fusion.network import NET_FILES
+from inference.fusion.network import NET_FILES, SHIPPED_MODELS
 from inference.fusion.run_record import CHUNK_PATTERNS, write_chunk
 from inference.live.errors import LiveOutputExistsError, LiveUsageError
 from inference.live.pipeline import LiveConfig, LivePipeline
 from inference.live.report import REPORT_FILES, finish_chunks, write_report
-
-DEFAULT_MODELS = Path(__file__).resolve().parents[2] / "models"
 
 # what a simulated run writes into OUT/calibration (`capture.calib_files.write_rig_truth`)
 CALIBRATION_FILES = (STEREO_YAML, HANDEYE_YAML, TIME_OFFSET_YAML)
@@ -34,7 +32,7 @@ COMPUTE_NICE = 5  # the pipeline's nice value: below the kernel's tty work (see 
 
 def run_live(out: str | Path, config: LiveConfig, *, sim: Any = None, seconds: float = 10.0,
              rig_file: Path | None = None, replay: Path | None = None, speed: float = 1.0,
-             calibration_dir: Path | None = None, models: Path = DEFAULT_MODELS,
+             calibration_dir: Path | None = None, models: Path = SHIPPED_MODELS,
              cache_root: Path | None = None, force: bool = False,
              status: TextIO | None = sys.stderr, progress: TextIO | None = sys.stderr,
              syscalls: Any = None, start_margin_s: float | None = None,

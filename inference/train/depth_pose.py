@@ -273,15 +273,13 @@ def train_depth_pose(
         raise InferenceUsageError(
             f"--self-supervised-sessions {unknown} are not among the --data sessions {names}"
         )
-    posed = [str(s) for s in sessions if Path(s).name not in unposed]
-    opened = {s.path.name: s for s in sessions_for_training(posed, need_poses=True,
-                                                            need_labels=False)}  # fmt: skip
-    others = [str(s) for s in sessions if Path(s).name in unposed]
-    opened |= {s.path.name: s for s in sessions_for_training(others, need_poses=False,
-                                                             need_labels=False)}  # fmt: skip
-    opened_list = [opened[n] for n in names]
+    opened = [  # self-supervised sessions need no tracker poses
+        sessions_for_training([str(s)], need_poses=Path(s).name not in unposed,
+                              need_labels=False)[0]
+        for s in sessions
+    ]  # fmt: skip
     train_pairs, val_pairs = split_pairs(
-        opened_list,
+        opened,
         config.val_sessions,
         stride=config.stride,
         block_s=config.val_block_s,
@@ -321,7 +319,7 @@ def train_depth_pose(
         val,
         config=config,
         kind=KIND,
-        sessions=opened_list,
+        sessions=opened,
         out=out,
         dist=dist,
         resume=resume,
