@@ -218,7 +218,9 @@ def plot_loss_curves(
         ax.set_xlabel("epoch")
         ax.set_ylabel(f"{key} ({unit})" if unit else key)
         ax.grid(alpha=0.3)
-        ax.legend(loc="best", fontsize=8)
+    # one legend for the figure: a legend per panel placed "best" was half the drawing time
+    handles, labels = fig.axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="upper right", fontsize=9, ncols=len(labels))
     fig.suptitle(title)
     return _save(fig, path, dpi)
 

@@ -10,7 +10,7 @@ grid frame j always shows the trajectory at ``j·period`` (`hw.sim.rig`). The ca
 on at the grid frame `start_margin_s` after power-up, so the cache holds exactly the frames of
 the run. The Aurora powers up only when the run is ready to connect to it (`Devices.power_up`,
 after the models and Open3D are warmed up): the margin then covers the driver's start alone
-(about a second; the run waits for that frame), not a loaded machine's warm-up too. Both
+(a third of a second; the run waits for that frame), not a loaded machine's warm-up too. Both
 simulated devices run in real time: the Aurora in its own process (as a real device runs its
 own firmware), raised in priority where allowed, the camera reading its frames from the cache
 at 25 fps.
@@ -32,7 +32,11 @@ from hw.endoscope.source import StereoFrame, StereoSource
 from hw.ndi.driver_process import TrackerProcess, raise_priority
 from inference.live.errors import LiveUsageError
 
-START_MARGIN_S = 3.0  # the camera's first exposure after the tracker's power-up, s
+# The camera's first exposure after the tracker's power-up, s: it covers the driver's child
+# process start, the connect flow, TSTART and the first sample (0.33 s measured, idle and with
+# three busy processes on the 2 cores beside it; the Aurora's own interpreter start comes before
+# its power-up); each live run waits out the rest.
+START_MARGIN_S = 1.5
 CAMERA_BUFFERS = 4  # as `hw.endoscope.v4l2`: a frame may be read up to 4 periods late
 # The camera source's queue: frames wait there only while the synchroniser's thread is starved
 # (a busy machine); the skip point, after the synchroniser, keeps the latency bounded.

@@ -18,7 +18,7 @@ from inference.live.arrivals import MAX_FRAMES
 from inference.live.inference_stage import InferenceStage
 from inference.live.pipeline import LiveConfig
 from inference.live.run import load_models, run_live
-from tests.live.conftest import SIM
+from tests.live.conftest import LONGEST_S, SIM
 from tests.live.support import (
     SlowNets,
     SlowObserver,
@@ -56,7 +56,9 @@ def test_an_inference_failure_still_writes_the_last_chunk(live_cache, tmp_path, 
     monkeypatch.setattr(InferenceStage, "infer", failing)
     slow_finish(monkeypatch, 0.2)
     out = tmp_path / "run"
-    figures = run_live(out, LiveConfig(pose="gt", depth="gt"), sim=SIM, seconds=1.0,
+    # the whole cache: the failure ends the run, however few frames a second a busy machine
+    # takes through
+    figures = run_live(out, LiveConfig(pose="gt", depth="gt"), sim=SIM, seconds=LONGEST_S,
                        cache_root=live_cache, status=None, progress=None)  # fmt: skip
     assert figures["state"] == "failed"
     assert figures["error"] == "RuntimeError: injected at the 6th frame"
@@ -92,7 +94,8 @@ def test_a_fusion_failure_counts_the_frames_it_let_go_and_closes_the_last_chunk(
     point; they are counted (``failed_fusion``, ``failed_inference``), the frames fused before
     make the last chunk, and the report is written."""
     out = tmp_path / "run"
-    figures = run_live(out, LiveConfig(pose="gt", depth="gt"), sim=SIM, seconds=1.0,
+    # the whole cache: the failure ends the run
+    figures = run_live(out, LiveConfig(pose="gt", depth="gt"), sim=SIM, seconds=LONGEST_S,
                        cache_root=live_cache, status=None, progress=None,
                        outputs=(FailingObserver(0.1, at=7),))  # fmt: skip
     assert figures["state"] == "failed"
@@ -120,8 +123,9 @@ def test_a_chunk_that_cannot_be_read_back_fails_the_run_and_the_report_is_writte
 
     monkeypatch.setattr("inference.live.run.write_chunk", damaging)
     out = tmp_path / "run"
-    config = LiveConfig(pose="gt", depth="gt", policy=ChunkPolicy(max_frames=10))
-    figures = run_live(out, config, sim=SIM, seconds=1.0, cache_root=live_cache, status=None,
+    # chunks of 4 frames: two chunks need 5 of the ~37 frames fused, on a busy machine too
+    config = LiveConfig(pose="gt", depth="gt", policy=ChunkPolicy(max_frames=4))
+    figures = run_live(out, config, sim=SIM, seconds=1.5, cache_root=live_cache, status=None,
                        progress=None)  # fmt: skip
     assert figures["state"] == "failed"
     assert figures["error"].startswith("chunk 0: ") and "chunk_000_mesh.ply" in figures["error"]
@@ -145,7 +149,7 @@ def test_the_camera_drops_are_those_of_the_frames_the_run_read(tmp_path, monkeyp
     slow_finish(monkeypatch, 2.0)
     camera = FakeCamera("/dev/video0", formats=(FakeFormat("MJPG", ((768, 384),), (25,)),),
                         frame_source=sbs_frame)  # fmt: skip
-    figures = real_rig_run(tmp_path, camera, config=LiveConfig(seconds=1.0, stall_s=1.0))
+    figures = real_rig_run(tmp_path, camera, config=LiveConfig(seconds=1.0, stall_s=3.0))
     assert figures["state"] == "complete", figures["error"]
     cam, dropped = figures["camera"], figures["dropped"]
     received = figures["frames"]["frames_received"]

@@ -40,8 +40,8 @@ def frame_and_prediction(k: int, size: int = SIZE) -> tuple[RectifiedFrame, Pred
 
 
 def mesh(seed: int, vertices: int = 500) -> LabelledGeometry:
-    rng = np.random.default_rng(1000 + seed)
     """A random labelled mesh of `vertices` vertices (world mm) and twice as many triangles."""
+    rng = np.random.default_rng(1000 + seed)
     return LabelledGeometry(
         rng.uniform(-30, 30, (vertices, 3)).astype(np.float32),
         rng.integers(0, 5, vertices, np.uint8),

@@ -58,7 +58,12 @@ def receive(client: pyigtl.OpenIGTLinkClient, device: str, t_ns: int | None = No
     """The next message of `device` (the one stamped `t_ns`, when given)."""
     while True:
         message = client.wait_for_message(device, timeout=WAIT_S)
-        assert message is not None, f"no {device} message"
+        if message is None:  # say what did arrive: a lost connection, or a stream out of step
+            with client.lock_incoming_messages:
+                arrived = sorted(client.incoming_messages)
+            pytest.fail(f"no {device} message in {WAIT_S} s; the client is "
+                        f"{'' if client.is_connected() else 'not '}connected and holds "
+                        f"{arrived or 'nothing'} not yet read")  # fmt: skip
         if t_ns is None or stamped(message, t_ns):
             return message
 
