@@ -5,6 +5,12 @@ the real rig — an Aurora and V4L2 cameras as `capture.rig_config` describes th
 simulated rig brings Open3D, which a real recording never loads); both run the one loop,
 `record_loop`.
 
+The tracker's driver runs in its own process (`hw.ndi.driver_process.TrackerProcess`), as in
+a live run: in this one, its serial reader shares the GIL with the image encoding (and the
+simulated rig's renderer), and a starved reader polls the Aurora late (a 2 s simulated
+recording beside three busy processes got 408 and 432 of its ~468 samples with the driver
+in-process, 469 and 468 from its own process).
+
 Two forwarder threads (one per device) put arrivals on one queue in arrival order; this thread
 feeds the synchroniser (pure logic, not thread-safe) and the recorder. The camera's ground truth
 (depth, labels, and the true camera pose at the frame's exposure) is fetched as each frame
@@ -52,8 +58,8 @@ from capture.session_errors import RecordingStopped, SessionFormatError
 from hw.endoscope.source import StereoFrame, StereoSource
 from hw.endoscope.syscalls import Syscalls
 from hw.endoscope.v4l2 import V4L2StereoSource
+from hw.ndi.driver_process import TrackerProcess
 from hw.ndi.errors import NdiTimeoutError, NdiUsageError
-from hw.ndi.tracker import Tracker
 from sync.synchronizer import Synchronizer
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
@@ -118,7 +124,7 @@ def record_devices(
         handle=rig.tracker.handle, offset_ns=offset_ns, max_wait_ns=rig.sync.max_wait_ns,
         camera_period_ns=camera_period_ns, buffer_capacity=1024,
     )  # fmt: skip
-    tracker = Tracker(rig.tracker.port, rig.tracker.driver_config())
+    tracker = TrackerProcess(rig.tracker.port, rig.tracker.driver_config())
     devices = rig.camera.devices
     source = V4L2StereoSource(
         devices[0], devices[1] if len(devices) == 2 else None,
@@ -162,7 +168,7 @@ def record_devices(
 
 
 def record_loop(
-    tracker: Tracker,
+    tracker: TrackerProcess,
     synchronizer: Synchronizer,
     recorder: SessionRecorder,
     *,

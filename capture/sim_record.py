@@ -30,7 +30,7 @@ from capture.rig_record import StopSignals, record_loop
 from capture.session import GroundTruth, RecorderConfig, SessionRecorder, format_status
 from capture.session_errors import SessionFormatError
 from hw.endoscope.source import StereoFrame, StereoSource
-from hw.ndi.tracker import Tracker
+from hw.ndi.driver_process import TrackerProcess
 from hw.sim.rig import MOTIONS, RigConfig, SimulatedRig
 from sync.synchronizer import Synchronizer
 
@@ -129,9 +129,10 @@ def record_simulated(
     with recorder:  # opened first: `out` is checked and created before the rig powers up
         with rig.open(camera=False):
             stopped = record_loop(
-                Tracker(rig.tracker_path), synchronizer, recorder, start_camera=rig.start_camera,
-                truth=_sim_truth if truth else None, stop=stop, status=status,
-                status_every_s=status_every_s, first_sample_timeout_s=first_sample_timeout_s,
+                TrackerProcess(rig.tracker_path), synchronizer, recorder,
+                start_camera=rig.start_camera, truth=_sim_truth if truth else None, stop=stop,
+                status=status, status_every_s=status_every_s,
+                first_sample_timeout_s=first_sample_timeout_s,
                 tracker_name="the simulated tracker",
             )  # fmt: skip
         manifest = recorder.close(stopped_by=stopped)
