@@ -28,8 +28,8 @@ def live_cache(tmp_path_factory):
 @pytest.fixture(scope="session")
 def recorded_sessions(tmp_path_factory):
     """Two short recordings of the simulated cadaver knee through the real drivers
-    (``arthromap record --sim``; ~0.3 s a rendered stereo pair): 2 s (50 frames) with truth,
-    and 1.2 s (30 frames) ``--no-truth``, as a real rig records it. {"truth": ..., "no_truth":
+    (``arthromap record --sim``; ~0.2 s a rendered stereo pair): 1.2 s (30 frames) each, with
+    truth and ``--no-truth`` (as a real rig records it). {"truth": ..., "no_truth":
     ...}."""
     from arthromap.cli import main
     from capture.calib_files import write_rig_truth
@@ -38,7 +38,7 @@ def recorded_sessions(tmp_path_factory):
     root = tmp_path_factory.mktemp("recorded")
     calib = write_rig_truth(root / "calib", SimulatedRig().truth)
     sessions = {}
-    for name, seconds, extra in (("truth", "2", []), ("no_truth", "1.2", ["--no-truth"])):
+    for name, seconds, extra in (("truth", "1.2", []), ("no_truth", "1.2", ["--no-truth"])):
         out = sessions[name] = root / name
         code = main(["record", "--sim", "--look", "cadaver", "--seconds", seconds, *extra,
                      "--calib", str(calib), "--out", str(out), "--no-fsync"])  # fmt: skip

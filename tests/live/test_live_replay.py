@@ -46,7 +46,7 @@ def test_a_replay_gives_each_frame_the_pose_the_recording_gave_it(recorded_sessi
     assert figures["state"] == "complete", figures["error"]
     accounting_holds(figures)
     frames = layout.read_frames_csv(session)
-    assert figures["frames"]["frames_received"] == len(frames) == 50
+    assert figures["frames"]["frames_received"] == len(frames) == 30
     assert figures["camera"]["delivered"] == len(frames)
     assert figures["summary"]["input_fps"] == pytest.approx(25.0, rel=0.01)  # the recorded pace
     T_cam_rect = RemapRectifier(load_calibration(session / "calibration")).T_cam_rect
