@@ -31,14 +31,15 @@ demo: $(STAMP)
 	$(VENV)/bin/arthromap live --sim --seconds 10 --out build/demo --force
 
 # pytest-xdist workers, the tests grouped so that costly fixtures are built once
-# (tests/conftest.py). The whole suite keeps both cores busy with two workers (a third gained
-# little, 306 s against 319 s, and loads the real-time tests); the fast tests wait on the 40 Hz
-# tracker and the real-time camera for a third of their time, so they take a third worker
-# (121 s -> 102 s, side by side).
+# (tests/conftest.py). Three workers on the two cores: the tests wait on the 40 Hz tracker, the
+# real-time camera and their child processes for about a third of their time (two workers used
+# 70 % of both cores), and the real-time tests are written to hold on a loaded machine. The
+# whole suite, side by side on one afternoon: 291 s with two workers, 257 s with three; the
+# fast tests 121 s -> 102 s.
 PYTEST = $(PY) -m pytest -q -n $(1) --dist loadgroup
 
 test: $(STAMP)
-	$(call PYTEST,2)
+	$(call PYTEST,3)
 
 test-fast: $(STAMP)
 	$(call PYTEST,3) -m "not slow"
