@@ -142,6 +142,15 @@ class StereoSource:
             self._thread.join(_JOIN_TIMEOUT_S)
         self._close()
 
+    def stop_capture(self) -> None:
+        """Capture no more frames, from now: the frames already queued stay readable, then
+        `read` says end of stream, and the counts (`stats`) stop at what was captured until
+        now (frames the device drops later are not this source's to count). `close()` still
+        releases the device. Idempotent; nothing to do before `open()`."""
+        self._stop.set()
+        if self._thread is not None:
+            self._wake_capture()
+
     @property
     def is_open(self) -> bool:
         return self._state == "open"
@@ -220,7 +229,7 @@ class StereoSource:
         try:
             while not self._stop.is_set():
                 frame = self._capture(self._stop)
-                if frame is None:
+                if frame is None or self._stop.is_set():  # one in flight at the stop: not kept
                     break
                 self._push(frame)
         except BaseException as exc:  # surfaced to the consumer by read()

@@ -264,6 +264,8 @@ class LivePipeline:
             except Exception as exc:  # a device failed: what it delivered is still fused
                 self.control.fail(exc)
             self.control.stop()
+            if camera is not None:  # its counts end where the run stopped reading
+                camera.stop_capture()
             # the devices first: their drops are those of what the run read
             for reader in readers:
                 reader.join(5)

@@ -112,6 +112,19 @@ def test_a_short_session_records_every_frame_and_passes_the_check(recorded):
     assert report.ok, report.problems
 
 
+def test_the_driver_polls_every_frame_of_the_aurora(recorded):
+    """The driver runs in its own process: its reader is never starved by the recorder's
+    threads (the renderer, the image encoding), so it reads nearly every 40 Hz frame of the
+    sensor's. In the recorder's process it lost 1-6 frames of ~270 on an idle machine, 10-14 of
+    ~440 (3 %) beside three busy processes; from its own, 0-2 of ~700 at load 7-8, 0 idle. The
+    bound is a loaded machine's, above both: it catches a reader starved for good."""
+    path, _, rig = recorded
+    log = layout.read_tracker_csv(path)
+    frames = np.sort(log.frame[log.handle == rig.sensor_handle])
+    lost = int(frames[-1] - frames[0] + 1 - len(frames))
+    assert len(frames) >= 100 and lost <= 0.04 * len(frames), (lost, len(frames))
+
+
 def test_the_reader_gives_back_the_true_camera_poses(recorded):
     path, _, rig = recorded
     session = Session(path)

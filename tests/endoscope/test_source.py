@@ -64,6 +64,41 @@ def test_slow_consumer_loses_the_oldest_frames_and_they_are_counted():
     assert (stats.delivered, stats.dropped_by_consumer, stats.dropped_by_device) == (4, 16, 0)
 
 
+class GatedSource(ScriptedSource):
+    """A ScriptedSource whose device delivers its next frame only when the test opens the gate
+    (and, as the contract asks, gives up at once when told to stop)."""
+
+    def __init__(self, sequences, **kwargs):
+        super().__init__(sequences, **kwargs)
+        self.gate = threading.Semaphore(0)
+
+    def _capture(self, stop):
+        while not self.gate.acquire(timeout=0.01):
+            if stop.is_set():
+                return None
+        return super()._capture(stop)
+
+
+def test_stop_capture_keeps_the_queued_frames_and_counts_nothing_after():
+    """What a live run does when it stops reading: the device still runs (it would go on
+    losing frames), but the source captures and counts no more; what it queued is read out,
+    then the stream ends."""
+    with GatedSource([0, 1, 2, 9, 10], queue_size=8) as source:
+        for _ in range(3):
+            source.gate.release()
+        while source.stats.queued < 3:
+            time.sleep(0.01)
+        source.stop_capture()
+        for _ in range(2):  # frame 9 comes after a gap of 6: counted, were the source capturing
+            source.gate.release()
+        assert source.wait_finished(5)
+        frames = list(source)
+        stats = source.stats
+        assert source.is_open  # stopped, not closed: close() releases the device
+    assert [f.sequence for f in frames] == [0, 1, 2]
+    assert (stats.delivered, stats.dropped_by_device, stats.queued) == (3, 0, 0)
+
+
 def test_device_gaps_and_queue_drops_add_up_in_dropped_before():
     sequences = [0, 1, 2, 5, 6, 9, 10, 11, 15, 16, 17, 18, 30, 31]
     with ScriptedSource(sequences, queue_size=3) as source:

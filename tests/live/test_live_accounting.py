@@ -141,11 +141,12 @@ def test_a_chunk_that_cannot_be_read_back_fails_the_run_and_the_report_is_writte
 @pytest.mark.slow
 def test_the_camera_drops_are_those_of_the_frames_the_run_read(tmp_path, monkeypatch):
     """Issue 21, item 2: a 25 fps camera with a 16-frame source queue, a run of 1 s, and 2 s of
-    closing (a slow last chunk): the camera is closed when the run stops reading (once its
-    reader's 0.2 s read time-out has passed), so the drops it counts are the frames missing
-    among those the run read, plus at most those of the ~5 frames it captured in that time-out
-    (a busy machine's fake kernel drops frames too) — not the ~34 frames its queue would drop
-    while the stages finished (45 before the fix)."""
+    closing (a slow last chunk): the camera stops capturing when the run stops
+    (`StereoSource.stop_capture`), so the drops it counts are the frames missing among those
+    the run read, plus those before the few frames it captured and the run did not read (a busy
+    machine's fake kernel drops frames too) — not the ~34 frames its queue would drop while the
+    stages finished (45 before the fix; 8 more than the run read saw at load 8, when the camera
+    was closed only once its reader's 0.2 s read time-out had passed)."""
     slow_finish(monkeypatch, 2.0)
     camera = FakeCamera("/dev/video0", formats=(FakeFormat("MJPG", ((768, 384),), (25,)),),
                         frame_source=sbs_frame)  # fmt: skip
