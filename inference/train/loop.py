@@ -311,10 +311,11 @@ def precise_batch_norm(objective: nn.Module, train: Dataset, settings: LoopSetti
         return
     n = min(len(train), batches * settings.batch_size * dist.world_size)
     spread = torch.linspace(0, len(train) - 1, n).round().long().tolist()
-    # in a random order, as training draws them (a batch of neighbouring frames has too little
-    # variance: the validation mIoU of one run fell from 0.76 to 0.54 with such batches, 0.80
-    # drawn at random), the same every epoch (the seed's)
-    loader, _ = _loader(Subset(train, spread), settings, dist, True, collate)
+    # drawn in random order, as in training: a batch of neighbouring frames has too little
+    # variance (the validation mIoU of one run fell from 0.76 to 0.54 with such batches; 0.80
+    # drawn at random)
+    loader, sampler = _loader(Subset(train, spread), settings, dist, True, collate)
+    sampler.set_epoch(epoch)
     momenta = [m.momentum for m in layers]
     for m in layers:
         m.reset_running_stats()
