@@ -300,22 +300,17 @@ def precise_batch_norm(objective: nn.Module, train: Dataset, settings: LoopSetti
                        dist: Distributed, epoch: int, collate: Callable | None, *,
                        batches: int) -> None:  # fmt: skip
     """Re-estimate the running mean and variance of every BatchNorm layer of `objective` as the
-    plain average over `batches` batches of samples spread evenly over the training split, in
-    random order, at the epoch's final weights. A layer's own running statistics are an
-    exponential average over its last ~10 batches, taken at the weights of those steps:
-    validation and the checkpoint swing with them (a segmentation run's validation mIoU moved
-    0.67-0.85 between epochs at a learning rate near 0; re-estimated, it stayed at 0.80).
-    Train-mode forward passes without gradients; the weights are untouched."""
+    plain average over `batches` batches spread evenly over the training split, at the epoch's
+    final weights. A layer's own running statistics are an exponential average over its last
+    ~10 batches, taken at the weights of those steps: validation and the checkpoint swing with
+    them (a segmentation run's validation mIoU moved 0.67-0.85 between epochs at a learning
+    rate near 0). Train-mode forward passes without gradients; the weights are untouched."""
     layers = [m for m in objective.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
     if not layers or batches < 1:
         return
     n = min(len(train), batches * settings.batch_size * dist.world_size)
     spread = torch.linspace(0, len(train) - 1, n).round().long().tolist()
-    # drawn in random order, as in training: a batch of neighbouring frames has too little
-    # variance (the validation mIoU of one run fell from 0.76 to 0.54 with such batches; 0.80
-    # drawn at random)
-    loader, sampler = _loader(Subset(train, spread), settings, dist, True, collate)
-    sampler.set_epoch(epoch)
+    loader, _ = _loader(Subset(train, spread), settings, dist, False, collate)
     momenta = [m.momentum for m in layers]
     for m in layers:
         m.reset_running_stats()
