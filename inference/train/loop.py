@@ -10,11 +10,6 @@ DistributedDataParallel. Data order depends only on ``(seed, epoch)`` and every 
 step on ``(seed, epoch, sample index)``, so a run resumed from a checkpoint takes the same steps
 as one that never stopped.
 
-BatchNorm: after each epoch's steps, every BatchNorm layer's running statistics are
-re-estimated over batches spread over the training split at the epoch's final weights
-(`precise_batch_norm`), so that validation and the checkpoints see the model as it is, not an
-average of its last few batches.
-
 Devices: the nets and each batch go to `Distributed.device` (a CUDA GPU with ``--device auto``
 when torch sees one); on CUDA the step runs under autocast, bf16 where the GPU has it, else
 fp16 with a gradient scaler, and batches come from pinned memory.
@@ -38,7 +33,7 @@ from typing import Any, Protocol, TextIO
 
 import torch
 from torch import nn
-from torch.utils.data import DataLoader, Dataset, DistributedSampler, Subset
+from torch.utils.data import DataLoader, Dataset, DistributedSampler
 
 from inference.errors import InferenceUsageError, TrainingDivergedError
 from inference.train import checkpoint as ckpt
@@ -47,9 +42,6 @@ from inference.train.run import BEST, CHECKPOINT, write_history
 
 MAX_NONFINITE_SHARE = 0.1
 MIN_NONFINITE_STEPS = 5
-# Batches spread over the training split that re-estimate BatchNorm's statistics after each
-# epoch (`precise_batch_norm`; an epoch of fewer steps takes as many as it had)
-BN_BATCHES = 16
 
 
 class Objective(Protocol):
@@ -245,9 +237,6 @@ def run_loop(
             )
         if not settings.schedule_per_step:
             scheduler.step()
-        precise_batch_norm(
-            objective, train, settings, dist, epoch, collate, batches=min(total, BN_BATCHES)
-        )
         train_stats = dist.all_mean(_sums(rows), settings.logged)
         if finish is not None:
             train_stats = finish(train_stats)
@@ -294,35 +283,6 @@ def run_loop(
             )
         dist.barrier()
     return history
-
-
-def precise_batch_norm(objective: nn.Module, train: Dataset, settings: LoopSettings,
-                       dist: Distributed, epoch: int, collate: Callable | None, *,
-                       batches: int) -> None:  # fmt: skip
-    """Re-estimate the running mean and variance of every BatchNorm layer of `objective` as the
-    plain average over `batches` batches spread evenly over the training split, at the epoch's
-    final weights. A layer's own running statistics are an exponential average over its last
-    ~10 batches, taken at the weights of those steps: validation and the checkpoint swing with
-    them (a segmentation run's validation mIoU moved 0.67-0.85 between epochs at a learning
-    rate near 0). Train-mode forward passes without gradients; the weights are untouched."""
-    layers = [m for m in objective.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
-    if not layers or batches < 1:
-        return
-    n = min(len(train), batches * settings.batch_size * dist.world_size)
-    spread = torch.linspace(0, len(train) - 1, n).round().long().tolist()
-    loader, _ = _loader(Subset(train, spread), settings, dist, False, collate)
-    momenta = [m.momentum for m in layers]
-    for m in layers:
-        m.reset_running_stats()
-        m.momentum = None  # a cumulative average
-    objective.train()
-    try:
-        with torch.no_grad():
-            for batch in loader:
-                objective(_to(batch, dist.device), epoch)
-    finally:
-        for m, momentum in zip(layers, momenta, strict=True):
-            m.momentum = momentum
 
 
 def start_run(

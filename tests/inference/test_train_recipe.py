@@ -299,18 +299,3 @@ def test_fine_tuning_on_unlabelled_target_video_starts_from_a_checkpoint(
     bad[bad.index(cadaver.name, bad.index("--self-supervised-sessions"))] = "nowhere"
     assert main(bad) == 2
     assert "--self-supervised-sessions ['nowhere'] are not among" in capsys.readouterr().err
-
-
-def test_batch_norm_statistics_are_those_of_the_epochs_final_weights(cadaver_sessions, tmp_path):
-    """After each epoch BatchNorm's statistics are re-estimated at its final weights
-    (`inference.train.loop.precise_batch_norm`): with weights that hardly move (a learning rate
-    of 1e-9, no momentum), two epochs validate alike. The layers' own exponential averages
-    moved with every training batch, and validation with them."""
-    out = tmp_path / "seg"
-    args = ["train", "seg", "--data", *map(str, cadaver_sessions), "--out", str(out),
-            "--val-sessions", "c1", "--epochs", "2", "--batch-size", "2", "--max-steps", "3",
-            "--lr", "1e-9", "--momentum", "0"]  # fmt: skip
-    assert main(args) == 0
-    first, second = (epoch["val"] for epoch in json.loads((out / "history.json").read_text()))
-    assert second["ce"] == pytest.approx(first["ce"], rel=1e-5)
-    assert second["accuracy"] == pytest.approx(first["accuracy"], abs=1e-6)
