@@ -19,6 +19,7 @@ delivered its first sample (see `capture.rig_record`).
 
 from __future__ import annotations
 
+import contextlib
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -126,10 +127,16 @@ def record_simulated(
                            "max_gap_ns": synchronizer.max_gap_ns}},
         planned_frames=rig_config.n_frames,
     )  # fmt: skip
-    with recorder:  # opened first: `out` is checked and created before the rig powers up
+    # the driver's process starts before the rig's time zero: the camera's first frame is then
+    # as early in the motion as with a driver in this process (the motion's timed events, a
+    # sensor out of the field say, stay in the recording)
+    tracker = TrackerProcess("the simulated Aurora's pty")
+    with recorder, contextlib.closing(tracker):  # `out` is checked and created first
+        tracker.spawn()
         with rig.open(camera=False):
+            tracker.port = rig.tracker_path
             stopped = record_loop(
-                TrackerProcess(rig.tracker_path), synchronizer, recorder,
+                tracker, synchronizer, recorder,
                 start_camera=rig.start_camera, truth=_sim_truth if truth else None, stop=stop,
                 status=status, status_every_s=status_every_s,
                 first_sample_timeout_s=first_sample_timeout_s,

@@ -174,11 +174,22 @@ class TrackerProcess:
     def pid(self) -> int | None:
         return None if self._process is None else self._process.pid
 
+    def spawn(self) -> None:
+        """Start the child now (a fresh interpreter importing the driver: a third of a second
+        idle, seconds on a loaded machine), so that `connect()` later runs the device's flow
+        alone: a simulated Aurora powered up after this sees its driver connect at once.
+        `port` may be set until `connect()`. Idempotent; `close()` ends an unconnected child."""
+        if self._process is None:
+            self._process, self._conn = spawn_child("hw.ndi.driver_process")
+            self.state = "spawned"
+
     def connect(self) -> None:
-        """Start the child and connect the device (the whole `Tracker.connect` flow)."""
-        if self._process is not None:
+        """Start the child (unless `spawn` did) and connect the device (the whole
+        `Tracker.connect` flow)."""
+        if self.state not in ("closed", "spawned"):
             raise NdiUsageError(f"{self.port}: the tracker process is already started")
-        self._process, self._conn = spawn_child("hw.ndi.driver_process")
+        self.spawn()
+        assert self._conn is not None
         try:
             self._conn.send((self.port, self.config))
             message = self._receive(CONNECT_TIMEOUT_S, "connect")
@@ -216,6 +227,11 @@ class TrackerProcess:
             return
         process, conn = self._process, self._conn
         assert conn is not None
+        if self.state == "spawned":  # it waits for its port: end-of-file ends it
+            conn.close()
+            reap(process, CLOSE_TIMEOUT_S)
+            self._process, self.state = None, "closed"
+            return
         with contextlib.suppress(OSError):
             self._send(("close",))
         if self._receiver is not None:

@@ -54,6 +54,27 @@ def test_samples_arrive_in_order_with_every_frame_and_the_child_ends(make_sim):
     assert sim.model.baud == 9600  # closed in order: COMM back to 9600 before the child ended
 
 
+def test_a_child_spawned_ahead_connects_to_the_port_named_later_or_ends_unconnected(make_sim):
+    """`spawn()` starts the driver's interpreter before the device is there (a recording
+    spawns it before the simulated Aurora powers up); `connect()` then runs the device's flow
+    alone, and a child never connected ends on `close()`."""
+    sim = make_sim(tools=1)
+    tracker = TrackerProcess("not yet known")
+    tracker.spawn()
+    pid = tracker.pid
+    assert tracker.state == "spawned" and _alive(pid)
+    tracker.port = sim.path
+    with tracker:
+        assert tracker.pid == pid and [tool.handle for tool in tracker.tools] == [0x0A]
+        assert tracker.get(timeout=2.0) is not None
+    assert tracker.state == "closed" and not _alive(pid)
+    unconnected = TrackerProcess("never named")
+    unconnected.spawn()
+    pid = unconnected.pid
+    unconnected.close()
+    assert unconnected.state == "closed" and unconnected.pid is None and not _alive(pid)
+
+
 def test_a_port_that_is_not_there_fails_connect_naming_it(tmp_path):
     port = str(tmp_path / "no-such-tty")
     tracker = TrackerProcess(port, TrackerConfig(reconnect_timeout_s=1.0))
