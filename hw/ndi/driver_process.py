@@ -13,7 +13,8 @@ the parent the surface of a `Tracker` the recording and live loops use: `connect
 `get`, `close`, `tools`, `stats`.
 
 Wire: a socket pair wrapped in a `multiprocessing.connection.Connection`. The parent sends
-``("start",)`` and ``("close",)``; the child sends ``("connected", tools, firmware, priority)``
+the port and the `TrackerConfig` first (at `connect`; `spawn` may start the child earlier, to
+wait for them), then ``("start",)`` and ``("close",)``; the child sends ``("connected", tools, firmware, priority)``
 once the device is configured, batches ``("samples", [ToolSample...], stats)`` as samples
 arrive (at most every `BATCH_S`), ``("error", kind, message)`` when the driver gives up, and
 ``("closed", stats)`` at the end. A receiver thread in the parent puts the samples on a local
