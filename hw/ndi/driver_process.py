@@ -14,12 +14,12 @@ the parent the surface of a `Tracker` the recording and live loops use: `connect
 
 Wire: a socket pair wrapped in a `multiprocessing.connection.Connection`. The parent sends
 the port and the `TrackerConfig` first (at `connect`; `spawn` may start the child earlier, to
-wait for them), then ``("start",)`` and ``("close",)``; the child sends ``("connected", tools, firmware, priority)``
-once the device is configured, batches ``("samples", [ToolSample...], stats)`` as samples
-arrive (at most every `BATCH_S`), ``("error", kind, message)`` when the driver gives up, and
-``("closed", stats)`` at the end. A receiver thread in the parent puts the samples on a local
-queue in arrival order; `ToolSample.t_ns` is the child's `time.monotonic_ns()` at receipt,
-which is the same system-wide clock as the parent's.
+wait for them), then ``("start",)`` and ``("close",)``; the child sends ``("connected", tools,
+firmware, priority)`` once the device is configured, batches ``("samples", [ToolSample...],
+stats)`` as samples arrive (at most every `BATCH_S`), ``("error", kind, message)`` when the
+driver gives up, and ``("closed", stats)`` at the end. A receiver thread in the parent puts
+the samples on a local queue in arrival order; `ToolSample.t_ns` is the child's
+`time.monotonic_ns()` at receipt, which is the same system-wide clock as the parent's.
 
 No orphans: the child closes the device and exits when the socket reaches end-of-file (the
 parent died, even by SIGKILL); it runs in its own session and ignores SIGINT, so that Ctrl-C
