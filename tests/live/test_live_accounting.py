@@ -140,7 +140,7 @@ def test_a_chunk_that_cannot_be_read_back_fails_the_run_and_the_report_is_writte
 
 @pytest.mark.slow
 def test_the_camera_drops_are_those_of_the_frames_the_run_read(tmp_path, monkeypatch):
-    """Issue 21, item 2: a 25 fps camera with a 16-frame source queue, a run of 1 s, and 2 s of
+    """Issue 21, item 2: a 25 fps camera with a 16-frame source queue, a run of 2 s, and 2 s of
     closing (a slow last chunk): the camera stops capturing when the run stops
     (`StereoSource.stop_capture`), so the drops it counts are the frames missing among those
     the run read, plus those before the few frames it captured and the run did not read (a busy
@@ -150,10 +150,13 @@ def test_the_camera_drops_are_those_of_the_frames_the_run_read(tmp_path, monkeyp
     slow_finish(monkeypatch, 2.0)
     camera = FakeCamera("/dev/video0", formats=(FakeFormat("MJPG", ((768, 384),), (25,)),),
                         frame_source=sbs_frame)  # fmt: skip
-    figures = real_rig_run(tmp_path, camera, config=LiveConfig(seconds=1.0, stall_s=3.0))
+    # 2 s: a loaded machine's fake camera once delivered its first frame more than 1 s after
+    # the run started
+    figures = real_rig_run(tmp_path, camera, config=LiveConfig(seconds=2.0, stall_s=3.0))
     assert figures["state"] == "complete", figures["error"]
     cam, dropped = figures["camera"], figures["dropped"]
     received = figures["frames"]["frames_received"]
+    assert received > 0, figures["camera"]
     missing = cam["last_sequence"] - cam["first_sequence"] + 1 - received
     assert missing <= dropped.get("camera", 0) + dropped.get("camera_queue", 0) <= missing + 6
     assert cam["delivered"] == received + dropped.get("arrivals", 0)
