@@ -29,7 +29,7 @@ SHARED_FIXTURE_GROUPS = {"calibration": "calibration", "export": "export", "fusi
 SLOW_FIXTURES = {
     "calibration": frozenset({"session", "outcome", "sim_folder"}),  # 38 rendered board views
     "inference": frozenset({"printed_sessions", "cadaver_sessions", "trained_runs"}),
-    "live": frozenset({"live_cache"}),  # 100 rendered knee frames
+    "live": frozenset({"live_cache", "recorded_sessions"}),  # 100 rendered frames; 2 recordings
     "fusion": frozenset({"no_truth_session", "gap_session"}),  # 40 and 60 rendered knee frames
     "sim": frozenset({"run", "knee_frames"}),  # the rig through the real drivers; knee renders
 }

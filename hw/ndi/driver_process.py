@@ -230,18 +230,16 @@ class TrackerProcess:
         assert conn is not None
         if self.state == "spawned":  # it waits for its port: end-of-file ends it
             conn.close()
-            reap(process, CLOSE_TIMEOUT_S)
-            self._process, self.state = None, "closed"
-            return
-        with contextlib.suppress(OSError):
-            self._send(("close",))
-        if self._receiver is not None:
-            self._closed.wait(CLOSE_TIMEOUT_S)
-            self._receiver.join(CLOSE_TIMEOUT_S)
         else:
-            with contextlib.suppress(OSError, EOFError):
-                while conn.poll(CLOSE_TIMEOUT_S) and conn.recv()[0] != "closed":
-                    pass
+            with contextlib.suppress(OSError):
+                self._send(("close",))
+            if self._receiver is not None:
+                self._closed.wait(CLOSE_TIMEOUT_S)
+                self._receiver.join(CLOSE_TIMEOUT_S)
+            else:
+                with contextlib.suppress(OSError, EOFError):
+                    while conn.poll(CLOSE_TIMEOUT_S) and conn.recv()[0] != "closed":
+                        pass
         reap(process, CLOSE_TIMEOUT_S)
         conn.close()
         self._process, self.state = None, "closed"
