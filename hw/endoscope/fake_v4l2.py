@@ -138,7 +138,8 @@ class FakeCamera:
     YUYV: half the bytes); `empty_frames` come back with no bytes used; `dqbuf_errors` maps a
     frame to an errno that the DQBUF which would return it fails with, once (the buffer stays
     done, and the next DQBUF returns it); `disconnect_after` makes the device vanish after that
-    many frames.
+    many frames; `frame_count` makes the sensor stop after that many frames, the stream staying
+    on (a test that must not outrun a slow consumer's queue bounds what it reads).
     """
 
     path: str
@@ -156,6 +157,7 @@ class FakeCamera:
     empty_frames: frozenset[int] = frozenset()
     dqbuf_errors: Mapping[int, int] = field(default_factory=dict)
     disconnect_after: int | None = None
+    frame_count: int | None = None
     capture_capable: bool = True
     seed: int = 0
 
@@ -199,6 +201,12 @@ class _DeviceState:
 
     def period_ns(self) -> int:
         return round(1e9 / self.fps)
+
+    @property
+    def sensing(self) -> bool:
+        """Whether the sensor has frames left to make in this stream (`frame_count`)."""
+        limit = self.camera.frame_count
+        return limit is None or self.frame_n < limit
 
 
 class FakeV4L2:
@@ -346,7 +354,7 @@ class FakeV4L2:
         dues = []
         for fd in fds:
             dev = self._fds.get(fd)
-            if isinstance(dev, _DeviceState) and dev.streaming and not dev.gone:
+            if isinstance(dev, _DeviceState) and dev.streaming and not dev.gone and dev.sensing:
                 dues.append((dev.stream_host_ns + dev.frame_n * dev.period_ns()) / 1e9)
         return min(dues) if dues else None
 
@@ -355,11 +363,16 @@ class FakeV4L2:
         application can take (as fast as possible)."""
         if self.realtime:
             now = time.monotonic_ns()
-            while not dev.gone and dev.stream_host_ns + dev.frame_n * dev.period_ns() <= now:
+            while (
+                not dev.gone
+                and dev.sensing
+                and dev.stream_host_ns + dev.frame_n * dev.period_ns() <= now
+            ):
                 self._produce(dev)
         else:
             while (
                 not dev.gone
+                and dev.sensing
                 and not any(b.state == "done" for b in dev.buffers)
                 and any(b.state == "queued" for b in dev.buffers)
             ):

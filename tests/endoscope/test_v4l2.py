@@ -141,7 +141,7 @@ def test_format_cannot_change_while_buffers_are_allocated():
 # -- one side-by-side / top-bottom device ---------------------------------------------------------
 @pytest.mark.parametrize("pixel_format", ["YUYV", "MJPG"])
 def test_side_by_side_frames_keep_driver_timestamps_and_sequences(pixel_format):
-    kernel = FakeV4L2([sbs_camera(timestamp_offset_ns=123_456_789)])
+    kernel = FakeV4L2([sbs_camera(timestamp_offset_ns=123_456_789, frame_count=12)])
     fmt = CaptureFormat(pixel_format, 768, 384)
     with V4L2StereoSource("/dev/video0", fmt=fmt, syscalls=kernel, queue_size=32) as source:
         frames = read_n(source, 12)
@@ -179,7 +179,7 @@ def test_top_bottom_layout_splits_rows():
 def test_sequence_gaps_are_counted_exactly_as_drops():
     lost = frozenset({3, 4, 9, 15, 16, 17})
     errors = frozenset({11})  # delivered by the driver with V4L2_BUF_FLAG_ERROR
-    kernel = FakeV4L2([sbs_camera(lost_frames=lost, error_frames=errors)])
+    kernel = FakeV4L2([sbs_camera(lost_frames=lost, error_frames=errors, frame_count=20)])
     fmt = CaptureFormat("YUYV", 768, 384)
     with V4L2StereoSource("/dev/video0", fmt=fmt, syscalls=kernel, queue_size=64) as source:
         frames = read_n(source, 20 - len(lost) - len(errors))
@@ -249,9 +249,13 @@ def test_close_is_prompt_while_waiting_for_a_frame():
 # -- two devices ----------------------------------------------------------------------------------
 def test_two_devices_are_paired_by_timestamp_and_the_skew_reported():
     skew_ns = 3_217_000
-    left = eye_camera("/dev/video0", lost_frames=frozenset({7}))
+    left = eye_camera("/dev/video0", lost_frames=frozenset({7}), frame_count=15)
     right = eye_camera(
-        "/dev/video2", timestamp_offset_ns=skew_ns, lost_frames=frozenset({4, 5}), seed=1
+        "/dev/video2",
+        timestamp_offset_ns=skew_ns,
+        lost_frames=frozenset({4, 5}),
+        frame_count=15,
+        seed=1,
     )
     kernel = FakeV4L2([left, right])
     fmt = CaptureFormat("YUYV", 384, 384)

@@ -85,7 +85,9 @@ def test_eio_ends_the_stream_with_a_device_error_that_is_not_a_disconnect():
 
 # -- 2. a corrupt or empty MJPG buffer is counted and skipped -------------------------------------
 def test_corrupt_and_empty_mjpg_frames_are_counted_and_skipped():
-    camera = sbs_camera(corrupt_frames=frozenset({2, 3}), empty_frames=frozenset({6}))
+    camera = sbs_camera(
+        corrupt_frames=frozenset({2, 3}), empty_frames=frozenset({6}), frame_count=12
+    )
     kernel = FakeV4L2([camera])
     with V4L2StereoSource("/dev/video0", fmt=SBS_MJPG, syscalls=kernel, queue_size=32) as source:
         frames = read_n(source, 9)
@@ -100,8 +102,8 @@ def test_corrupt_and_empty_mjpg_frames_are_counted_and_skipped():
 
 
 def test_a_corrupt_eye_drops_the_pair_and_counts_its_partner_as_unpaired():
-    left = mjpg_eye("/dev/video0")
-    right = mjpg_eye("/dev/video2", corrupt_frames=frozenset({4}), seed=1)
+    left = mjpg_eye("/dev/video0", frame_count=9)
+    right = mjpg_eye("/dev/video2", corrupt_frames=frozenset({4}), frame_count=9, seed=1)
     kernel = FakeV4L2([left, right])
     with V4L2StereoSource(
         "/dev/video0", "/dev/video2", fmt=EYE_MJPG, syscalls=kernel, queue_size=32
@@ -157,7 +159,7 @@ def test_munmap_failing_still_closes_both_devices_and_the_wake_pipe():
 def test_error_buffers_are_counted_once_and_apart_from_sequence_gaps():
     lost = frozenset({3, 4, 9, 15, 16, 17})
     errors = frozenset({10, 11})  # 10 right after a lost frame, 11 right after an error buffer
-    kernel = FakeV4L2([sbs_camera(lost_frames=lost, error_frames=errors)])
+    kernel = FakeV4L2([sbs_camera(lost_frames=lost, error_frames=errors, frame_count=20)])
     with V4L2StereoSource("/dev/video0", fmt=SBS_YUYV, syscalls=kernel, queue_size=64) as source:
         frames = read_n(source, 20 - len(lost) - len(errors))
         stats, eye = source.stats, source.eye_stats[0]
