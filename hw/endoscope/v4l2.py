@@ -645,7 +645,11 @@ class V4L2StereoSource(StereoSource):
             for fd in ready:
                 eye = fds[fd]
                 device = self.devices[eye]
-                while (raw := device.dequeue()) is not None:
+                # at most the buffers the driver holds: frames completing while this loop
+                # runs wait for the next wake-up, so a stream can never keep it from pairing
+                for _ in range(device.n_buffers):
+                    if (raw := device.dequeue()) is None:
+                        break
                     self._last_frame_s[eye] = now
                     self._note(eye, raw)
                 stats = self.eye_stats[eye]

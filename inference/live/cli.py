@@ -41,8 +41,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "with the session's own calibration")  # fmt: skip
     live.add_argument("--seconds", type=number(float, above=0), default=None,
                       help="--sim: seconds of camera frames (default 10); --config: seconds to "
-                      "run (default: until Ctrl-C); --replay: seconds of the session (default: "
-                      "all)")  # fmt: skip
+                      "run from the camera's first frame (default: until Ctrl-C); --replay: "
+                      "seconds of the session (default: all)")  # fmt: skip
     live.add_argument("--models", type=Path, default=None, metavar="DIR",
                       help="folder with one *_depth.onnx, *_seg.onnx and *_pose.onnx (default: "
                       "the shipped models/)")  # fmt: skip

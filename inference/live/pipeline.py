@@ -81,9 +81,10 @@ DEPTHS = tuple(DEPTH_SOURCES)
 @dataclass(frozen=True)
 class LiveConfig:
     """One run: the `pose` and `depth` sources (`inference.live.inference_stage`); `seconds`
-    of camera time (None: until the stream ends or `stop`); the fusion `volume` (without the
-    image colour: every map a live run writes or streams is in class colours, and Open3D's
-    depth-only integrate costs ~30 % less, `inference.fusion.volume`) and chunk `policy`;
+    of camera time from the first frame received (None: until the stream ends or `stop`); the
+    fusion `volume` (without the image colour: every map a live run writes or streams is in
+    class colours, and Open3D's depth-only integrate costs ~30 % less,
+    `inference.fusion.volume`) and chunk `policy`;
     `stall_s`, how long a device may deliver nothing; `first_sample_timeout_s` for the
     tracker's first sample; `fusion_queue` frames between inference and fusion; Open3D and
     OpenCV `threads`, and onnxruntime's `onnx_threads`; `status_every_s` between status
@@ -250,11 +251,9 @@ class LivePipeline:
                 camera, readers = self._start_devices()
                 started = time.monotonic()
                 assert self._sync is not None
-                wait_s = self.devices.first_frame_wait_s  # seconds of camera time: from then
-                end_s = (None if self.config.seconds is None
-                         else started + wait_s + self.config.seconds)  # fmt: skip
                 ended = self._sync.run(
-                    end_s=end_s, stall_s=self.config.stall_s, first_frame_wait_s=wait_s,
+                    seconds=self.config.seconds, stall_s=self.config.stall_s,
+                    first_frame_wait_s=self.devices.first_frame_wait_s,
                     tick=lambda: self._tick(started), tick_every_s=self.config.status_every_s,
                 )  # fmt: skip
                 if ended == "stopped" and not self.control.failures:

@@ -71,14 +71,17 @@ class SyncStage:
             output.on_sample(sample)
         self._hand_over(self.synchronizer.on_sample(sample))
 
-    def run(self, *, end_s: float | None, stall_s: float, first_frame_wait_s: float,
+    def run(self, *, seconds: float | None, stall_s: float, first_frame_wait_s: float,
             tick: Callable[[], None], tick_every_s: float) -> str:  # fmt: skip
-        """Take arrivals until the camera's stream ends (``end``), host time `end_s`
-        (`time.monotonic`, None: no end) passes, or the run is stopped (``stopped``); a
-        device's error is raised, as is `DeviceStalledError` when no frame came for `stall_s`
-        (counted from `first_frame_wait_s` after now). `tick()` every `tick_every_s`."""
+        """Take arrivals until the camera's stream ends (``end``), `seconds` of camera time
+        have passed since the first frame came (None: no end; a camera's first frame can come
+        a second after its stream starts, and a busy host's later still), or the run is stopped
+        (``stopped``); a device's error is raised, as is `DeviceStalledError` when no frame came
+        for `stall_s` (counted from `first_frame_wait_s` after now). `tick()` every
+        `tick_every_s`."""
         last_frame = time.monotonic() + first_frame_wait_s
         last_tick = time.monotonic()
+        end_s: float | None = None  # host time (`time.monotonic`), once the first frame came
         while not self.control.stopping.is_set():
             now = time.monotonic()
             if end_s is not None and now > end_s:
@@ -99,6 +102,8 @@ class SyncStage:
                 self.on_sample(item)
             elif kind == "frame":
                 last_frame = time.monotonic()
+                if end_s is None and seconds is not None:
+                    end_s = last_frame + seconds
                 self.counters.frame_received(self.host_ns(item.t_ns))
                 # the device's and its queue's drops together, until the camera's exact split
                 self.counters.drop("camera", item.dropped_before)

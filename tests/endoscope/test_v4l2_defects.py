@@ -237,3 +237,21 @@ def test_frames_discarded_past_the_pending_limit_are_in_the_next_frames_gap():
     assert source.eye_stats[0].unpaired >= 4  # 12 drained at once, 8 kept
     assert first.sequence == drained - V4L2StereoSource._PENDING_MAX
     assert first.dropped_before == first.sequence  # the discarded ones, counted
+
+
+def test_a_stream_faster_than_the_drain_loop_cannot_keep_the_source_from_pairing():
+    # the fake charges the sensor's work to the DQBUF a frame falls due in: at 50 ms a frame
+    # against a 40 ms period, a frame is always due again by the next DQBUF, and a drain that
+    # ran until EAGAIN never ended (a loaded test machine's live run got no frame in 2 s)
+    def slow_pattern(n: int, width: int, height: int):
+        time.sleep(0.05)
+        return eye_pattern(n, width, height)
+
+    camera = FakeCamera("/dev/video0", formats=(FakeFormat("YUYV", ((768, 384),), (25,)),),
+                        frame_source=slow_pattern)  # fmt: skip
+    kernel = FakeV4L2([camera], realtime=True)
+    with V4L2StereoSource("/dev/video0", fmt=SBS_YUYV, syscalls=kernel, queue_size=8) as source:
+        frames = read_n(source, 3, timeout=2.0)
+    assert [f.sequence for f in frames] == sorted({f.sequence for f in frames})
+    assert all(f.dropped_before == f.sequence - p.sequence - 1
+               for p, f in itertools.pairwise(frames))  # fmt: skip

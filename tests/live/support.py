@@ -3,6 +3,7 @@ the real drivers (the Aurora simulator's pty, a fake V4L2 kernel)."""
 
 from __future__ import annotations
 
+import functools
 import time
 from pathlib import Path
 
@@ -48,9 +49,14 @@ class SlowNets:
         return getattr(self.nets, name)
 
 
+@functools.lru_cache(maxsize=25)
 def sbs_frame(n: int, width: int, height: int):
+    """Side-by-side frame `n` of a one-second loop: a camera's frames cost its driver nothing,
+    and the fake kernel makes them in the capture thread, so they are made once."""
     import numpy as np
 
+    if n >= 25:
+        return sbs_frame(n % 25, width, height)
     left = image(n, height)
     return np.concatenate([left, np.roll(left, 3, axis=1)], axis=1)[:, :width]
 

@@ -143,22 +143,31 @@ def test_the_camera_drops_are_those_of_the_frames_the_run_read(tmp_path, monkeyp
     """Issue 21, item 2: a 25 fps camera with a 16-frame source queue, a run of 2 s, and 2 s of
     closing (a slow last chunk): the camera stops capturing when the run stops
     (`StereoSource.stop_capture`), so the drops it counts are the frames missing among those
-    the run read, plus those before the few frames it captured and the run did not read (a busy
-    machine's fake kernel drops frames too) — not the ~34 frames its queue would drop while the
-    stages finished (45 before the fix; 8 more than the run read saw at load 8, when the camera
-    was closed only once its reader's 0.2 s read time-out had passed)."""
+    the run read, plus those before the first frame and the few frames it captured and the
+    run did not read (a busy machine's fake kernel drops frames too) — not the ~34 frames its
+    queue would drop while the stages finished (45 before the fix; 8 more than the run read
+    saw at load 8, when the camera was closed only once its reader's 0.2 s read time-out had
+    passed).
+
+    The camera's first 2 s of frames never come (a camera settling its exposure; a loaded
+    machine's fake camera once delivered its first frame more than 1 s after the run began):
+    the run's 2 s are camera time from its first frame, not host time from its start, which
+    ended such a run before any frame came."""
     slow_finish(monkeypatch, 2.0)
+    late = 50  # frames (2 s) before the camera's first
     camera = FakeCamera("/dev/video0", formats=(FakeFormat("MJPG", ((768, 384),), (25,)),),
-                        frame_source=sbs_frame)  # fmt: skip
-    # 2 s: a loaded machine's fake camera once delivered its first frame more than 1 s after
-    # the run started
-    figures = real_rig_run(tmp_path, camera, config=LiveConfig(seconds=2.0, stall_s=3.0))
+                        frame_source=sbs_frame, lost_frames=frozenset(range(late)))  # fmt: skip
+    figures = real_rig_run(tmp_path, camera, config=LiveConfig(seconds=2.0, stall_s=5.0))
     assert figures["state"] == "complete", figures["error"]
     cam, dropped = figures["camera"], figures["dropped"]
     received = figures["frames"]["frames_received"]
     assert received > 0, figures["camera"]
-    missing = cam["last_sequence"] - cam["first_sequence"] + 1 - received
-    assert missing <= dropped.get("camera", 0) + dropped.get("camera_queue", 0) <= missing + 6
+    first, last = cam["first_sequence"], cam["last_sequence"]
+    assert first >= late
+    assert last - first >= 25  # at least a second of the camera's time after its first frame
+    missing = last - first + 1 - received
+    camera_drops = dropped.get("camera", 0) + dropped.get("camera_queue", 0)
+    assert missing + first <= camera_drops <= missing + first + 6
     assert cam["delivered"] == received + dropped.get("arrivals", 0)
     assert figures["tracker"]["queue_dropped"] == 0
     accounting_holds(figures)
