@@ -71,6 +71,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="judge every scale at the input size, as Monodepth2 (off: at its own size)",
     )
     dp.add_argument(
+        "--depth-truth",
+        type=number(float, least=0),
+        metavar="WEIGHT",
+        help="weight of a supervised depth term (log-depth L1) on the sessions that keep true "
+        "depth, as a printed phantom's model rendered at the tracked pose gives it; never on "
+        "--self-supervised-sessions (0: off)",
+    )
+    dp.add_argument(
         "--self-supervised-sessions",
         nargs="+",
         metavar="NAME",
@@ -268,8 +276,8 @@ def _depth_pose(args: argparse.Namespace) -> int:
         if getattr(args, name) is not None:
             setattr(args, name, str(getattr(args, name)))
     names = (*COMMON, "stereo", "supervised", "stride", "pose_filter_s", "encoder_weights",
-             "angle_lever_mm", "hints", "full_resolution", "self_supervised_sessions",
-             "init")  # fmt: skip
+             "angle_lever_mm", "hints", "full_resolution", "depth_truth",
+             "self_supervised_sessions", "init")  # fmt: skip
     return _run(args, "depth-pose", DepthPoseConfig, names, train_depth_pose)
 
 

@@ -79,7 +79,8 @@ class FrameStore:
     """Rectified RGB frames (uint8, 256×256×3) a set of pairs uses: each pair's left frames
     at t and t+1, and the right frame at t when `eyes` has it; with `hints`, the classical
     stereo disparity of each left frame at t (`inference.stereo.sgbm`, float16 px, 0 = none),
-    and with `truth`, its true depth (float16 mm, 0 = none) where the session has it."""
+    and with `truth`, its true depth (float16 mm, 0 = none) where the session has it and is
+    not named in `no_truth`."""
 
     def __init__(
         self,
@@ -88,6 +89,7 @@ class FrameStore:
         *,
         hints: bool = False,
         truth: bool = False,
+        no_truth: Sequence[str] = (),
     ) -> None:
         from tqdm import tqdm
 
@@ -109,7 +111,11 @@ class FrameStore:
             if hints:
                 disparity = confident_disparity(sample.left_t, sample.right_t)
                 self.images[(k, a, "hint")] = disparity.astype(np.float16)
-            if truth and sample.depth_mm is not None:
+            if (
+                truth
+                and sample.depth_mm is not None
+                and pairs.sessions[k].path.name not in no_truth
+            ):
                 self.images[(k, a, "depth")] = sample.depth_mm.astype(np.float16)
 
     def get(self, k: int, row: int, eye: str) -> np.ndarray:
@@ -131,7 +137,9 @@ class DepthPoseData(torch.utils.data.Dataset):
     in the rectified left camera; `pose` is NaN for the pairs of sessions named in `unposed`
     (self-supervised samples) and pairs the tracker did not pose. With `hints`, ``hint_px``
     (1, H, W): the classical stereo disparity of left_t (0 = none); with `truth`,
-    ``depth_true`` (1, H, W) mm (0 = none, all 0 where the session has no truth)."""
+    ``depth_true`` (1, H, W) mm (0 = none, all 0 where the session has no truth) and
+    ``truth_supervises``, whether training may learn from it (not for `unposed` sessions: a
+    training set holds no truth of theirs; a `validation` set keeps it, to score them)."""
 
     def __init__(
         self,
@@ -142,6 +150,7 @@ class DepthPoseData(torch.utils.data.Dataset):
         hints: bool = False,
         truth: bool = False,
         unposed: Sequence[str] = (),
+        validation: bool = False,
     ) -> None:
         if len(pairs) == 0:
             raise InferenceUsageError("no frame pairs with poses at both ends in this split")
@@ -149,9 +158,11 @@ class DepthPoseData(torch.utils.data.Dataset):
             raise InferenceUsageError("depth hints come from the stereo pair: train --stereo")
         self.pairs = pairs
         self.stereo, self.hints, self.truth = stereo, hints, truth
+        self.unposed = frozenset(unposed)
         self.store = FrameStore(
-            pairs, ("left", "right") if stereo else ("left",), hints=hints, truth=truth
-        )
+            pairs, ("left", "right") if stereo else ("left",), hints=hints, truth=truth,
+            no_truth=() if validation else unposed,
+        )  # fmt: skip
         smoothed = [smooth_trajectory(s.t_ns, s.T_world_cam, pose_filter_s) for s in pairs.sessions]
         self.poses = np.full((len(pairs), 6), np.nan, np.float32)
         self.poses_true = np.full((len(pairs), 6), np.nan, np.float32)
@@ -223,6 +234,8 @@ class DepthPoseData(torch.utils.data.Dataset):
                 else np.zeros(item["left_t"].shape[1:], np.float32)
             )
             item["depth_true"] = torch.from_numpy(depth)[None]
+            name = self.pairs.sessions[k].path.name
+            item["truth_supervises"] = torch.tensor(float(name not in self.unposed))
         return item
 
 

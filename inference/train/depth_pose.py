@@ -6,11 +6,14 @@ self-supervised-only baseline drops ``L_pose`` (its pose errors are still logged
 Beyond the paper (each a config field, the paper's setting in brackets): the angle terms of
 the pose loss on a 20 mm lever arm (`angle_lever_mm`, [1]: see `inference.losses.pose`), Depth
 Hints from classical stereo (`hints`, [off]), a warm-up + cosine learning-rate schedule
-(`schedule`, [step]) and, optionally, every scale judged at the input size
-(`full_resolution`, as Monodepth2).
+(`schedule`, [step]), optionally every scale judged at the input size (`full_resolution`, as
+Monodepth2) and a supervised depth term where a training session keeps true depth
+(`depth_truth`, its weight, [0]: a printed phantom's model rendered at the tracked pose gives
+it in a lab; the self-supervised sessions' truth is never read for training).
 
 Logged per epoch (train and validation): ``total``, ``photometric``, ``smoothness``,
-``hints`` (and ``hint_share``), ``translation`` and ``angle`` (the paper's ``L_Trl``,
+``hints`` (and ``hint_share``), ``depth_truth`` (the supervised depth term, where it is
+on), ``translation`` and ``angle`` (the paper's ``L_Trl``,
 ``L_Ang`` against the supervision targets), ``trans_err_mm`` / ``rot_err_deg`` (RMS against
 the same targets) and, where the sessions keep true poses, ``trans_err_true_mm`` /
 ``rot_err_true_deg`` with the error of predicting no motion beside them
@@ -71,6 +74,7 @@ class DepthPoseConfig(DictConfig):
     angle_lever_mm: float = 20.0
     hints: bool = False
     full_resolution: bool = False
+    depth_truth: float = 0.0
     jitter_p: float = 0.5
     self_supervised_sessions: tuple[str, ...] = ()
     init: str | None = None
@@ -96,6 +100,7 @@ class DepthPoseConfig(DictConfig):
         check("schedule", self.schedule in SCHEDULES, f"one of {SCHEDULES}")
         check("warmup_steps", self.warmup_steps >= 0, ">= 0")
         check("angle_lever_mm", self.angle_lever_mm > 0, "> 0")
+        check("depth_truth", self.depth_truth >= 0, ">= 0")
         check("hints", not self.hints or self.stereo, "off for --mono (hints are stereo)")
         check("device", self.device in DEVICES, f"one of {DEVICES}")
         check("stride", self.stride >= 1, ">= 1")
@@ -128,7 +133,7 @@ class DepthPoseObjective(nn.Module):
     """The two nets and the loss of one step (see module)."""
 
     LOGGED = (
-        "total", "photometric", "smoothness", "automask", "hints", "hint_share",
+        "total", "photometric", "smoothness", "automask", "hints", "hint_share", "depth_truth",
         "translation", "angle", "trans_err_mm", "rot_err_deg", "trans_err_true_mm",
         "rot_err_true_deg", "trans_no_motion_mm", "rot_no_motion_deg", "depth_abs_rel",
         "depth_a1",
@@ -187,6 +192,12 @@ class DepthPoseObjective(nn.Module):
         out["total"] = total
         if terms.hints is not None:
             out["hints"], out["hint_share"] = terms.hints, terms.hint_share
+        if c.depth_truth > 0 and "depth_true" in batch:
+            supervised = batch["depth_true"] * batch["truth_supervises"].view(-1, 1, 1, 1)
+            term = log_depth_l1(depth, supervised)
+            if term is not None:
+                out["depth_truth"] = term
+                out["total"] = total + c.depth_truth * term
         true = batch["pose_true"]
         ok = ~torch.isnan(true[:, 0])
         if ok.any():
@@ -198,6 +209,15 @@ class DepthPoseObjective(nn.Module):
         if "depth_true" in batch:
             out.update(depth_figures(depth.detach(), batch["depth_true"]))
         return out
+
+
+def log_depth_l1(depth_mm: torch.Tensor, true_mm: torch.Tensor) -> torch.Tensor | None:
+    """Mean |log pred − log true| over the pixels with truth (true > 0): scale errors cost
+    alike at every distance; None when no pixel has truth."""
+    ok = true_mm > 0
+    if not ok.any():
+        return None
+    return (torch.log(depth_mm[ok].clamp(min=1e-3)) - torch.log(true_mm[ok])).abs().mean()
 
 
 def depth_figures(depth_mm: torch.Tensor, true_mm: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -288,8 +308,9 @@ def train_depth_pose(
         unposed=unposed,
     )
     settings = {"pose_filter_s": config.pose_filter_s, "stereo": config.stereo, "unposed": unposed}
-    train = DepthPoseData(train_pairs, **settings, hints=config.hints)
-    val = DepthPoseData(val_pairs, **settings, hints=config.hints, truth=True)
+    train = DepthPoseData(train_pairs, **settings, hints=config.hints,
+                          truth=config.depth_truth > 0)  # fmt: skip
+    val = DepthPoseData(val_pairs, **settings, hints=config.hints, truth=True, validation=True)
     if dist.is_main:
         error = train.target_error()
         if error is not None:

@@ -79,6 +79,33 @@ def test_losses_fall_when_fitting_a_few_pairs(printed_sessions, supervised):
         assert min(h["total"] for h in history[-10:]) < history[0]["total"]
 
 
+def test_the_depth_truth_term_learns_only_from_the_posed_sessions_truth(printed_sessions):
+    """`--depth-truth`: a training set holds no true depth of a self-supervised session (its
+    video is unlabelled), a validation set keeps it to score it; the term pulls the depth
+    towards the truth of the other sessions."""
+    from capture.dataset import StereoPairDataset
+
+    pairs = StereoPairDataset(printed_sessions, stride=3)
+    unposed = [printed_sessions[1].name]
+    train = DepthPoseData(pairs, pose_filter_s=0.2, stereo=True, truth=True, unposed=unposed)
+    val = DepthPoseData(pairs, pose_filter_s=0.2, stereo=True, truth=True, unposed=unposed,
+                        validation=True)  # fmt: skip
+    held = [i for i, (k, _, _) in enumerate(pairs.pairs) if k == 1]
+    posed = [i for i, (k, _, _) in enumerate(pairs.pairs) if k == 0]
+    assert held and posed
+    assert all(float(train[i]["depth_true"].max()) == 0 for i in held)
+    assert all(float(train[i]["truth_supervises"]) == 0 for i in held)
+    assert float(val[held[0]]["depth_true"].max()) > 0  # scored, not learnt from
+    assert float(val[held[0]]["truth_supervises"]) == 0
+    assert float(train[posed[0]]["depth_true"].max()) > 0
+    assert float(train[posed[0]]["truth_supervises"]) == 1
+    with_truth = fit(train, DepthPoseConfig(jitter_p=0.0, depth_truth=1.0), 10)
+    assert with_truth[-1]["depth_truth"] < 0.8 * with_truth[0]["depth_truth"]
+    assert with_truth[-1]["depth_abs_rel"] < with_truth[0]["depth_abs_rel"]
+    without = fit(train, DepthPoseConfig(jitter_p=0.0), 1)
+    assert "depth_truth" not in without[0]
+
+
 @pytest.mark.slow
 def test_a_run_writes_its_folder_and_resumes_bit_exactly(printed_sessions, tmp_path):
     straight, split = tmp_path / "straight", tmp_path / "split"
