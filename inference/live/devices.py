@@ -23,7 +23,7 @@ import math
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, TextIO
 
@@ -167,6 +167,10 @@ def rig_devices(rig_file: Path, calibration_dir: Path, *, syscalls: Any = None) 
 
     rig = load_rig_config(rig_file)
     calibration = load_checked_calibration(calibration_dir)
+    # the rig file's [sync] section, as `record --config` reads it
+    calibration = replace(
+        calibration, time_offset_ns=rig.time_offset_ns(calibration.time_offset_ns)
+    )
     devices = rig.camera.devices
     source = V4L2StereoSource(
         devices[0], devices[1] if len(devices) == 2 else None,
@@ -181,6 +185,7 @@ def rig_devices(rig_file: Path, calibration_dir: Path, *, syscalls: Any = None) 
         camera_period_ns=round(1e9 / rig.camera.fps),
         description={"rig_config": rig.as_dict(), "calibration": str(calibration_dir)},
         closers=[source.close],
+        sync={"max_wait_ns": rig.sync.max_wait_ns},
     )
 
 

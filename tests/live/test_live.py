@@ -224,3 +224,24 @@ def test_simulator_options_without_sim_are_refused_in_one_line(option, tmp_path,
     assert main(argv) == 1
     assert f"{option[0]}" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
+
+
+def test_the_rig_files_sync_section_sets_the_live_synchroniser(tmp_path):
+    """`live --config` reads the rig file's [sync] as `record --config` does: its time offset
+    over the calibration folder's, and its wait; without [sync], the calibration's offset."""
+    from capture.calib_files import write_rig_truth
+    from hw.sim.rig import SimulatedRig
+    from inference.live.devices import rig_devices
+
+    truth = SimulatedRig().truth
+    calibration = write_rig_truth(tmp_path / "calib", truth)
+    rig = '[tracker]\nport = "/dev/ttyUSB0"\n\n[camera]\ndevices = ["/dev/video0"]\n'
+    plain, synced = tmp_path / "plain.toml", tmp_path / "synced.toml"
+    plain.write_text(rig, encoding="utf-8")
+    synced.write_text(rig + "\n[sync]\ntime_offset_ms = 2.5\nmax_wait_ms = 80\n", encoding="utf-8")
+    devices = rig_devices(synced, calibration)
+    assert devices.calibration.time_offset_ns == 2_500_000
+    assert devices.sync == {"max_wait_ns": 80_000_000}
+    devices = rig_devices(plain, calibration)
+    offset = truth.tracker_latency_ns - truth.camera_latency_ns
+    assert offset != 0 and devices.calibration.time_offset_ns == offset
