@@ -85,7 +85,8 @@ class LiveConfig:
     fusion `volume` (without the image colour: every map a live run writes or streams is in
     class colours, and Open3D's depth-only integrate costs ~30 % less,
     `inference.fusion.volume`) and chunk `policy`;
-    `stall_s`, how long a device may deliver nothing; `first_sample_timeout_s` for the
+    `stall_s`, how long the camera may deliver nothing (5 s: a camera's first frame can come
+    a second or two after its stream starts, a busy host's later); `first_sample_timeout_s` for the
     tracker's first sample; `fusion_queue` frames between inference and fusion; Open3D and
     OpenCV `threads`, and onnxruntime's `onnx_threads`; `status_every_s` between status
     lines; `partial_every_s` between partial maps for the outputs that want them."""
@@ -95,7 +96,7 @@ class LiveConfig:
     seconds: float | None = None
     volume: VolumeConfig = field(default_factory=lambda: VolumeConfig(image_colour=False))
     policy: ChunkPolicy = field(default_factory=ChunkPolicy)
-    stall_s: float = 2.0
+    stall_s: float = 5.0
     first_sample_timeout_s: float = 10.0
     fusion_queue: int = 1
     threads: int = 2

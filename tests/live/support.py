@@ -90,7 +90,7 @@ class SlowObserver:
 def real_rig_run(tmp_path: Path, camera: FakeCamera, outputs=(),
                  config: LiveConfig | None = None) -> dict:  # fmt: skip
     """`live --config` on the real drivers: the Aurora simulator's pty and a fake V4L2 kernel
-    with a side-by-side MJPG camera; `outputs` watch the run (`config`: 20 s, a 1 s stall
+    with a side-by-side MJPG camera; `outputs` watch the run (`config`: 20 s, a 3 s stall
     bound)."""
     calibration = write_rig_truth(tmp_path / "calib", SimulatedRig().truth)
     kernel = FakeV4L2([camera], realtime=True)
@@ -101,6 +101,6 @@ def real_rig_run(tmp_path: Path, camera: FakeCamera, outputs=(),
             f'devices = ["{camera.path}"]\nsize = [768, 384]\n',
             encoding="utf-8",
         )
-        config = config or LiveConfig(seconds=20.0, stall_s=1.0)
+        config = config or LiveConfig(seconds=20.0, stall_s=3.0)
         return run_live(tmp_path / "run", config, rig_file=rig_file, calibration_dir=calibration,
                         syscalls=kernel, status=None, progress=None, outputs=outputs)  # fmt: skip

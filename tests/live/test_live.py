@@ -142,7 +142,7 @@ def test_a_stalled_camera_is_reported_and_the_run_ends(tmp_path):
         frame_source=sbs_frame,
         lost_frames=frozenset(range(20, 100_000)),
     )
-    figures = real_rig_run(tmp_path, camera)
+    figures = real_rig_run(tmp_path, camera, config=LiveConfig(seconds=20.0, stall_s=1.0))
     assert figures["seconds"] < 10  # 20 frames and the 1 s stall bound, not the 20 s asked
     assert figures["state"] == "failed"
     assert figures["error"] == "the camera delivered no frame for 1.0 s (stalled or unplugged)"

@@ -187,13 +187,14 @@ class SlowSampleObserver(SlowObserver):
 
 
 def test_a_slow_synchroniser_drops_at_the_bounded_arrival_queue_and_counts_it(live_cache, tmp_path):
-    """Issue 21, item 3: at 60 ms a tracker sample (40 Hz) once frames flow, the synchroniser's
-    thread takes in about 15 of the 40 samples and 25 frames a second; the frames waiting for
-    it never exceed the queue's bound, and every frame the camera delivered is received or
-    counted (dropped by the queue, or left in it when the run stopped)."""
-    figures = run_live(tmp_path / "run", LiveConfig(pose="gt", depth="gt", seconds=1.5),
-                       sim=SIM, seconds=2.0, cache_root=live_cache, status=None, progress=None,
-                       outputs=(SlowSampleObserver(0.06),))  # fmt: skip
+    """Issue 21, item 3: at 200 ms a tracker sample (40 Hz) once frames flow, the
+    synchroniser's thread takes in about 5 of the 40 samples and the frames between them; the
+    frames waiting for it never exceed the queue's bound, and every frame the camera delivered
+    is received or counted (dropped by the queue, or left in it when the run stopped). (At
+    60 ms a sample and 1.5 s, a loaded machine's camera once sent too few frames to fill it.)"""
+    figures = run_live(tmp_path / "run", LiveConfig(pose="gt", depth="gt", seconds=2.5),
+                       sim=SIM, seconds=3.0, cache_root=live_cache, status=None, progress=None,
+                       outputs=(SlowSampleObserver(0.2),))  # fmt: skip
     assert figures["state"] == "complete", figures["error"]
     arrivals, dropped = figures["arrivals"], figures["dropped"]
     assert arrivals["peak_frames"] == MAX_FRAMES
