@@ -84,12 +84,12 @@ class LiveConfig:
     of camera time from the first frame received (None: until the stream ends or `stop`); the
     fusion `volume` (without the image colour: every map a live run writes or streams is in
     class colours, and Open3D's depth-only integrate costs ~30 % less,
-    `inference.fusion.volume`) and chunk `policy`;
-    `stall_s`, how long the camera may deliver nothing (5 s: a camera's first frame can come
-    a second or two after its stream starts, a busy host's later); `first_sample_timeout_s` for the
-    tracker's first sample; `fusion_queue` frames between inference and fusion; Open3D and
-    OpenCV `threads`, and onnxruntime's `onnx_threads`; `status_every_s` between status
-    lines; `partial_every_s` between partial maps for the outputs that want them."""
+    `inference.fusion.volume`) and chunk `policy`; `stall_s`, how long the camera may deliver
+    nothing (5 s: a camera's first frame can come a second or two after its stream starts, a
+    busy host's later); `first_sample_timeout_s` for the tracker's first sample;
+    `fusion_queue` frames between inference and fusion; Open3D and OpenCV `threads`, and
+    onnxruntime's `onnx_threads`; `status_every_s` between status lines; `partial_every_s`
+    between partial maps for the outputs that want them."""
 
     pose: str = "tracker"
     depth: str = "network"
