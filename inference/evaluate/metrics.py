@@ -22,6 +22,7 @@ from collections.abc import Iterable
 
 import numpy as np
 
+from hw.classes import N_CLASSES
 from inference.errors import InferenceUsageError
 
 __all__ = ["DepthAccumulator", "SegAccumulator", "iou_from_confusion"]
@@ -217,7 +218,7 @@ class SegAccumulator:
 
     def __init__(
         self,
-        n_classes: int = 5,
+        n_classes: int = N_CLASSES,
         ignore: int | Iterable[int] | None = None,
         exclude: Iterable[int] = (),
     ) -> None:

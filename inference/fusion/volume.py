@@ -52,6 +52,7 @@ import cv2
 import numpy as np
 import open3d as o3d
 
+from hw.classes import N_CLASSES
 from inference.fusion.errors import FusionUsageError
 from inference.fusion.types import LabelledGeometry
 
@@ -89,7 +90,7 @@ class VolumeConfig:
     block_resolution: int = 8
     capacity_blocks: int = 8192
     depth_max_mm: float = 60.0
-    n_classes: int = 5
+    n_classes: int = N_CLASSES
     threads: int = 1
     image_colour: bool = True
 
