@@ -189,15 +189,15 @@ class DepthPoseObjective(nn.Module):
             out["translation"], out["angle"] = pose_terms["translation"], pose_terms["angle"]
             out["trans_err_mm"] = (p[:, 3:] - t[:, 3:]).norm(dim=1).pow(2).mean().sqrt()
             out["rot_err_deg"] = _rms_rotation_deg(p[:, :3].detach(), t[:, :3])
-        out["total"] = total
-        if terms.hints is not None:
-            out["hints"], out["hint_share"] = terms.hints, terms.hint_share
         if c.depth_truth > 0 and "depth_true" in batch:
             supervised = batch["depth_true"] * batch["truth_supervises"].view(-1, 1, 1, 1)
             term = log_depth_l1(depth, supervised)
             if term is not None:
                 out["depth_truth"] = term
-                out["total"] = total + c.depth_truth * term
+                total = total + c.depth_truth * term
+        out["total"] = total
+        if terms.hints is not None:
+            out["hints"], out["hint_share"] = terms.hints, terms.hint_share
         true = batch["pose_true"]
         ok = ~torch.isnan(true[:, 0])
         if ok.any():

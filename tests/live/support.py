@@ -49,14 +49,16 @@ class SlowNets:
         return getattr(self.nets, name)
 
 
-@functools.lru_cache(maxsize=25)
 def sbs_frame(n: int, width: int, height: int):
     """Side-by-side frame `n` of a one-second loop: a camera's frames cost its driver nothing,
     and the fake kernel makes them in the capture thread, so they are made once."""
+    return _loop_frame(n % 25, width, height)
+
+
+@functools.lru_cache(maxsize=25)
+def _loop_frame(n: int, width: int, height: int):
     import numpy as np
 
-    if n >= 25:
-        return sbs_frame(n % 25, width, height)
     left = image(n, height)
     return np.concatenate([left, np.roll(left, 3, axis=1)], axis=1)[:, :width]
 
