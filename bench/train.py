@@ -1,7 +1,8 @@
 """Benchmark: training steps per second of each profile and net, and where a step's time goes.
 
 Per profile (``--profiles``) and objective (depth-pose with the card's recipe — stereo, Depth
-Hints, the 20 mm angle lever — and seg), at batch ``--batch-size`` (8) of 256² frames of a small
+Hints, the 20 mm angle lever —, its pose stage — the pose net alone on the supervised pose
+loss, pairs also reversed — and seg), at batch ``--batch-size`` (8) of 256² frames of a small
 simulated printed/cadaver session recorded first, on ``--threads`` torch threads (2), after a
 warm-up step, ``--steps`` timed steps, each split into
 
@@ -71,6 +72,14 @@ def _objective(kind: str, profile: str, session: Path) -> tuple[torch.nn.Module,
         data = DepthPoseData(pairs, pose_filter_s=config.pose_filter_s, stereo=True, hints=True)
         depth, pose = build_nets(config, focal_px=float(data.K[0, 0]), baseline_mm=data.baseline_mm)
         return DepthPoseObjective(depth, pose, config), data
+    if kind == "pose-stage":  # `init` names no file: the timing needs no trained depth net
+        config = DepthPoseConfig(profile=profile, pose_only=True, reversed_pairs=True,
+                                 init="(untrained)", batch_size=8)  # fmt: skip
+        pairs = StereoPairDataset([session], stride=config.stride)
+        data = DepthPoseData(pairs, pose_filter_s=config.pose_filter_s, stereo=False,
+                             reversed_pairs=True)  # fmt: skip
+        depth, pose = build_nets(config, focal_px=float(data.K[0, 0]), baseline_mm=data.baseline_mm)
+        return DepthPoseObjective(depth, pose, config), data
     pairs = StereoPairDataset([session], stride=1, with_gt=True)
     return SegObjective(build_seg_net(profile)), SegData(pairs, augment=True, seed=0)
 
@@ -90,7 +99,8 @@ def measure(objective, data, variant: str, batch_size: int, steps: int) -> dict[
     if variant == "channels_last":
         objective = objective.to(memory_format=torch.channels_last)
     objective.train()
-    optimizer = torch.optim.Adam(objective.parameters(), lr=1e-4)
+    trained = getattr(objective, "trained_parameters", objective.parameters)
+    optimizer = torch.optim.Adam(trained(), lr=1e-4)
     splits: dict[str, list[float]] = {k: [] for k in ("data", "forward", "backward", "optimiser")}
     for step in range(steps + 1):
         t0 = time.perf_counter()
@@ -126,7 +136,8 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     load_before = os.getloadavg()[0]
     with tempfile.TemporaryDirectory() as tmp:
-        sessions = {"depth-pose": _record(Path(tmp), "printed", 1.6),
+        printed = _record(Path(tmp), "printed", 1.6)
+        sessions = {"depth-pose": printed, "pose-stage": printed,
                     "seg": _record(Path(tmp), "cadaver", 1.6)}  # fmt: skip
         for profile in args.profiles.split(","):
             for kind, session in sessions.items():

@@ -92,6 +92,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="start from this depth-pose checkpoint's nets (fine-tuning)",
     )
     dp.add_argument(
+        "--pose-only",
+        action="store_true",
+        default=None,
+        help="the pose stage: train the pose net alone on the supervised pose loss, keeping "
+        "the depth net of --init (a step costs ~1/50 of a joint one)",
+    )
+    dp.add_argument(
+        "--reversed-pairs",
+        action=argparse.BooleanOptionalAction,
+        help="--pose-only: also take every pair backwards, with the inverse motion (off)",
+    )
+    dp.add_argument(
         "--encoder-weights",
         type=Path,
         metavar="FILE",
@@ -277,7 +289,7 @@ def _depth_pose(args: argparse.Namespace) -> int:
             setattr(args, name, str(getattr(args, name)))
     names = (*COMMON, "stereo", "supervised", "stride", "pose_filter_s", "encoder_weights",
              "angle_lever_mm", "hints", "full_resolution", "depth_truth",
-             "self_supervised_sessions", "init")  # fmt: skip
+             "self_supervised_sessions", "init", "pose_only", "reversed_pairs")  # fmt: skip
     return _run(args, "depth-pose", DepthPoseConfig, names, train_depth_pose)
 
 

@@ -139,7 +139,14 @@ class DepthPoseData(torch.utils.data.Dataset):
     (1, H, W): the classical stereo disparity of left_t (0 = none); with `truth`,
     ``depth_true`` (1, H, W) mm (0 = none, all 0 where the session has no truth) and
     ``truth_supervises``, whether training may learn from it (not for `unposed` sessions: a
-    training set holds no truth of theirs; a `validation` set keeps it, to score them)."""
+    training set holds no truth of theirs; a `validation` set keeps it, to score them).
+
+    With `reversed_pairs` every pair is also taken backwards, as a second sample: the frames
+    swapped, ``(I_{t+1}, I_t)``, and the inverse motion ``X_{t+1→t}`` as its targets (items
+    ``n … 2n−1`` of the ``n`` pairs). It doubles what a pose net sees at no cost of recording and
+    keeps it from learning the sweeps' direction as a prior; the frame at t+1 has no right
+    image, hint or truth, so it takes a left-only, truth-free set (`train_depth_pose`'s pose
+    stage)."""
 
     def __init__(
         self,
@@ -151,12 +158,18 @@ class DepthPoseData(torch.utils.data.Dataset):
         truth: bool = False,
         unposed: Sequence[str] = (),
         validation: bool = False,
+        reversed_pairs: bool = False,
     ) -> None:
         if len(pairs) == 0:
             raise InferenceUsageError("no frame pairs with poses at both ends in this split")
         if hints and not stereo:
             raise InferenceUsageError("depth hints come from the stereo pair: train --stereo")
+        if reversed_pairs and (stereo or hints or truth):
+            raise InferenceUsageError(
+                "reversed pairs have no right image, hint or truth at t+1: a left-only set"
+            )
         self.pairs = pairs
+        self.reversed_pairs = reversed_pairs
         self.stereo, self.hints, self.truth = stereo, hints, truth
         self.unposed = frozenset(unposed)
         self.store = FrameStore(
@@ -164,18 +177,25 @@ class DepthPoseData(torch.utils.data.Dataset):
             no_truth=() if validation else unposed,
         )  # fmt: skip
         smoothed = [smooth_trajectory(s.t_ns, s.T_world_cam, pose_filter_s) for s in pairs.sessions]
-        self.poses = np.full((len(pairs), 6), np.nan, np.float32)
-        self.poses_true = np.full((len(pairs), 6), np.nan, np.float32)
-        self.motion_true = np.full(len(pairs), np.nan)
+        n = len(pairs)
+        rows = 2 * n if reversed_pairs else n  # rows n… are the reversed pairs' targets
+        self.poses = np.full((rows, 6), np.nan, np.float32)
+        self.poses_true = np.full((rows, 6), np.nan, np.float32)
+        self.motion_true = np.full(n, np.nan)
         for i, (k, a, b) in enumerate(pairs.pairs):
             R1 = pairs.rectifier(k).R1
             posed = not np.isnan(smoothed[k][a][0, 0]) and not np.isnan(smoothed[k][b][0, 0])
             if posed and pairs.sessions[k].path.name not in unposed:
                 self.poses[i] = pose_vector(relative_motion(smoothed[k][a], smoothed[k][b], R1))
+                if reversed_pairs:
+                    backwards = relative_motion(smoothed[k][b], smoothed[k][a], R1)
+                    self.poses[n + i] = pose_vector(backwards)
             gt = getattr(pairs.sessions[k], "T_world_cam_gt", None)
             if gt is not None and not np.isnan(gt[a, 0, 0]) and not np.isnan(gt[b, 0, 0]):
                 T = relative_motion(gt[a], gt[b], R1)
                 self.poses_true[i] = pose_vector(T)
+                if reversed_pairs:
+                    self.poses_true[n + i] = pose_vector(relative_motion(gt[b], gt[a], R1))
                 self.motion_true[i] = np.linalg.norm(T[:3, 3])
         rectifier = pairs.rectifier(0)
         self.K = torch.tensor(rectifier.K, dtype=torch.float32)
@@ -191,17 +211,20 @@ class DepthPoseData(torch.utils.data.Dataset):
                 )
 
     def __len__(self) -> int:
-        return len(self.pairs)
+        return len(self.poses)
 
     def target_error(self) -> TargetAccuracy | None:
-        """The supervision targets against the truth (None without true poses)."""
-        ok = ~np.isnan(self.poses_true[:, 0]) & ~np.isnan(self.poses[:, 0])
+        """The supervision targets of the forward pairs against the truth (None without true
+        poses)."""
+        n = len(self.pairs)
+        poses, true = self.poses[:n], self.poses_true[:n]
+        ok = ~np.isnan(true[:, 0]) & ~np.isnan(poses[:, 0])
         if not ok.any():
             return None
-        dt = self.poses[ok, 3:] - self.poses_true[ok, 3:]
+        dt = poses[ok, 3:] - true[ok, 3:]
         dr = [
             (Rotation.from_euler("xyz", p).inv() * Rotation.from_euler("xyz", q)).magnitude()
-            for p, q in zip(self.poses[ok, :3], self.poses_true[ok, :3], strict=True)
+            for p, q in zip(poses[ok, :3], true[ok, :3], strict=True)
         ]
         return TargetAccuracy(
             float(np.sqrt((dt**2).sum(1).mean())),
@@ -211,7 +234,9 @@ class DepthPoseData(torch.utils.data.Dataset):
         )
 
     def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
-        k, a, b = self.pairs.pairs[i]
+        k, a, b = self.pairs.pairs[i % len(self.pairs)]
+        if i >= len(self.pairs):  # a reversed pair (see the class)
+            a, b = b, a
         item = {
             "left_t": to_tensor(self.store.get(k, a, "left")),
             "left_t1": to_tensor(self.store.get(k, b, "left")),

@@ -11,13 +11,21 @@ Monodepth2) and a supervised depth term where a training session keeps true dept
 (`depth_truth`, its weight, [0]: a printed phantom's model rendered at the tracked pose gives
 it in a lab; the self-supervised sessions' truth is never read for training).
 
+The pose stage (`pose_only`, beyond the paper). A depth+pose step costs ~1 s on 2 CPU cores,
+nearly all of it the depth net and the warping; the pose net alone costs ~1/50 of that. Its
+supervised loss needs neither, so after a joint run a pose stage trains the pose net alone on
+``L_pose`` from the joint run's checkpoint (`init`, whose depth net it keeps unchanged),
+optionally with each pair also taken backwards (`reversed_pairs`, see
+`inference.train.data.DepthPoseData`): thousands of pose steps in the time of a few joint ones,
+where the joint run's few pose steps left the pose net little better than predicting no motion.
+
 Logged per epoch (train and validation): ``total``, ``photometric``, ``smoothness``,
-``hints`` (and ``hint_share``), ``depth_truth`` (the supervised depth term, where it is
-on), ``translation`` and ``angle`` (the paper's ``L_Trl``,
-``L_Ang`` against the supervision targets), ``trans_err_mm`` / ``rot_err_deg`` (RMS against
-the same targets) and, where the sessions keep true poses, ``trans_err_true_mm`` /
-``rot_err_true_deg`` with the error of predicting no motion beside them
-(``trans_no_motion_mm`` / ``rot_no_motion_deg``); where they keep true depth (validation),
+``hints`` (and ``hint_share``), ``depth_truth`` (the supervised depth term, where it is on),
+``translation`` and ``angle`` (the paper's ``L_Trl``, ``L_Ang`` against the supervision
+targets) and ``pose`` (their sum, weighted as the total adds it), ``trans_err_mm`` /
+``rot_err_deg`` (RMS against the same targets) and, where the sessions keep true poses,
+``trans_err_true_mm`` / ``rot_err_true_deg`` with the error of predicting no motion beside
+them (``trans_no_motion_mm`` / ``rot_no_motion_deg``); where they keep true depth (validation),
 ``depth_abs_rel`` and ``depth_a1`` (δ < 1.25), metric, without median scaling.
 """
 
@@ -56,7 +64,9 @@ class DepthPoseConfig(DictConfig):
     `self_supervised_sessions`: sessions (folder names among the data) that give
     self-supervised samples only — every frame pair, posed or not, and no pose loss (the
     target domain's video without poses or truth); `init`: a depth-pose checkpoint whose nets
-    start the run (fine-tuning, with a new optimiser and schedule).
+    start the run (fine-tuning, with a new optimiser and schedule); `pose_only`: train the pose
+    net alone on the supervised pose loss, keeping `init`'s depth net (the pose stage, see
+    module), and `reversed_pairs` (pose stage only) adds every pair backwards.
     """
 
     profile: str = "realtime"
@@ -78,6 +88,8 @@ class DepthPoseConfig(DictConfig):
     jitter_p: float = 0.5
     self_supervised_sessions: tuple[str, ...] = ()
     init: str | None = None
+    pose_only: bool = False
+    reversed_pairs: bool = False
     val_block_s: float = 3.0
     val_every: int = 4
     val_sessions: tuple[str, ...] = ()
@@ -109,9 +121,34 @@ class DepthPoseConfig(DictConfig):
         check("val_block_s", self.val_block_s > 0, "> 0")
         check("val_every", self.val_every >= 2, ">= 2")
         check("max_steps", self.max_steps is None or self.max_steps >= 1, "None or >= 1")
+        check(
+            "reversed_pairs",
+            self.pose_only or not self.reversed_pairs,
+            "off without --pose-only (a reversed pair has no right image, hint or truth)",
+        )
+        if self.pose_only:
+            stage = "--pose-only trains the pose net alone on the supervised pose loss"
+            refused = {
+                "--self-supervised-only": not self.supervised,
+                "--hints": self.hints,
+                "--full-resolution": self.full_resolution,
+                "--depth-truth": self.depth_truth > 0,
+                "--self-supervised-sessions": bool(self.self_supervised_sessions),
+            }
+            given = [flag for flag, on in refused.items() if on]
+            if given:
+                raise InferenceUsageError(
+                    f"{stage}: drop {', '.join(given)} (they train the depth net)"
+                )
+            if self.init is None:
+                raise InferenceUsageError(
+                    f"{stage} and keeps the depth net of --init: give --init CHECKPOINT"
+                )
 
     @property
     def variant(self) -> str:
+        if self.pose_only:
+            return "pose stage (the pose net alone, supervised)"
         mode = "stereo" if self.stereo else "mono"
         return f"self-supervised {mode}" if not self.supervised else f"supervised {mode}"
 
@@ -134,7 +171,7 @@ class DepthPoseObjective(nn.Module):
 
     LOGGED = (
         "total", "photometric", "smoothness", "automask", "hints", "hint_share", "depth_truth",
-        "translation", "angle", "trans_err_mm", "rot_err_deg", "trans_err_true_mm",
+        "translation", "angle", "pose", "trans_err_mm", "rot_err_deg", "trans_err_true_mm",
         "rot_err_true_deg", "trans_no_motion_mm", "rot_no_motion_deg", "depth_abs_rel",
         "depth_a1",
     )  # fmt: skip
@@ -142,9 +179,15 @@ class DepthPoseObjective(nn.Module):
     def __init__(self, depth_net: DepthNet, pose_net: PoseNet, config: DepthPoseConfig) -> None:
         super().__init__()
         self.depth_net, self.pose_net, self.config = depth_net, pose_net, config
+        if config.pose_only:  # frozen: no optimiser step, and DDP syncs no gradient of it
+            depth_net.requires_grad_(False)
 
     def nets(self) -> dict[str, nn.Module]:
         return {"depth": self.depth_net, "pose": self.pose_net}
+
+    def trained_parameters(self) -> list[nn.Parameter]:
+        """What the optimiser steps: the pose net's alone in the pose stage."""
+        return [p for p in self.parameters() if p.requires_grad]
 
     def forward(self, batch: dict[str, torch.Tensor], epoch: int) -> dict[str, torch.Tensor]:
         c = self.config
@@ -154,8 +197,12 @@ class DepthPoseObjective(nn.Module):
             net_t, net_t1 = jitter_batch(
                 [left_t, left_t1], batch["index"], seed=c.seed, epoch=epoch, p=c.jitter_p
             )
-        depth, *sigmas = self.depth_net(net_t)
         pose, X = self.pose_net(net_t, net_t1)
+        out = self._pose_figures(pose, batch)
+        if c.pose_only:
+            out["total"] = out.get("pose", pose.sum() * 0.0)  # a batch without targets: 0
+            return out
+        depth, *sigmas = self.depth_net(net_t)
         sources, motions = [left_t1], [torch.linalg.inv(X)]
         if c.stereo:
             sources.append(batch["right_t"])
@@ -173,22 +220,12 @@ class DepthPoseObjective(nn.Module):
             disparity_from_sigma=net.disparity_from_sigma,
             focal_baseline=net.focal_baseline,
         )
-        target = batch["pose"]
-        has_target = ~torch.isnan(target[:, 0])
-        out = {
-            "photometric": terms.photometric,
-            "smoothness": terms.smoothness,
-            "automask": terms.automask,
-        }
+        out.update(
+            photometric=terms.photometric, smoothness=terms.smoothness, automask=terms.automask
+        )
         total = terms.total
-        if has_target.any():
-            p, t = pose[has_target], target[has_target]
-            pose_terms = supervised_pose_loss(p, t, angle_lever_mm=c.angle_lever_mm)
-            if c.supervised:
-                total = total + pose_terms["pose"] * has_target.float().mean()
-            out["translation"], out["angle"] = pose_terms["translation"], pose_terms["angle"]
-            out["trans_err_mm"] = (p[:, 3:] - t[:, 3:]).norm(dim=1).pow(2).mean().sqrt()
-            out["rot_err_deg"] = _rms_rotation_deg(p[:, :3].detach(), t[:, :3])
+        if c.supervised and "pose" in out:
+            total = total + out["pose"]
         if c.depth_truth > 0 and "depth_true" in batch:
             supervised = batch["depth_true"] * batch["truth_supervises"].view(-1, 1, 1, 1)
             term = log_depth_l1(depth, supervised)
@@ -198,6 +235,26 @@ class DepthPoseObjective(nn.Module):
         out["total"] = total
         if terms.hints is not None:
             out["hints"], out["hint_share"] = terms.hints, terms.hint_share
+        if "depth_true" in batch:
+            out.update(depth_figures(depth.detach(), batch["depth_true"]))
+        return out
+
+    def _pose_figures(
+        self, pose: torch.Tensor, batch: dict[str, torch.Tensor]
+    ) -> dict[str, torch.Tensor]:
+        """The pose loss against the targets (``pose``: weighted by the batch's share of pairs
+        with targets, the term the total adds), its terms and errors, and the errors against
+        the truth with predicting no motion's beside them, over the pairs that have each."""
+        out: dict[str, torch.Tensor] = {}
+        target = batch["pose"]
+        has_target = ~torch.isnan(target[:, 0])
+        if has_target.any():
+            p, t = pose[has_target], target[has_target]
+            terms = supervised_pose_loss(p, t, angle_lever_mm=self.config.angle_lever_mm)
+            out["pose"] = terms["pose"] * has_target.float().mean()
+            out["translation"], out["angle"] = terms["translation"], terms["angle"]
+            out["trans_err_mm"] = (p[:, 3:] - t[:, 3:]).norm(dim=1).pow(2).mean().sqrt()
+            out["rot_err_deg"] = _rms_rotation_deg(p[:, :3].detach(), t[:, :3])
         true = batch["pose_true"]
         ok = ~torch.isnan(true[:, 0])
         if ok.any():
@@ -206,8 +263,6 @@ class DepthPoseObjective(nn.Module):
             out["rot_err_true_deg"] = _rms_rotation_deg(p[:, :3], t[:, :3])
             out["trans_no_motion_mm"] = t[:, 3:].norm(dim=1).pow(2).mean().sqrt()
             out["rot_no_motion_deg"] = _rms_rotation_deg(torch.zeros_like(t[:, :3]), t[:, :3])
-        if "depth_true" in batch:
-            out.update(depth_figures(depth.detach(), batch["depth_true"]))
         return out
 
 
@@ -307,10 +362,15 @@ def train_depth_pose(
         smoothing_s=config.pose_filter_s,
         unposed=unposed,
     )
-    settings = {"pose_filter_s": config.pose_filter_s, "stereo": config.stereo, "unposed": unposed}
-    train = DepthPoseData(train_pairs, **settings, hints=config.hints,
-                          truth=config.depth_truth > 0)  # fmt: skip
-    val = DepthPoseData(val_pairs, **settings, hints=config.hints, truth=True, validation=True)
+    if config.pose_only:  # the pose net sees left frames only, and no depth is scored
+        train = DepthPoseData(train_pairs, pose_filter_s=config.pose_filter_s, stereo=False,
+                              reversed_pairs=config.reversed_pairs)  # fmt: skip
+        val = DepthPoseData(val_pairs, pose_filter_s=config.pose_filter_s, stereo=False)
+    else:
+        settings = {"pose_filter_s": config.pose_filter_s, "stereo": config.stereo,
+                    "unposed": unposed, "hints": config.hints}  # fmt: skip
+        train = DepthPoseData(train_pairs, **settings, truth=config.depth_truth > 0)
+        val = DepthPoseData(val_pairs, **settings, truth=True, validation=True)
     if dist.is_main:
         error = train.target_error()
         if error is not None:
@@ -331,7 +391,7 @@ def train_depth_pose(
     if config.init and resume is None:
         _initialise(depth_net, pose_net, Path(config.init), config.profile)
     objective = DepthPoseObjective(depth_net, pose_net, config)
-    optimizer = torch.optim.Adam(objective.parameters(), lr=config.lr)
+    optimizer = torch.optim.Adam(objective.trained_parameters(), lr=config.lr)
     rectified = {"K": train.K.tolist(), "baseline_mm": train.baseline_mm, "metric": config.metric}
     return start_run(
         objective,

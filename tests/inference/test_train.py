@@ -14,6 +14,7 @@ import pytest
 import torch
 
 from arthromap.cli import main
+from inference.errors import InferenceUsageError
 from inference.train.checkpoint import load_checkpoint
 from inference.train.data import DepthPoseData, smooth_trajectory
 from inference.train.depth_pose import DepthPoseConfig, DepthPoseObjective, build_nets
@@ -246,3 +247,69 @@ def test_bad_input_is_refused_before_training(
     assert not (out / "checkpoint.pt").exists()
     if case == "existing-out":
         assert (out / "keep.txt").read_text() == "mine"
+
+
+def test_a_reversed_pair_swaps_the_frames_and_inverts_the_motion(printed_sessions):
+    from capture.dataset import StereoPairDataset
+    from inference.nets.pose import pose_vector_to_matrix
+
+    pairs = StereoPairDataset(printed_sessions[:1], stride=3)
+    data = DepthPoseData(pairs, pose_filter_s=0.2, stereo=False, reversed_pairs=True)
+    n = len(pairs)
+    assert len(data) == 2 * n
+    for i in (0, n // 2, n - 1):
+        forward, backward = data[i], data[n + i]
+        assert torch.equal(backward["left_t"], forward["left_t1"])
+        assert torch.equal(backward["left_t1"], forward["left_t"])
+        for key in ("pose", "pose_true"):
+            there = pose_vector_to_matrix(forward[key][None].double())[0]
+            back = pose_vector_to_matrix(backward[key][None].double())[0]
+            assert float(forward[key][3:].norm()) > 0.05  # the pair moves
+            np.testing.assert_allclose((there @ back).numpy(), np.eye(4), atol=1e-5)
+    assert data.target_error().pairs == n  # the forward pairs' targets only
+    with pytest.raises(InferenceUsageError, match="left-only"):
+        DepthPoseData(pairs, pose_filter_s=0.2, stereo=True, reversed_pairs=True)
+
+
+def test_the_pose_stage_trains_the_pose_net_alone_from_the_init_run(
+    printed_sessions, trained_runs, tmp_path
+):
+    """`--pose-only`: the depth net is --init's, bit for bit; the pose net moves; validation
+    logs the pose errors against truth beside no motion's, and no photometric term."""
+    run, _ = trained_runs
+    init = run / "checkpoint.pt"
+    out = tmp_path / "pose"
+    assert train(printed_sessions, out, "--pose-only", "--init", str(init),
+                 "--reversed-pairs", "--lr", "1e-3") == 0  # fmt: skip
+    before = load_checkpoint(init, kind="depth-pose")["models"]
+    after = load_checkpoint(out / "checkpoint.pt", kind="depth-pose")
+    for key, value in before["depth"].items():
+        assert torch.equal(value, after["models"]["depth"][key]), key
+    moved = [k for k, v in before["pose"].items() if not torch.equal(v, after["models"]["pose"][k])]
+    assert moved
+    val = after["history"][-1]["val"]
+    assert val["trans_no_motion_mm"] > 0.1 and val["trans_err_true_mm"] > 0
+    assert "photometric" not in val and "photometric" not in after["history"][-1]["train"]
+    assert after["config"]["pose_only"] and after["config"]["reversed_pairs"]
+
+
+@pytest.mark.parametrize(
+    ("extra", "match"),
+    [
+        (["--pose-only"], "give --init CHECKPOINT"),
+        (["--pose-only", "--init", "{init}", "--hints", "--depth-truth", "1"],
+         "drop --hints, --depth-truth"),
+        (["--pose-only", "--init", "{init}", "--self-supervised-only"],
+         "drop --self-supervised-only"),
+        (["--reversed-pairs"], "--reversed-pairs must be off without --pose-only"),
+    ],
+)  # fmt: skip
+def test_the_pose_stage_refuses_what_trains_depth(
+    extra, match, printed_sessions, trained_runs, tmp_path, capsys
+):
+    init = trained_runs[0] / "checkpoint.pt"
+    out = tmp_path / "run"
+    assert train(printed_sessions, out, *[e.format(init=init) for e in extra]) == 2
+    err = no_training(capsys)
+    assert match in err, err
+    assert "epoch 1" not in err and not out.exists()
