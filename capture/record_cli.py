@@ -29,6 +29,7 @@ SIM_OPTIONS = {
     "--view": ("view",),
     "--amplitude": ("amplitude_mm",),
     "--speed": ("speed_mm_s",),
+    "--start-s": ("start_s",),
     "--tracker-noise": ("position_noise_mm", "rotation_noise_deg"),
 }
 
@@ -69,6 +70,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         )  # fmt: skip
     motion.add_argument("--amplitude", metavar="MM",
                         help="sweep amplitude, mm (default 3; the bound depends on the view)",
+                        )  # fmt: skip
+    motion.add_argument("--start-s", metavar="S",
+                        help="start S seconds along the path (default 0): sessions of one "
+                        "knee, view and speed then move differently, not only in time",
                         )  # fmt: skip
     motion.add_argument("--tracker-noise", metavar="MM,DEG",
                         help="Aurora noise, RMS position mm and angle degrees (default 0.5,0.3; "

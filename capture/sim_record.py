@@ -43,11 +43,12 @@ SIM_TRACKER_NOISE_MAX = (5.0, 5.0)  # mm, deg: ten times the Aurora's 0.5 mm / 0
 # RaycastingScene.compute_distance over 200 s of the sweep, rounded down): beyond it the camera
 # enters the meniscus or a condyle.
 SIM_AMPLITUDE_MAX_MM = (6.0, 7.0, 9.0, 3.5, 6.0, 7.5)
+SIM_START_MAX_S = 200.0  # the 200 s those bounds were measured over
 
 
 def check_sim_motion(
     motion: str, view: int, amplitude_mm: float, speed_mm_s: float | None,
-    position_noise_mm: float, rotation_noise_deg: float,
+    position_noise_mm: float, rotation_noise_deg: float, start_s: float = 0.0,
 ) -> dict[str, str]:  # fmt: skip
     """What is wrong with these `RigConfig` motion and noise settings for the knee (``record
     --sim``'s bounds above), by `RigConfig` field; empty when all are good. `speed_mm_s` only
@@ -66,6 +67,8 @@ def check_sim_motion(
         problems["speed_mm_s"] = "only for the sweep motion (portal is a fixed slow sweep)"
     elif speed_mm_s is not None and not 0 < speed_mm_s <= SIM_SPEED_MAX_MM_S:
         problems["speed_mm_s"] = f"must be > 0 and at most {SIM_SPEED_MAX_MM_S:g} mm/s"
+    if not 0 <= start_s <= SIM_START_MAX_S:
+        problems["start_s"] = f"must be in [0, {SIM_START_MAX_S:g}] s"
     max_mm, max_deg = SIM_TRACKER_NOISE_MAX
     if not 0 <= position_noise_mm <= max_mm:
         problems["position_noise_mm"] = f"position noise must be in [0, {max_mm:g}] mm"

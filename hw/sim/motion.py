@@ -8,7 +8,7 @@ the truth at any time resolution after the fact.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Protocol
 
 import numpy as np
@@ -56,7 +56,9 @@ class SweepMotion:
     """A smooth sweep around a centre: each axis oscillates with its own amplitude and period.
 
     Translation: ``centre + amplitude * sin(2π t / period + phase)`` per axis (mm). Rotation: a
-    base orientation (rotation vector, rad) composed with a small oscillating rotation vector.
+    base orientation (rotation vector, rad) composed with a small oscillating rotation vector,
+    ``amplitude * sin(2π t / period + phase)`` per axis (rad). `started_at` shifts both along
+    the path.
     The defaults give ~20 mm/s, mostly in x/y, with a few degrees of tilt and roll, inside an
     Aurora planar field generator's volume.
     """
@@ -68,6 +70,7 @@ class SweepMotion:
     base_rotvec_rad: tuple[float, float, float] = (np.pi, 0.0, 0.0)
     rotation_amplitude_rad: tuple[float, float, float] = (0.08, 0.06, 0.15)
     rotation_period_s: tuple[float, float, float] = (7.0, 5.0, 8.0)
+    rotation_phase_rad: tuple[float, float, float] = (0.0, 0.0, 0.0)
     _base: Rotation = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -83,12 +86,30 @@ class SweepMotion:
             omega * t + np.asarray(self.phase_rad)
         )
         rotation_omega = 2 * np.pi / np.asarray(self.rotation_period_s)
-        wobble = np.asarray(self.rotation_amplitude_rad) * np.sin(rotation_omega * t)
+        wobble = np.asarray(self.rotation_amplitude_rad) * np.sin(
+            rotation_omega * t + np.asarray(self.rotation_phase_rad)
+        )
         rotation = self._base * Rotation.from_rotvec(wobble)
         return make_pose(rotation, translation).reshape(-1, 4, 4)
 
     def pose_at(self, t_s: float) -> np.ndarray:
         return self.poses_at(np.array([t_s]))[0]
+
+    def started_at(self, start_s: float) -> SweepMotion:
+        """The same sweep with time 0 where this one is at `start_s` seconds: its pose at ``t``
+        is this one's at ``start_s + t``."""
+
+        def advanced(phases: tuple[float, ...], periods: tuple[float, ...]) -> tuple:
+            return tuple(
+                float((p + 2 * np.pi * start_s / T) % (2 * np.pi))
+                for p, T in zip(phases, periods, strict=True)
+            )
+
+        return replace(
+            self,
+            phase_rad=advanced(self.phase_rad, self.period_s),
+            rotation_phase_rad=advanced(self.rotation_phase_rad, self.rotation_period_s),
+        )
 
 
 def look_at(

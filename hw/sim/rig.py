@@ -58,6 +58,7 @@ and pose of every tracker frame).
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
@@ -87,7 +88,8 @@ class RigConfig:
     Scene: the knee's `look` and `seed`; the camera follows `motion` around suggested view
     `view`: ``"portal"`` is `Phantom.portal_motion` (a slow sweep of `amplitude_mm`, ~2.5 mm/s
     at 3 mm), ``"sweep"`` the same path with its translation sped up to an RMS speed of
-    `speed_mm_s` (see `knee_trajectory`).
+    `speed_mm_s` (see `knee_trajectory`); the camera starts `start_s` seconds along that path
+    (sessions of one knee, view and speed then differ in their motion, not only in time).
 
     Sensor: ``T_sensor_cam`` has the rotation `sensor_rotation_deg` (xyz Euler angles, degrees)
     and the translation `sensor_translation_mm` (the camera's optical centre in the sensor
@@ -116,6 +118,7 @@ class RigConfig:
     view: int = 0
     amplitude_mm: float = 3.0
     speed_mm_s: float = 20.0
+    start_s: float = 0.0
 
     sensor_rotation_deg: tuple[float, float, float] = (4.0, -7.0, 95.0)
     sensor_translation_mm: tuple[float, float, float] = (1.8, -2.4, -6.5)
@@ -153,6 +156,7 @@ class RigConfig:
         check("view", self.view >= 0, ">= 0")
         check("amplitude_mm", self.amplitude_mm > 0, "> 0")
         check("speed_mm_s", self.speed_mm_s > 0, "> 0")
+        check("start_s", math.isfinite(self.start_s) and self.start_s >= 0, "finite and >= 0")
         check("sensor_rotation_deg", len(self.sensor_rotation_deg) == 3, "3 angles")
         check("sensor_translation_mm", len(self.sensor_translation_mm) == 3, "3 values")
         check("fps", self.fps > 0, "> 0")
@@ -257,15 +261,17 @@ def rms_speed_mm_s(motion: SweepMotion) -> float:
 def knee_trajectory(phantom: Phantom, config: RigConfig) -> SweepMotion:
     """The camera's trajectory `T_world_cam` for `config`: `Phantom.portal_motion` around
     suggested view ``config.view``, or for ``motion="sweep"`` the same path with its translation
-    periods scaled so that the RMS speed is ``config.speed_mm_s`` (orientation unchanged)."""
+    periods scaled so that the RMS speed is ``config.speed_mm_s`` (orientation unchanged);
+    either started ``config.start_s`` seconds along it (`SweepMotion.started_at`)."""
     views = len(phantom.suggested_views())
     if config.view >= views:
         raise ValueError(f"RigConfig.view {config.view} is not one of the {views} suggested views")
     portal = phantom.portal_motion(config.view, config.amplitude_mm)
-    if config.motion == "portal":
-        return portal
-    scale = rms_speed_mm_s(portal) / config.speed_mm_s
-    return dataclasses.replace(portal, period_s=tuple(p * scale for p in portal.period_s))
+    path = portal
+    if config.motion == "sweep":
+        scale = rms_speed_mm_s(portal) / config.speed_mm_s
+        path = dataclasses.replace(portal, period_s=tuple(p * scale for p in portal.period_s))
+    return path.started_at(config.start_s) if config.start_s else path
 
 
 class SimulatedRig:

@@ -219,7 +219,7 @@ def noisy(tmp_path_factory):
     root = tmp_path_factory.mktemp("record-sim-noisy")
     calibration = write_rig_truth(root / "calib", SimulatedRig().truth)
     argv = ["record", "--sim", "--seconds", str(NOISY_SECONDS), "--motion", "sweep",
-            "--speed", str(SPEED_MM_S), "--view", "1", "--amplitude", "4",
+            "--speed", str(SPEED_MM_S), "--view", "1", "--amplitude", "4", "--start-s", "40",
             "--tracker-noise", f"{NOISE_MM},{NOISE_DEG}", "--calib", str(calibration),
             "--out", str(root / "session"), "--no-fsync"]  # fmt: skip
     rigs: list[SimulatedRig] = []
@@ -237,7 +237,8 @@ def test_the_motion_options_reach_the_rig_and_the_manifest(noisy):
     assert rc == 0
     saved = Session(path).manifest.devices["simulated_rig"]
     wanted = {"motion": "sweep", "speed_mm_s": SPEED_MM_S, "view": 1, "amplitude_mm": 4.0,
-              "position_noise_mm": NOISE_MM, "rotation_noise_deg": NOISE_DEG}  # fmt: skip
+              "start_s": 40.0, "position_noise_mm": NOISE_MM,
+              "rotation_noise_deg": NOISE_DEG}  # fmt: skip
     assert {k: saved[k] for k in wanted} == wanted
     assert RigConfig.from_dict(saved) == rig.config
     assert abs(rms_speed_mm_s(rig.trajectory) - SPEED_MM_S) < 1e-9
@@ -287,6 +288,10 @@ BAD_OPTIONS = [
     (["--tracker-noise", "50,0.3"], "--tracker-noise", "50,0.3"),
     (["--tracker-noise", "inf,0"], "--tracker-noise", "inf,0"),
     (["--tracker-noise", "a,b"], "--tracker-noise", "a,b"),
+    (["--start-s", "-1"], "--start-s", "-1"),
+    (["--start-s", "500"], "--start-s", "500"),
+    (["--start-s", "nan"], "--start-s", "nan"),
+    (["--start-s", "soon"], "--start-s", "soon"),
     (["--seconds", "0"], "--seconds", "0"),
     (["--seconds", "-1"], "--seconds", "-1"),
 ]

@@ -3,6 +3,7 @@ tracker driver and the endoscope source, and scored against the rig's own ground
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 import time
 from dataclasses import dataclass
@@ -308,6 +309,21 @@ def test_knee_trajectories_portal_and_sweep_at_the_configured_speed(phantom):
                                portal.poses_at(t[:1000:97])[:, :3, :3])  # fmt: skip
     with pytest.raises(ValueError, match="view 99"):
         knee_trajectory(phantom, RigConfig(view=99))
+
+
+@pytest.mark.parametrize("motion", ["portal", "sweep"])
+def test_a_later_start_is_the_same_path_further_along(phantom, motion):
+    """`start_s`: another session of the knee, view and speed moves through other phases of the
+    sweep (its relative motions differ), along the same path."""
+    config = RigConfig(view=1, motion=motion, speed_mm_s=12.0)
+    path = knee_trajectory(phantom, config)
+    later = knee_trajectory(phantom, dataclasses.replace(config, start_s=37.5))
+    t = np.linspace(0.0, 12.0, 301)
+    np.testing.assert_allclose(later.poses_at(t), path.poses_at(t + 37.5), atol=1e-9)
+    step = lambda m: np.linalg.norm(np.diff(m.poses_at(t)[:, :3, 3], axis=0), axis=1)  # noqa: E731
+    assert np.abs(step(later) - step(path)).max() > 0.2 * step(path).max()
+    with pytest.raises(ValueError, match="start_s"):
+        RigConfig(start_s=-1.0)
 
 
 def test_the_look_picks_the_knee_phantom():
