@@ -47,14 +47,10 @@ Resolved = list[tuple[int, np.ndarray]]
 
 def pose_net_motion(nets: Any) -> RelativePose:
     """The `RelativePose` of the pose net of a `inference.runtime.frame_nets.FrameNets`: one
-    run of the net on the pair (a, b). Leaves the nets with no previous frame (`reset`)."""
+    run of the net on the pair (a, b) (`FrameNets.pair_motion`)."""
 
     def relative(left_a: np.ndarray, left_b: np.ndarray) -> np.ndarray:
-        nets.reset()
-        nets.motion(left_a)
-        T_a_b, _ = nets.motion(left_b)
-        nets.reset()
-        return np.asarray(T_a_b, np.float64)
+        return nets.pair_motion(left_a, left_b)[0]
 
     return relative
 

@@ -81,7 +81,7 @@ class TrueDepth:
 class NetworkDepth:
     """``--depth network``: the rectified left frame through the depth and segmentation nets
     (`FrameNets`), with the class probabilities (the chunks then sum log-probabilities). The
-    pose net is not run here (the nets are reset first): the pose sources chain it."""
+    pose net is not run here: the pose sources chain it."""
 
     needs_truth, needs_nets = False, True
 
@@ -91,8 +91,7 @@ class NetworkDepth:
         self.nets = context.nets
 
     def predict(self, frame: RectifiedFrame) -> Prediction:
-        self.nets.reset()
-        return self.nets(frame.left)
+        return self.nets(frame.left, motion=False)
 
 
 class _Immediate:

@@ -109,13 +109,15 @@ class FrameNets:
         """Forget the previous frame: the next call starts a new sequence (no pose)."""
         self._previous = None
 
-    def __call__(self, left: np.ndarray) -> Prediction:
-        """The `Prediction` of the next frame `left` (RGB uint8 (256, 256, 3)); see class."""
+    def __call__(self, left: np.ndarray, *, motion: bool = True) -> Prediction:
+        """The `Prediction` of the next frame `left` (RGB uint8 (256, 256, 3)); see class.
+        ``motion=False``: depth and labels only, for a run that poses its frames otherwise
+        (the pose net is not run, and the previous frame stays what it was)."""
         image = image_batch(left)
         net_ms: dict[str, float] = {}
         depth = self._timed(self.depth, image, net_ms)["depth_mm"][0, 0]
         seg = self._timed(self.seg, image, net_ms)
-        T_prev_cur = self._motion(image, net_ms)
+        T_prev_cur = self._motion(image, net_ms) if motion else None
         near, far = self._valid_mm
         valid = (depth > near) & (depth < far)
         return Prediction(
@@ -131,6 +133,15 @@ class FrameNets:
         of the next frame `left` (as in `Prediction`; None for the first) and its `net_ms`."""
         net_ms: dict[str, float] = {}
         return self._motion(image_batch(left), net_ms), net_ms
+
+    def pair_motion(
+        self, left_a: np.ndarray, left_b: np.ndarray
+    ) -> tuple[np.ndarray, dict[str, float]]:
+        """``T_a_b`` (4×4, mm: maps points of b's camera into a's) of two frames, the pose net
+        run once on the pair, and its `net_ms`; the previous frame stays what it was."""
+        net_ms: dict[str, float] = {}
+        pair = pair_batch(image_batch(left_a), image_batch(left_b))
+        return self._timed(self.pose, pair, net_ms)["T"][0].astype(np.float64), net_ms
 
     def _motion(self, image: np.ndarray, net_ms: dict[str, float]) -> np.ndarray | None:
         T_prev_cur = None

@@ -195,6 +195,15 @@ def test_one_call_per_frame_gives_depth_labels_and_the_pose_from_the_last(
     np.testing.assert_allclose(second.depth_mm, depth_mm, atol=0.01)
     frame_nets.reset()
     assert frame_nets(cur).T_prev_cur is None
+    # the stateless calls: a frame alone, and a pair, leave the previous frame as it was
+    frame_nets.reset()
+    frame_nets(prev)
+    alone = frame_nets(frames.frames_t[1], motion=False)
+    assert alone.T_prev_cur is None and set(alone.net_ms) == {"depth", "seg"}
+    T_pair, pair_ms = frame_nets.pair_motion(prev, cur)
+    assert set(pair_ms) == {"pose"}
+    np.testing.assert_allclose(T_pair, X[0].double().numpy(), atol=1e-4)
+    np.testing.assert_allclose(frame_nets(cur).T_prev_cur, T_pair, atol=1e-9)
 
 
 class _FixedDepth:
