@@ -20,7 +20,9 @@ Measured (realtime profile, batch 8, 2 threads, load 0.4–1.6, two runs side by
 depth-pose 1.23 steps/s in fp32 (forward 494 ms — the nets and the losses' warps —, backward
 304, data 9, optimiser 8), 1.14–1.21 channels-last, 0.39 bf16; seg 2.5–2.7 fp32, 2.3–3.1
 channels-last, 0.53 bf16. This CPU has no fast bf16, and channels-last gains nothing for the
-depth-pose step: the training stays fp32, NCHW.
+depth-pose step: the training stays fp32, NCHW. The pose stage, side by side with depth-pose
+(fp32, 1 thread, load 4.4–4.6): 11.3 against 0.51 steps/s (forward 64 ms against 1212,
+backward 14 against 762).
 
 Run: ``.venv/bin/python bench/train.py [--profiles realtime,paper] [--steps N] [--threads T]
 [--variants fp32,channels_last,bf16]``.

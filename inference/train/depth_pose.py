@@ -12,7 +12,8 @@ Monodepth2) and a supervised depth term where a training session keeps true dept
 it in a lab; the self-supervised sessions' truth is never read for training).
 
 The pose stage (`pose_only`, beyond the paper). A depth+pose step costs ~1 s on 2 CPU cores,
-nearly all of it the depth net and the warping; the pose net alone costs ~1/50 of that. Its
+nearly all of it the depth net and the warping; the pose net alone costs ~1/20 of that
+(`bench/train.py`: 11.3 against 0.51 steps/s at batch 8 on one loaded thread). Its
 supervised loss needs neither, so after a joint run a pose stage trains the pose net alone on
 ``L_pose`` from the joint run's checkpoint (`init`, whose depth net it keeps unchanged),
 optionally with each pair also taken backwards (`reversed_pairs`, see
