@@ -57,10 +57,9 @@ class SweepMotion:
 
     Translation: ``centre + amplitude * sin(2π t / period + phase)`` per axis (mm). Rotation: a
     base orientation (rotation vector, rad) composed with a small oscillating rotation vector,
-    ``amplitude * sin(2π t / period + phase)`` per axis (rad). `started_at` shifts both along
-    the path.
-    The defaults give ~20 mm/s, mostly in x/y, with a few degrees of tilt and roll, inside an
-    Aurora planar field generator's volume.
+    ``amplitude * sin(2π t / period + phase)`` per axis (rad); `started_at` shifts both along
+    the path. The defaults give ~20 mm/s, mostly in x/y, with a few degrees of tilt and roll,
+    inside an Aurora planar field generator's volume.
     """
 
     centre_mm: tuple[float, float, float] = (0.0, 0.0, -250.0)

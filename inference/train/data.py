@@ -143,10 +143,9 @@ class DepthPoseData(torch.utils.data.Dataset):
 
     With `reversed_pairs` every pair is also taken backwards, as a second sample: the frames
     swapped, ``(I_{t+1}, I_t)``, and the inverse motion ``X_{t+1→t}`` as its targets (items
-    ``n … 2n−1`` of the ``n`` pairs). It doubles what a pose net sees at no cost of recording and
-    keeps it from learning the sweeps' direction as a prior; the frame at t+1 has no right
-    image, hint or truth, so it takes a left-only, truth-free set (`train_depth_pose`'s pose
-    stage)."""
+    ``n … 2n−1`` of the ``n`` pairs): a pose net sees each motion both ways, at no cost of
+    recording. The frame at t+1 has no right image, hint or truth, so it takes a left-only,
+    truth-free set (`train_depth_pose`'s pose stage)."""
 
     def __init__(
         self,
@@ -169,7 +168,6 @@ class DepthPoseData(torch.utils.data.Dataset):
                 "reversed pairs have no right image, hint or truth at t+1: a left-only set"
             )
         self.pairs = pairs
-        self.reversed_pairs = reversed_pairs
         self.stereo, self.hints, self.truth = stereo, hints, truth
         self.unposed = frozenset(unposed)
         self.store = FrameStore(
