@@ -128,12 +128,6 @@ class FrameNets:
             net_ms=net_ms,
         )
 
-    def motion(self, left: np.ndarray) -> tuple[np.ndarray | None, dict[str, float]]:
-        """Only the pose net, for a run that takes depth and labels elsewhere: `T_prev_cur`
-        of the next frame `left` (as in `Prediction`; None for the first) and its `net_ms`."""
-        net_ms: dict[str, float] = {}
-        return self._motion(image_batch(left), net_ms), net_ms
-
     def pair_motion(
         self, left_a: np.ndarray, left_b: np.ndarray
     ) -> tuple[np.ndarray, dict[str, float]]:

@@ -37,13 +37,13 @@ class SlowNets:
     def __init__(self, nets: FrameNets, delay_s: float) -> None:
         self.nets, self.delay_s = nets, delay_s
 
-    def __call__(self, left):
+    def __call__(self, left, *, motion: bool = True):
         time.sleep(self.delay_s)
-        return self.nets(left)
+        return self.nets(left, motion=motion)
 
-    def motion(self, left):
+    def pair_motion(self, left_a, left_b):
         time.sleep(self.delay_s)
-        return self.nets.motion(left)
+        return self.nets.pair_motion(left_a, left_b)
 
     def __getattr__(self, name):
         return getattr(self.nets, name)
