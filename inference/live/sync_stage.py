@@ -73,9 +73,9 @@ class SyncStage:
 
     def run(self, *, seconds: float | None, stall_s: float, first_frame_wait_s: float,
             tick: Callable[[], None], tick_every_s: float) -> str:  # fmt: skip
-        """Take arrivals until the camera's stream ends (``end``), `seconds` of camera time
-        have passed since the first frame came (None: no end; a camera's first frame can come
-        a second after its stream starts, and a busy host's later still), or the run is stopped
+        """Take arrivals until the camera's stream ends (``end``), `seconds` have passed since
+        the first frame came (host time; None: no end; a camera's first frame can come a second
+        after its stream starts, and a busy host's later still), or the run is stopped
         (``stopped``); a device's error is raised, as is `DeviceStalledError` when no frame came
         for `stall_s` (counted from `first_frame_wait_s` after now). `tick()` every
         `tick_every_s`."""

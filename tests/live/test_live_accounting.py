@@ -164,7 +164,10 @@ def test_the_camera_drops_are_those_of_the_frames_the_run_read(tmp_path, monkeyp
     assert received > 0, figures["camera"]
     first, last = cam["first_sequence"], cam["last_sequence"]
     assert first >= late
-    assert last - first >= 25  # at least a second of the camera's time after its first frame
+    # the run's 2 s began with the first frame, which came 2 s after the start, and its close
+    # took 2 s more: however slowly a loaded host reads the frames (once 19 of the 50 camera
+    # frames of those 2 s), it ran 6 s (2 s from the start, the fault fixed, ran 4)
+    assert figures["seconds"] >= late / 25 + 2.0 + 2.0, figures["seconds"]
     missing = last - first + 1 - received
     camera_drops = dropped.get("camera", 0) + dropped.get("camera_queue", 0)
     assert missing + first <= camera_drops <= missing + first + 6
