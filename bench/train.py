@@ -68,18 +68,13 @@ def _record(root: Path, look: str, seconds: float) -> Path:
 
 
 def _objective(kind: str, profile: str, session: Path) -> tuple[torch.nn.Module, object]:
-    if kind == "depth-pose":
-        config = DepthPoseConfig(profile=profile, hints=True, batch_size=8)
+    if kind in ("depth-pose", "pose-stage"):
+        joint = kind == "depth-pose"  # the stage's `init` names no file: no trained depth needed
+        stage = {} if joint else {"pose_only": True, "reversed_pairs": True, "init": "(untrained)"}
+        config = DepthPoseConfig(profile=profile, hints=joint, batch_size=8, **stage)
         pairs = StereoPairDataset([session], stride=config.stride)
-        data = DepthPoseData(pairs, pose_filter_s=config.pose_filter_s, stereo=True, hints=True)
-        depth, pose = build_nets(config, focal_px=float(data.K[0, 0]), baseline_mm=data.baseline_mm)
-        return DepthPoseObjective(depth, pose, config), data
-    if kind == "pose-stage":  # `init` names no file: the timing needs no trained depth net
-        config = DepthPoseConfig(profile=profile, pose_only=True, reversed_pairs=True,
-                                 init="(untrained)", batch_size=8)  # fmt: skip
-        pairs = StereoPairDataset([session], stride=config.stride)
-        data = DepthPoseData(pairs, pose_filter_s=config.pose_filter_s, stereo=False,
-                             reversed_pairs=True)  # fmt: skip
+        data = DepthPoseData(pairs, pose_filter_s=config.pose_filter_s, stereo=joint, hints=joint,
+                             reversed_pairs=not joint)  # fmt: skip
         depth, pose = build_nets(config, focal_px=float(data.K[0, 0]), baseline_mm=data.baseline_mm)
         return DepthPoseObjective(depth, pose, config), data
     pairs = StereoPairDataset([session], stride=1, with_gt=True)

@@ -81,7 +81,7 @@ DEPTHS = tuple(DEPTH_SOURCES)
 @dataclass(frozen=True)
 class LiveConfig:
     """One run: the `pose` and `depth` sources (`inference.live.inference_stage`); `seconds`
-    of camera time from the first frame received (None: until the stream ends or `stop`); the
+    from the first frame received (host time; None: until the stream ends or `stop`); the
     fusion `volume` (without the image colour: every map a live run writes or streams is in
     class colours, and Open3D's depth-only integrate costs ~30 % less,
     `inference.fusion.volume`) and chunk `policy`; `stall_s`, how long the camera may deliver

@@ -134,16 +134,18 @@ class FrameNets:
         """``T_a_b`` (4×4, mm: maps points of b's camera into a's) of two frames, the pose net
         run once on the pair, and its `net_ms`; the previous frame stays what it was."""
         net_ms: dict[str, float] = {}
-        pair = pair_batch(image_batch(left_a), image_batch(left_b))
-        return self._timed(self.pose, pair, net_ms)["T"][0].astype(np.float64), net_ms
+        return self._pair_T(image_batch(left_a), image_batch(left_b), net_ms), net_ms
 
     def _motion(self, image: np.ndarray, net_ms: dict[str, float]) -> np.ndarray | None:
         T_prev_cur = None
         if self._previous is not None:
-            pair = pair_batch(self._previous, image)
-            T_prev_cur = self._timed(self.pose, pair, net_ms)["T"][0].astype(np.float64)
+            T_prev_cur = self._pair_T(self._previous, image, net_ms)
         self._previous = image
         return T_prev_cur
+
+    def _pair_T(self, a: np.ndarray, b: np.ndarray, net_ms: dict[str, float]) -> np.ndarray:
+        """``T_a_b`` (float64) of two image batches (`image_batch`), the pose net run once."""
+        return self._timed(self.pose, pair_batch(a, b), net_ms)["T"][0].astype(np.float64)
 
     @staticmethod
     def _timed(net: OnnxNet, x: np.ndarray, net_ms: dict[str, float]) -> dict[str, np.ndarray]:
