@@ -17,7 +17,9 @@ alternates), `--repeats` times after a warm-up:
 
 ``realtime_total_ms``: the median wall time of one `FrameNets` call (depth + seg + pose, the
 spectral front end inside seg, conversions included) over a sequence of frames, with the
-median ``realtime_net_ms`` of each net's session run. ``load_avg``: the 1-minute load average
+median ``realtime_net_ms`` of each net's session run. Fresh realtime nets also time the stereo
+depth net (``depth_stereo``, both eyes in) and the call with it in place of the mono one
+(``realtime_stereo_total_ms``, ``realtime_stereo_net_ms``). ``load_avg``: the 1-minute load average
 before and after (read the times with it on a shared machine).
 
 torch runs with ``OMP_WAIT_POLICY=PASSIVE`` (unless set otherwise), the counterpart of the
@@ -60,23 +62,31 @@ from inference.export.onnx_export import (  # noqa: E402
 )
 from inference.nets.profiles import build_depth_net, build_pose_net  # noqa: E402
 from inference.nets.segnet import SegNet  # noqa: E402
+from inference.runtime.contract import model_eyes  # noqa: E402
 from inference.runtime.frame_nets import FrameNets  # noqa: E402
 from inference.runtime.models import load_net  # noqa: E402
 from inference.runtime.sessions import create_session  # noqa: E402
 
 # The simulated rig's rectified left camera, rounded (focal px, principal point px, baseline mm).
 FOCAL_PX, CENTRE_PX, BASELINE_MM = 122.13, 128.0, 1.52
-FRESH = {"note": "freshly initialised by bench/nets.py", "run_id": None, "data": []}
+FRESH = {"note": "freshly initialised by bench/nets.py", "run_id": "fresh", "epoch": 0, "step": 0,
+         "data": []}  # fmt: skip
 
 
 def fresh_nets(profile: str) -> list[NetExport]:
     K = [[FOCAL_PX, 0.0, CENTRE_PX], [0.0, FOCAL_PX, CENTRE_PX], [0.0, 0.0, 1.0]]
     depth = build_depth_net(profile, focal_px=FOCAL_PX, baseline_mm=BASELINE_MM)
     return [
-        depth_export(depth, profile, FRESH, K=K, metric=False),
+        depth_export(depth, profile, FRESH, K=K, metric=True),  # FrameNets takes metric depth
         pose_export(build_pose_net(profile), profile, FRESH, stride=3),
         seg_export(SegNet(profile), profile, FRESH),
     ]
+
+
+def fresh_stereo_depth() -> NetExport:
+    K = [[FOCAL_PX, 0.0, CENTRE_PX], [0.0, FOCAL_PX, CENTRE_PX], [0.0, 0.0, 1.0]]
+    depth = build_depth_net("realtime", focal_px=FOCAL_PX, baseline_mm=BASELINE_MM, eyes=2)
+    return depth_export(depth, "realtime", FRESH, K=K, metric=True)
 
 
 def offline_optimised(path: Path) -> bytes:
@@ -97,7 +107,8 @@ def timed_session(model: bytes | str, threads: int) -> tuple[ort.InferenceSessio
 def bench_net(
     export: NetExport, path: Path, threads: int, repeats: int, figures: dict
 ) -> dict[str, float]:
-    x = parity.graph_input(export.kind, parity.synthetic_frames(1))
+    eyes = model_eyes(export.kind, export.metadata)
+    x = parity.graph_input(export.kind, parity.synthetic_frames(1), eyes)
     session, load_ms = timed_session(str(path), threads)
     offline, load_offline_ms = timed_session(offline_optimised(path), threads)
     name = session.get_inputs()[0].name
@@ -136,8 +147,9 @@ def bench_frame_nets(paths: dict[str, Path], threads: int, frames: int) -> dict:
     totals, per_net = [], {"depth": [], "seg": [], "pose": []}
     for i in range(frames + 2):
         left = np.roll(base[i % 4], shift=(i, 2 * i), axis=(0, 1))
+        right = np.roll(left, shift=-8, axis=1)  # a mono depth net does not read it
         start = time.perf_counter()
-        prediction = nets(left)
+        prediction = nets(left, right)
         wall = (time.perf_counter() - start) * 1e3
         if i >= 2:  # the first call has no pose; one more to warm up
             totals.append(wall)
@@ -182,6 +194,16 @@ def main() -> None:
             }
             if profile == "realtime":
                 result.update(bench_frame_nets(paths, args.threads, args.frames))
+            if profile == "realtime" and not args.seg:
+                stereo = fresh_stereo_depth()
+                paths["depth"] = Path(folder) / "realtime_depth_stereo.onnx"
+                (w,) = export_nets([stereo], paths)
+                result["nets"][profile]["depth_stereo"] = bench_net(
+                    stereo, paths["depth"], args.threads, args.repeats, w.figures
+                )
+                timed = bench_frame_nets(paths, args.threads, args.frames)
+                result.update({k.replace("realtime_", "realtime_stereo_", 1): v
+                               for k, v in timed.items() if k != "providers"})  # fmt: skip
     result["targets"] = {"realtime_total_ms": 40, "ratio": 0.75}
     result["load_avg"] = [load_before, os.getloadavg()[0]]
     print(json.dumps(result))

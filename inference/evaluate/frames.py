@@ -2,9 +2,10 @@
 depth or labels, whether or not the tracker posed it (they need no pose; only the pose
 evaluation, `inference.evaluate.run`, pairs frames by pose).
 
-Each frame is the rectified left image (256×256, the training resolution, through the same
-rectifier as training: `capture.dataset.default_rectifier`) with its true depth (mm, z along
-the rectified axis, 0 = invalid) and labels mapped alike; a frame without one of them has None
+Each frame is the rectified left image, and the right one for a stereo depth net (256×256, the
+training resolution, through the same rectifier as training:
+`capture.dataset.default_rectifier`), with its true depth (mm, z along the rectified axis,
+0 = invalid) and labels mapped alike; a frame without one of them has None
 in its place.
 """
 
@@ -18,11 +19,13 @@ import numpy as np
 
 @dataclass(frozen=True, eq=False)
 class TruthFrame:
-    """`row` of the session, `left_rgb` uint8 (256, 256, 3) RGB of the rectified left camera,
-    `depth_mm` float32 (256, 256) or None, `labels` uint8 (256, 256) or None."""
+    """`row` of the session, `left_rgb` and `right_rgb` uint8 (256, 256, 3) RGB of the rectified
+    left and right cameras, `depth_mm` float32 (256, 256) (the left eye's) or None, `labels`
+    uint8 (256, 256) or None."""
 
     row: int
     left_rgb: np.ndarray
+    right_rgb: np.ndarray
     depth_mm: np.ndarray | None
     labels: np.ndarray | None
 
@@ -47,11 +50,12 @@ class TruthFrames:
 
     def __getitem__(self, i: int) -> TruthFrame:
         row = self.rows[i]
-        left_bgr, _ = self.rectifier.apply(*self.session.images(row))
+        left_bgr, right_bgr = self.rectifier.apply(*self.session.images(row))
         depth, labels = self.session.gt_depth_mm(row), self.session.gt_labels(row)
         return TruthFrame(
             row=row,
             left_rgb=np.ascontiguousarray(left_bgr[..., ::-1]),
+            right_rgb=np.ascontiguousarray(right_bgr[..., ::-1]),
             depth_mm=None if depth is None else self.rectifier.depth(depth),
             labels=None if labels is None else self.rectifier.labels(labels),
         )

@@ -76,6 +76,9 @@ def evaluate_session(
             for k, batch in enumerate(_batches(len(frames))):
                 samples = [frames[i] for i in batch]
                 rgb = torch.stack([to_tensor(s.left_rgb) for s in samples])
+                if depth_net.eyes == 2:
+                    right = torch.stack([to_tensor(s.right_rgb) for s in samples])
+                    rgb = torch.cat([rgb, right], 1)
                 depth = depth_net(rgb)[0][:, 0].numpy()
                 for s, d in zip(samples, depth, strict=True):
                     if s.depth_mm is not None:

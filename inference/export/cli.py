@@ -19,7 +19,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="export a trained checkpoint's nets to ONNX (with a parity check against torch)",
         description="A depth-pose checkpoint gives OUT_depth.onnx and OUT_pose.onnx (or the one "
         "--net names), a seg checkpoint OUT itself. Inputs: float32 RGB in [0, 1] (uint8 / "
-        "255) of the rectified left camera, 256x256, any batch size. Nothing is written unless "
+        "255) of the rectified left camera (a stereo depth net: left and right stacked on "
+        "channels), 256x256, any batch size. Nothing is written unless "
         "every net matches torch (depth within 0.01 mm, pose within 1e-4, labels on 99.9 % of "
         "pixels).",
     )

@@ -16,8 +16,9 @@ from inference.nets.pose import PoseNet
 
 
 class DepthGraph(nn.Module):
-    """``image`` (N, 3, H, W) RGB in [0, 1] → ``depth_mm`` (N, 1, H, W) mm and ``disparity``
-    (N, 1, H, W), the finest-scale sigmoid disparity σ."""
+    """``image`` (N, 3, H, W) RGB in [0, 1] (a stereo net's ``images`` (N, 6, H, W), left ‖
+    right) → ``depth_mm`` (N, 1, H, W) mm and ``disparity`` (N, 1, H, W), the finest-scale
+    sigmoid disparity σ."""
 
     def __init__(self, net: DepthNet) -> None:
         super().__init__()

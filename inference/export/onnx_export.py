@@ -44,12 +44,13 @@ from inference.nets.depth import DepthNet
 from inference.nets.pose import PoseNet
 from inference.runtime.contract import (
     BATCH,
-    INPUT_DESCRIPTION,
-    INPUTS,
     MOTION_CONVENTION,
     OUTPUT_DESCRIPTION,
     OUTPUTS,
     encode_metadata,
+    input_description,
+    input_specs,
+    model_eyes,
 )
 from inference.runtime.models import net_from_bytes
 
@@ -137,6 +138,7 @@ def depth_export(
         "metric": bool(metric),
         "disparity_range_px": list(net.disparity_range_px),
         "depth_range_mm": list(net.depth_range_mm),
+        "eyes": int(net.eyes),
         "frame": "rectified left camera (OpenCV axes: x right, y down, z forward)",
     }
     return NetExport("depth", DepthGraph(net), _metadata(profile, training, camera=camera))
@@ -239,8 +241,9 @@ def export_checkpoint(
 
 def to_onnx(export: NetExport, opset: int) -> onnx.ModelProto:
     """The ONNX model of `export.graph` (fixed 256×256, dynamic batch axis), no metadata."""
-    example = torch.from_numpy(parity.graph_input(export.kind, parity.synthetic_frames(1)))
-    inputs = [s.name for s in INPUTS[export.kind]]
+    eyes = model_eyes(export.kind, export.metadata)
+    example = torch.from_numpy(parity.graph_input(export.kind, parity.synthetic_frames(1), eyes))
+    inputs = [s.name for s in input_specs(export.kind, export.metadata)]
     outputs = [s.name for s in OUTPUTS[export.kind]]
     buffer = io.BytesIO()
     try:
@@ -274,8 +277,12 @@ def _checked_model(
     checks it, and its parity with torch measured and checked (the figures go into the
     metadata of the bytes returned)."""
     model = to_onnx(export, opset)
-    values = {"net": export.kind, "input": _input(export.kind), "outputs": _outputs(export.kind)}
-    values.update(export.metadata)
+    values = {
+        "net": export.kind,
+        "input": _input(export.kind, export.metadata),
+        "outputs": _outputs(export.kind),
+        **export.metadata,
+    }
     exported: dict[str, Any] = {
         "opset": opset,
         "exporter": "torch.onnx.export (TorchScript), constants folded",
@@ -284,7 +291,7 @@ def _checked_model(
     _set_metadata(model, {**values, "export": exported})
     onnx.checker.check_model(model, full_check=True)
     net = net_from_bytes(model.SerializeToString(), str(path), export.kind, threads=1)
-    figures = parity.measure(export.kind, export.graph, net.session, frames)
+    figures = parity.measure(export.kind, export.graph, net.session, frames, net.eyes)
     parity.check(export.kind, figures, tolerances, str(path))
     exported["parity"] = {"frames": frames.source, **figures, "targets": asdict(tolerances)}
     _set_metadata(model, {**values, "export": exported})
@@ -297,18 +304,18 @@ def _set_metadata(model: onnx.ModelProto, values: Mapping[str, Any]) -> None:
     del model.metadata_props[:]
     onnx.helper.set_model_props(model, encode_metadata(values))
     model.producer_name, model.producer_version = "arthromap", __version__
-    model.doc_string = INPUT_DESCRIPTION[values["net"]]
+    model.doc_string = input_description(values["net"], values)
 
 
-def _input(kind: str) -> dict[str, Any]:
-    spec = INPUTS[kind][0]
+def _input(kind: str, metadata: Mapping[str, Any]) -> dict[str, Any]:
+    spec = input_specs(kind, metadata)[0]
     return {
         "name": spec.name,
         "dtype": spec.dtype,
         "shape": list(spec.shape),
         "range": [0.0, 1.0],
         "colour": "RGB",
-        "description": INPUT_DESCRIPTION[kind],
+        "description": input_description(kind, metadata),
     }
 
 

@@ -1,9 +1,10 @@
 """Parity of an exported graph with the torch net it came from, on the same frames.
 
-The frames are either rectified left images of a recorded session (pairs `stride` frames apart,
-the pose net's training stride) or synthetic ones: smooth random colour fields (bilinear over a
-6×6 grid of colours, with a dark corner that the spectral front end masks), the frame at t+1
-the one at t shifted by a few pixels. All frames go through both in one batch (the graph's
+The frames are either rectified images of a recorded session (left pairs `stride` frames
+apart, the pose net's training stride, and the right image at t) or synthetic ones: smooth
+random colour fields (bilinear over a 6×6 grid of colours, with a dark corner that the spectral
+front end masks), the frame at t+1 the one at t shifted by a few pixels, the right one at t
+shifted 8 pixels left (a disparity). All frames go through both in one batch (the graph's
 dynamic batch axis is exercised), as float32 from the uint8 images exactly as the runtime makes
 them (`inference.runtime.inputs`).
 
@@ -47,10 +48,12 @@ TOLERANCES = Tolerances()  # the targets: depth 0.01 mm, pose 1e-4, labels 99.9 
 
 @dataclass(frozen=True, eq=False)
 class ParityFrames:
-    """RGB uint8 (n, 256, 256, 3) frames at t and at t+1, and where they came from."""
+    """RGB uint8 (n, 256, 256, 3) left frames at t and at t+1, the right frames at t, and
+    where they came from."""
 
     frames_t: np.ndarray
     frames_t1: np.ndarray
+    right_t: np.ndarray
     source: str
 
 
@@ -62,7 +65,8 @@ def synthetic_frames(count: int = DEFAULT_FRAMES, seed: int = 0) -> ParityFrames
     images[:, :, :40, :40] *= 0.02
     frames = (images.permute(0, 2, 3, 1).numpy() * 255).round().astype(np.uint8)
     shifted = np.roll(frames, shift=(3, -2), axis=(1, 2))
-    return ParityFrames(frames, shifted, f"synthetic (seed {seed})")
+    right = np.roll(frames, shift=-8, axis=2)
+    return ParityFrames(frames, shifted, right, f"synthetic (seed {seed})")
 
 
 def session_frames(path: Path, count: int = DEFAULT_FRAMES, stride: int = 1) -> ParityFrames:
@@ -85,24 +89,32 @@ def session_frames(path: Path, count: int = DEFAULT_FRAMES, stride: int = 1) -> 
     return ParityFrames(
         np.stack([s.left_t[..., ::-1] for s in samples]),
         np.stack([s.left_t1[..., ::-1] for s in samples]),
+        np.stack([s.right_t[..., ::-1] for s in samples]),
         f"session {digest['name']} (sha256 {digest['sha256']}, frames "
         f"{', '.join(str(s.index_t) for s in samples)}, stride {stride})",
     )
 
 
-def graph_input(kind: str, frames: ParityFrames) -> np.ndarray:
-    """The graph input of `kind` for `frames`: the images at t, or both frames stacked."""
+def graph_input(kind: str, frames: ParityFrames, eyes: int = 1) -> np.ndarray:
+    """The graph input of `kind` (taking `eyes` camera eyes) for `frames`: the left images at
+    t; for pose both frames stacked, for a stereo depth graph the left and right at t."""
     images_t = image_batch(frames.frames_t)
     if kind == "pose":
         return pair_batch(images_t, image_batch(frames.frames_t1))
+    if eyes == 2:
+        return pair_batch(images_t, image_batch(frames.right_t))
     return images_t
 
 
 def measure(
-    kind: str, graph: nn.Module, session: ort.InferenceSession, frames: ParityFrames
+    kind: str,
+    graph: nn.Module,
+    session: ort.InferenceSession,
+    frames: ParityFrames,
+    eyes: int = 1,
 ) -> dict[str, float]:
     """The parity figures of `kind` (see module) of `session` against `graph`."""
-    x = graph_input(kind, frames)
+    x = graph_input(kind, frames, eyes)
     with torch.no_grad():
         expected = [t.numpy() for t in graph(torch.from_numpy(x))]
     names = [spec.name for spec in OUTPUTS[kind]]

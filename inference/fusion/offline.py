@@ -227,7 +227,8 @@ def fuse_session(path: str | Path, out_dir: str | Path, config: FuseConfig,
     record = RunRecord()
 
     def posed_frames() -> Iterator[Posed]:
-        for frame in rectified_frames(session, rectifier, right_every=config.stereo_every):
+        right_every = 1 if depth_source.needs_right else config.stereo_every
+        for frame in rectified_frames(session, rectifier, right_every=right_every):
             prediction = depth_source.predict(frame)
             agreement.add(frame, prediction)
             yield from pose_source.push(frame, prediction)

@@ -44,6 +44,8 @@ class Context:
 class PredictionSource(Protocol):
     needs_truth: bool
     needs_nets: bool
+    needs_right: bool
+    """Whether `predict` reads the right image (a reader then gives it with every frame)."""
 
     def __init__(self, context: Context) -> None: ...
 
@@ -66,7 +68,7 @@ class PoseSource(Protocol):
 class TrueDepth:
     """``--depth gt``: the simulator's depth and labels, rectified."""
 
-    needs_truth, needs_nets = True, False
+    needs_truth, needs_nets, needs_right = True, False, False
 
     def __init__(self, context: Context | None = None) -> None:
         pass
@@ -79,9 +81,10 @@ class TrueDepth:
 
 
 class NetworkDepth:
-    """``--depth network``: the rectified left frame through the depth and segmentation nets
-    (`FrameNets`), with the class probabilities (the chunks then sum log-probabilities). The
-    pose net is not run here: the pose sources chain it."""
+    """``--depth network``: the rectified left frame (and the right one, for a stereo depth
+    model) through the depth and segmentation nets (`FrameNets`), with the class probabilities
+    (the chunks then sum log-probabilities). The pose net is not run here: the pose sources
+    chain it."""
 
     needs_truth, needs_nets = False, True
 
@@ -89,9 +92,10 @@ class NetworkDepth:
         if context.nets is None:
             raise FusionUsageError("--depth network needs the models (Context.nets is None)")
         self.nets = context.nets
+        self.needs_right = context.nets.depth_eyes == 2
 
     def predict(self, frame: RectifiedFrame) -> Prediction:
-        return self.nets(frame.left, motion=False)
+        return self.nets(frame.left, frame.right, motion=False)
 
 
 class _Immediate:

@@ -317,7 +317,8 @@ class LivePipeline:
         probs = None
         if self.nets is not None:
             for _ in range(2):  # the second call runs the pose net too
-                probs = self.nets(np.ascontiguousarray(left[..., ::-1])).probs
+                rgb = [np.ascontiguousarray(eye[..., ::-1]) for eye in (left, right)]
+                probs = self.nets(*rgb).probs
             self.nets.reset()
         frame = RectifiedFrame(t_ns=0, index=0, left=left, right=right, K=self.inference.K,
                                baseline_mm=self.inference.baseline_mm)  # fmt: skip

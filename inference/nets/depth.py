@@ -92,8 +92,11 @@ class DispDecoder(nn.Module):
 
 
 class DepthNet(nn.Module):
-    """RGB (B, 3, H, W) in [0, 1] → ``(depth_mm, σ_0, σ_1, σ_2, σ_3)``: metric depth (B, 1, H, W)
-    float mm at full resolution and the sigmoid disparities at the four scales (see module)."""
+    """RGB (B, 3·eyes, H, W) in [0, 1] → ``(depth_mm, σ_0, σ_1, σ_2, σ_3)``: metric depth
+    (B, 1, H, W) float mm of the left eye at full resolution and the sigmoid disparities at the
+    four scales (see module). ``eyes`` is the encoder's ``in_frames``: 1 for the mono net (the
+    rectified left image), 2 for the stereo net (left ‖ right on channels,
+    `inference.nets.stereo_encoder`)."""
 
     def __init__(
         self,
@@ -110,7 +113,10 @@ class DepthNet(nn.Module):
             raise ValueError(f"need 0 < d_min < d_max, got {disparity_range_px}")
         if focal_px <= 0 or baseline_mm <= 0:
             raise ValueError(f"focal_px and baseline_mm must be > 0, got {focal_px}, {baseline_mm}")
-        self.normalise = Normalise(1)
+        self.eyes = int(encoder.in_frames)
+        if self.eyes not in (1, 2):
+            raise ValueError(f"a depth net sees 1 or 2 eyes, this encoder takes {self.eyes}")
+        self.normalise = Normalise(self.eyes)
         self.encoder, self.decoder = encoder, decoder
         self.register_buffer("focal_px", torch.tensor(float(focal_px), dtype=torch.float64))
         self.register_buffer("baseline_mm", torch.tensor(float(baseline_mm), dtype=torch.float64))

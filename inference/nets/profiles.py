@@ -28,6 +28,7 @@ from inference.nets.depth import DepthNet, DispDecoder
 from inference.nets.mobile import SeparableEncoder
 from inference.nets.pose import PoseNet
 from inference.nets.resnet import ResNetEncoder
+from inference.nets.stereo_encoder import StereoEncoder
 
 PROFILES = ("paper", "realtime")
 
@@ -88,11 +89,20 @@ def _encoder(p: DepthPoseProfile, in_frames: int, widths: tuple[int, ...]) -> nn
     return SeparableEncoder(in_frames, widths)
 
 
-def build_depth_net(name: str, *, focal_px: float, baseline_mm: float) -> DepthNet:
+def build_depth_net(name: str, *, focal_px: float, baseline_mm: float, eyes: int = 1) -> DepthNet:
     """The depth net of profile `name` for a rectified camera of focal `focal_px` (px) and
-    stereo baseline `baseline_mm` (see `inference.nets.depth` for how they fix the scale)."""
+    stereo baseline `baseline_mm` (see `inference.nets.depth` for how they fix the scale);
+    `eyes` 2: the stereo net, both rectified eyes in (`inference.nets.stereo_encoder`, the
+    realtime profile's widths)."""
     p = profile(name)
-    encoder = _encoder(p, 1, p.encoder_widths)
+    if eyes == 2:
+        if p.encoder != "separable":
+            raise ValueError(f"the stereo depth net has the realtime profile's encoder, not {name}")
+        encoder: nn.Module = StereoEncoder(p.encoder_widths)
+    elif eyes == 1:
+        encoder = _encoder(p, 1, p.encoder_widths)
+    else:
+        raise ValueError(f"eyes must be 1 or 2, got {eyes}")
     decoder = DispDecoder(encoder.channels, p.decoder_widths, p.decoder_stop_level)
     return DepthNet(encoder, decoder, focal_px=focal_px, baseline_mm=baseline_mm)
 

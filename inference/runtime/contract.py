@@ -8,6 +8,9 @@ Tensors (fixed 256×256, batch axis ``N`` dynamic, NCHW):
 - ``depth``: ``image`` (N, 3, 256, 256) float32 → ``depth_mm`` (N, 1, 256, 256) float32
   (z-depth along the rectified left camera's optical axis, mm) and ``disparity`` (N, 1, 256,
   256) float32 (the finest-scale sigmoid disparity σ ∈ (0, 1), see `inference.nets.depth`);
+  a *stereo* depth model (``camera.eyes`` 2) takes ``images`` (N, 6, 256, 256) instead, the
+  rectified left and right images stacked on channels, and gives the same outputs (the left
+  eye's depth; `input_specs`);
 - ``pose``: ``frames`` (N, 6, 256, 256) float32, ``(I_t, I_{t+1})`` stacked on channels →
   ``pose`` (N, 6) float32 (scipy extrinsic Euler ``xyz`` rad, translation mm) and ``T``
   (N, 4, 4) float32, both of ``X_{t→t+1}`` (the camera at t+1 in the camera at t);
@@ -23,7 +26,8 @@ Metadata (``metadata_props``, every value a JSON string): the keys of :data:`COM
 config and the checksums of the sessions the net was trained on, ``export`` the software
 versions, the opset and the parity figures), and
 per kind those of :data:`KIND_KEYS` (``camera`` for depth: ``K``, ``focal_px``,
-``baseline_mm``, ``disparity_range_px``, ``depth_range_mm``, ``metric``; ``classes`` for seg:
+``baseline_mm``, ``disparity_range_px``, ``depth_range_mm``, ``metric`` and ``eyes``, 1 or 2,
+absent in the mono models made before stereo ones were); ``classes`` for seg:
 a list of ``{"id", "name", "colour_bgr"}``; ``motion`` for pose: the convention and the
 training ``stride_frames``).
 """
@@ -75,6 +79,8 @@ OUTPUTS: dict[str, tuple[TensorSpec, ...]] = {
     ),
 }
 
+STEREO_DEPTH_INPUTS = (TensorSpec("images", "float32", (BATCH, 6, SIZE, SIZE)),)
+
 COMMON_KEYS = ("arthromap_format", "net", "profile", "input", "outputs", "training", "export")
 KIND_KEYS = {"depth": ("camera",), "pose": ("motion",), "seg": ("classes",)}
 
@@ -87,6 +93,11 @@ INPUT_DESCRIPTION = {
     "seg": "image: (N, 3, 256, 256) float32 sRGB in [0, 1] (uint8 / 255), RGB order, of the "
     "rectified left camera; the RGB to 36-band spectral front end is inside the graph",
 }
+STEREO_DEPTH_INPUT_DESCRIPTION = (
+    "images: (N, 6, 256, 256) float32, channels 0-2 the rectified left camera and 3-5 the "
+    "rectified right camera of the same instant, each sRGB in [0, 1] (uint8 / 255), RGB order; "
+    "ImageNet mean/std normalisation is inside the graph"
+)
 OUTPUT_DESCRIPTION = {
     "depth": {
         "depth_mm": "(N, 1, 256, 256) float32 z-depth along the rectified left camera's optical "
@@ -108,6 +119,25 @@ MOTION_CONVENTION = (
     "t+1 into frame t), rectified left camera; pose = scipy extrinsic Euler xyz (rad) and "
     "translation (mm)"
 )
+
+
+def model_eyes(net: str, values: Mapping[str, Any]) -> int:
+    """The camera eyes a model of kind `net` with metadata `values` takes: 2 for a stereo
+    depth model (``camera.eyes`` 2), else 1."""
+    camera = values.get("camera") if net == "depth" else None
+    return 2 if isinstance(camera, Mapping) and camera.get("eyes") == 2 else 1
+
+
+def input_specs(net: str, values: Mapping[str, Any]) -> tuple[TensorSpec, ...]:
+    """The inputs of a model of kind `net` with metadata `values` (see module)."""
+    return STEREO_DEPTH_INPUTS if model_eyes(net, values) == 2 else INPUTS[net]
+
+
+def input_description(net: str, values: Mapping[str, Any]) -> str:
+    """What the inputs of a model of kind `net` with metadata `values` hold, in words."""
+    if model_eyes(net, values) == 2:
+        return STEREO_DEPTH_INPUT_DESCRIPTION
+    return INPUT_DESCRIPTION[net]
 
 
 @dataclass(frozen=True)

@@ -29,13 +29,16 @@ _RANGE_MARGIN = 1e-6
 
 
 class FrameNets:
-    """Depth, segmentation and pose for a stream of rectified left frames.
+    """Depth, segmentation and pose for a stream of rectified left frames (and right ones, for
+    a stereo depth model).
 
     The constructor takes checked models and does no I/O; `FrameNets.load` opens the files. Its
     depth feeds fusion, so a depth model without metric scale (``camera.metric`` false) is
-    refused (`ModelError`).
+    refused (`ModelError`). The depth model is either kind the metadata names (`depth_eyes`):
+    mono (the left image in) or stereo (the left and right images in).
     Each call of the object takes the next frame (RGB uint8 (256, 256, 3), rectified left
-    camera) and returns its `Prediction`: `depth_mm` float32 (H, W) z-depth in mm, 0 where the
+    camera; with a stereo depth model also the right camera's image of the same instant) and
+    returns its `Prediction`: `depth_mm` float32 (H, W) z-depth in mm, 0 where the
     model cannot tell (at or beyond the ends of its depth range); `labels` uint8 (H, W); `probs`
     float32 (5, H, W); `T_prev_cur` float64 4×4 (mm) from the previous frame given, None for
     the first frame after construction or `reset`; `net_ms` the milliseconds of each net's
@@ -101,6 +104,11 @@ class FrameNets:
         return float(near), float(far)
 
     @property
+    def depth_eyes(self) -> int:
+        """The camera eyes the depth model takes: 1 (left) or 2 (left and right)."""
+        return self.depth.eyes
+
+    @property
     def pose_stride_frames(self) -> int:
         """Frames between the two images of the pose net's training pairs."""
         return int(self.pose.info["motion"]["stride_frames"])
@@ -109,13 +117,23 @@ class FrameNets:
         """Forget the previous frame: the next call starts a new sequence (no pose)."""
         self._previous = None
 
-    def __call__(self, left: np.ndarray, *, motion: bool = True) -> Prediction:
-        """The `Prediction` of the next frame `left` (RGB uint8 (256, 256, 3)); see class.
-        ``motion=False``: depth and labels only, for a run that poses its frames otherwise
-        (the pose net is not run, and the previous frame stays what it was)."""
+    def __call__(
+        self, left: np.ndarray, right: np.ndarray | None = None, *, motion: bool = True
+    ) -> Prediction:
+        """The `Prediction` of the next frame `left` (RGB uint8 (256, 256, 3)), with its `right`
+        image for a stereo depth model (a mono one ignores it); see class. ``motion=False``:
+        depth and labels only, for a run that poses its frames otherwise (the pose net is not
+        run, and the previous frame stays what it was)."""
         image = image_batch(left)
+        depth_input = image
+        if self.depth.eyes == 2:
+            if right is None:
+                raise InferenceUsageError(
+                    f"{self.depth.source}: a stereo depth model needs the right image too"
+                )
+            depth_input = pair_batch(image, image_batch(right))
         net_ms: dict[str, float] = {}
-        depth = self._timed(self.depth, image, net_ms)["depth_mm"][0, 0]
+        depth = self._timed(self.depth, depth_input, net_ms)["depth_mm"][0, 0]
         seg = self._timed(self.seg, image, net_ms)
         T_prev_cur = self._motion(image, net_ms) if motion else None
         near, far = self._valid_mm

@@ -24,7 +24,8 @@ def image_batch(images: np.ndarray) -> np.ndarray:
     return out
 
 
-def pair_batch(frames_t: np.ndarray, frames_t1: np.ndarray) -> np.ndarray:
-    """The pose graph's input: float images (N, 3, H, W) at t and t+1 (as `image_batch` gives
-    them) stacked on channels → (N, 6, H, W) float32."""
-    return np.concatenate([frames_t, frames_t1], axis=1)
+def pair_batch(first: np.ndarray, second: np.ndarray) -> np.ndarray:
+    """Two float image batches (N, 3, H, W) (as `image_batch` gives them) stacked on channels
+    → (N, 6, H, W) float32: the pose graph's input (the frames at t and t+1) and the stereo
+    depth graph's (the left and right images at t)."""
+    return np.concatenate([first, second], axis=1)

@@ -12,6 +12,7 @@ field and the value, instead of failing later in the middle of a run. Checked pe
   ``baseline_mm`` > 0; ``metric`` a boolean; ``disparity_range_px`` ``[d_min, d_max]`` with
   0 < d_min < d_max; ``depth_range_mm`` ``[near, far]`` equal to ``f·B / d_max, f·B / d_min``
   (what the graph's depth output spans, which the runtime's validity mask relies on);
+  ``eyes``, where present, 1 or 2;
 - pose, ``motion``: ``convention`` a string; ``stride_frames`` an integer >= 1 (the frames
   between the images of the training pairs, `FrameNets.pose_stride_frames`); ``input_scale``
   in (0, 1];
@@ -92,6 +93,9 @@ def _check_camera(info: ModelInfo) -> None:
         _refuse("camera.depth_range_mm",
                 f"focal_px · baseline_mm / disparity_range_px = [{fb / d_max:.6g}, "
                 f"{fb / d_min:.6g}]", [near, far])  # fmt: skip
+    eyes = camera.get("eyes", 1)
+    if isinstance(eyes, bool) or eyes not in (1, 2):
+        _refuse("camera.eyes", "1 (the left image in) or 2 (left and right)", eyes)
 
 
 def _check_motion(info: ModelInfo) -> None:

@@ -17,13 +17,14 @@ import onnxruntime as ort
 
 from inference.runtime.contract import (
     BATCH,
-    INPUTS,
     NET_KINDS,
     OUTPUTS,
     MetadataError,
     ModelInfo,
     TensorSpec,
     decode_metadata,
+    input_specs,
+    model_eyes,
 )
 from inference.runtime.errors import CalibrationMismatchError, ModelError
 from inference.runtime.metadata_values import check_values
@@ -47,6 +48,11 @@ class OnnxNet:
         return self.info.net
 
     @property
+    def eyes(self) -> int:
+        """The camera eyes its input takes: 2 for a stereo depth model, else 1."""
+        return model_eyes(self.kind, self.info.values)
+
+    @property
     def provider(self) -> str:
         """The execution provider that runs the graph (onnxruntime drops one it cannot start,
         so this is the first of those it kept)."""
@@ -55,7 +61,7 @@ class OnnxNet:
     def run(self, x: np.ndarray) -> dict[str, np.ndarray]:
         """The outputs (name → array) for the input batch `x` (see the contract)."""
         names = [spec.name for spec in OUTPUTS[self.kind]]
-        values = self.session.run(names, {INPUTS[self.kind][0].name: x})
+        values = self.session.run(names, {input_specs(self.kind, self.info.values)[0].name: x})
         return dict(zip(names, values, strict=True))
 
 
@@ -103,7 +109,7 @@ def net_from_bytes(
         session = create_session(data, threads=threads, providers=providers)
     except Exception as exc:  # onnxruntime's own error types (Fail, InvalidGraph, ...)
         raise ModelError(source, f"onnxruntime cannot load it ({_first_line(exc)})") from exc
-    _check_tensors(source, "input", session.get_inputs(), INPUTS[kind])
+    _check_tensors(source, "input", session.get_inputs(), input_specs(kind, info.values))
     _check_tensors(source, "output", session.get_outputs(), OUTPUTS[kind])
     return OnnxNet(source, info, session)
 

@@ -46,6 +46,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="warp only the next left image",
     )
     dp.add_argument(
+        "--stereo-input",
+        action=argparse.BooleanOptionalAction,
+        help="the stereo depth net: both rectified eyes in, a correlation cost volume (off: the "
+        "mono net, the left eye alone)",
+    )
+    dp.add_argument(
         "--self-supervised-only", action="store_true", help="no pose loss (the paper's baseline)"
     )
     dp.add_argument("--stride", type=number(int, least=1), help="frames between t and t+1 (3)")
@@ -287,8 +293,8 @@ def _depth_pose(args: argparse.Namespace) -> int:
     for name in ("encoder_weights", "init"):
         if getattr(args, name) is not None:
             setattr(args, name, str(getattr(args, name)))
-    names = (*COMMON, "stereo", "supervised", "stride", "pose_filter_s", "encoder_weights",
-             "angle_lever_mm", "hints", "full_resolution", "depth_truth",
+    names = (*COMMON, "stereo", "stereo_input", "supervised", "stride", "pose_filter_s",
+             "encoder_weights", "angle_lever_mm", "hints", "full_resolution", "depth_truth",
              "self_supervised_sessions", "init", "pose_only", "reversed_pairs")  # fmt: skip
     return _run(args, "depth-pose", DepthPoseConfig, names, train_depth_pose)
 

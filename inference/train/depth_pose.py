@@ -67,11 +67,14 @@ class DepthPoseConfig(DictConfig):
     target domain's video without poses or truth); `init`: a depth-pose checkpoint whose nets
     start the run (fine-tuning, with a new optimiser and schedule); `pose_only`: train the pose
     net alone on the supervised pose loss, keeping `init`'s depth net (the pose stage, see
-    module), and `reversed_pairs` (pose stage only) adds every pair backwards.
+    module), and `reversed_pairs` (pose stage only) adds every pair backwards;
+    `stereo_input`: the depth net sees both rectified eyes (`inference.nets.stereo_encoder`)
+    instead of the left one alone.
     """
 
     profile: str = "realtime"
     stereo: bool = True
+    stereo_input: bool = False
     supervised: bool = True
     epochs: int = 30
     batch_size: int = 18
@@ -115,6 +118,11 @@ class DepthPoseConfig(DictConfig):
         check("angle_lever_mm", self.angle_lever_mm > 0, "> 0")
         check("depth_truth", self.depth_truth >= 0, ">= 0")
         check("hints", not self.hints or self.stereo, "off for --mono (hints are stereo)")
+        check(
+            "stereo_input",
+            not self.stereo_input or self.stereo,
+            "off for --mono (the stereo depth net sees the right image, so training loads it)",
+        )
         check("device", self.device in DEVICES, f"one of {DEVICES}")
         check("stride", self.stride >= 1, ">= 1")
         check("pose_filter_s", self.pose_filter_s >= 0, ">= 0")
@@ -193,17 +201,18 @@ class DepthPoseObjective(nn.Module):
     def forward(self, batch: dict[str, torch.Tensor], epoch: int) -> dict[str, torch.Tensor]:
         c = self.config
         left_t, left_t1 = batch["left_t"], batch["left_t1"]
-        net_t, net_t1 = left_t, left_t1
-        if self.training and c.jitter_p > 0:
-            net_t, net_t1 = jitter_batch(
-                [left_t, left_t1], batch["index"], seed=c.seed, epoch=epoch, p=c.jitter_p
-            )
+        stereo_input = self.depth_net.eyes == 2 and not c.pose_only
+        seen = [left_t, left_t1, *([batch["right_t"]] if stereo_input else [])]
+        if self.training and c.jitter_p > 0:  # a sample's images get one jitter
+            seen = jitter_batch(seen, batch["index"], seed=c.seed, epoch=epoch, p=c.jitter_p)
+        net_t, net_t1 = seen[0], seen[1]
         pose, X = self.pose_net(net_t, net_t1)
         out = self._pose_figures(pose, batch)
         if c.pose_only:
             out["total"] = out.get("pose", pose.sum() * 0.0)  # a batch without targets: 0
             return out
-        depth, *sigmas = self.depth_net(net_t)
+        # the stereo net sees the right image beside the left; the loss warps them as recorded
+        depth, *sigmas = self.depth_net(torch.cat([net_t, seen[2]], 1) if stereo_input else net_t)
         sources, motions = [left_t1], [torch.linalg.inv(X)]
         if c.stereo:
             sources.append(batch["right_t"])
@@ -302,6 +311,13 @@ def _initialise(depth_net: DepthNet, pose_net: PoseNet, path: Path, profile: str
             f"--init {path}: trained for a rectified focal length of {focal:.6g} px, these "
             f"sessions have {float(depth_net.focal_px):.6g} px"
         )
+    init_eyes = 2 if state["config"].get("stereo_input", False) else 1
+    if init_eyes != depth_net.eyes:
+        flag = "add --stereo-input" if init_eyes == 2 else "drop --stereo-input"
+        raise InferenceUsageError(
+            f"--init {path}: its depth net sees {init_eyes} eye(s), this run's "
+            f"{depth_net.eyes}; {flag}"
+        )
     load_weights(path, state, "depth", depth_net)
     load_weights(path, state, "pose", pose_net)
 
@@ -312,7 +328,12 @@ def build_nets(
     """The profile's nets, with the ImageNet encoder weights when the config names a file."""
     from inference.nets.resnet import ResNetEncoder, load_encoder_weights
 
-    depth_net = build_depth_net(config.profile, focal_px=focal_px, baseline_mm=baseline_mm)
+    depth_net = build_depth_net(
+        config.profile,
+        focal_px=focal_px,
+        baseline_mm=baseline_mm,
+        eyes=2 if config.stereo_input else 1,
+    )
     pose_net = build_pose_net(config.profile)
     if config.encoder_weights:
         for encoder in (depth_net.encoder, pose_net.encoder):

@@ -64,20 +64,28 @@ class Exported:
     figures: dict[str, dict[str, float]]
 
 
-@pytest.fixture(scope="session")
-def checkpoints(tmp_path_factory) -> tuple[Path, Path]:
-    """(depth-pose checkpoint, seg checkpoint) of the realtime profile."""
-    root = tmp_path_factory.mktemp("checkpoints")
-    torch.manual_seed(0)
-    config = DepthPoseConfig()
+def save_depth_pose(path: Path, config: DepthPoseConfig, seed: int) -> Path:
+    """A depth-pose checkpoint at `path` of fresh nets of `config` for the rig `K`."""
+    torch.manual_seed(seed)
     depth, pose = build_nets(config, focal_px=float(K[0, 0]), baseline_mm=BASELINE_MM)
     state = checkpoint_state(
         "depth-pose",
         config.as_dict(),
-        {"depth": randomise_batch_norm(depth, 1), "pose": randomise_batch_norm(pose, 2)},
+        {
+            "depth": randomise_batch_norm(depth, seed + 1),
+            "pose": randomise_batch_norm(pose, seed + 2),
+        },
     )
     state["rectified"] = {"K": K.tolist(), "baseline_mm": BASELINE_MM, "metric": True}
-    save_checkpoint(root / "dp.pt", state)
+    save_checkpoint(path, state)
+    return path
+
+
+@pytest.fixture(scope="session")
+def checkpoints(tmp_path_factory) -> tuple[Path, Path]:
+    """(depth-pose checkpoint, seg checkpoint) of the realtime profile."""
+    root = tmp_path_factory.mktemp("checkpoints")
+    save_depth_pose(root / "dp.pt", DepthPoseConfig(), 0)
     seg = randomise_batch_norm(build_seg_net("realtime"), 3)
     save_checkpoint(root / "seg.pt", checkpoint_state("seg", SegConfig().as_dict(), {"seg": seg}))
     return root / "dp.pt", root / "seg.pt"

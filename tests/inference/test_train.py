@@ -307,9 +307,15 @@ def test_the_pose_stage_trains_the_pose_net_alone_from_the_init_run(
 def test_the_pose_stage_refuses_what_trains_depth(
     extra, match, printed_sessions, trained_runs, tmp_path, capsys
 ):
+    refused_before_training(extra, match, printed_sessions, trained_runs, tmp_path, capsys)
+
+
+def refused_before_training(extra, match, sessions, trained_runs, tmp_path, capsys) -> None:
+    """A tiny run with `extra` (``{init}``: the trained run's checkpoint) fails with `match`
+    before any epoch, and leaves no run folder."""
     init = trained_runs[0] / "checkpoint.pt"
     out = tmp_path / "run"
-    assert train(printed_sessions, out, *[e.format(init=init) for e in extra]) == 2
+    assert train(sessions, out, *[e.format(init=init) for e in extra]) == 2
     err = no_training(capsys)
     assert match in err, err
     assert "epoch 1" not in err and not out.exists()
