@@ -17,7 +17,8 @@ def test_the_shipped_models_load_with_or_without_a_rig_to_check():
     nets = load_nets(SHIPPED_MODELS, threads=1)  # what live's --models needs
     assert [p.name.rsplit("_", 1)[1] for p in model_files(SHIPPED_MODELS)] == [
         "depth.onnx", "seg.onnx", "pose.onnx"]  # fmt: skip
-    prediction = nets(np.full((256, 256, 3), 128, np.uint8))
+    grey = np.full((256, 256, 3), 128, np.uint8)
+    prediction = nets(grey, grey)  # the right eye, for a stereo depth model
     assert prediction.depth_mm.shape == (256, 256) and prediction.probs.shape == (5, 256, 256)
     camera = nets.depth.info["camera"]
     K = np.array(camera["K"], np.float64)

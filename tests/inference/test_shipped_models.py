@@ -75,7 +75,10 @@ def test_held_out_figures_match_the_cards(held_out):
     for k in range(len(pairs)):
         sample = pairs[k]
         nets.reset()
-        first = nets(np.ascontiguousarray(sample.left_t[..., ::-1]))
+        left_t, right_t = (
+            np.ascontiguousarray(eye[..., ::-1]) for eye in (sample.left_t, sample.right_t)
+        )
+        first = nets(left_t, right_t)  # a mono depth model does not read the right eye
         second = nets(np.ascontiguousarray(sample.left_t1[..., ::-1]))
         depth.update(first.depth_mm, sample.depth_mm)
         seg.update(first.labels, sample.labels)

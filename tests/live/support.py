@@ -37,9 +37,9 @@ class SlowNets:
     def __init__(self, nets: FrameNets, delay_s: float) -> None:
         self.nets, self.delay_s = nets, delay_s
 
-    def __call__(self, left, *, motion: bool = True):
+    def __call__(self, left, right=None, *, motion: bool = True):
         time.sleep(self.delay_s)
-        return self.nets(left, motion=motion)
+        return self.nets(left, right, motion=motion)
 
     def pair_motion(self, left_a, left_b):
         time.sleep(self.delay_s)
