@@ -5,8 +5,7 @@ evaluation, `inference.evaluate.run`, pairs frames by pose).
 Each frame is the rectified left image, and the right one for a stereo depth net (256×256, the
 training resolution, through the same rectifier as training:
 `capture.dataset.default_rectifier`), with its true depth (mm, z along the rectified axis,
-0 = invalid) and labels mapped alike; a frame without one of them has None
-in its place.
+0 = invalid) and labels mapped alike; a frame without one of them has None in its place.
 """
 
 from __future__ import annotations

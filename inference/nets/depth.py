@@ -122,6 +122,19 @@ class DepthNet(nn.Module):
         self.register_buffer("baseline_mm", torch.tensor(float(baseline_mm), dtype=torch.float64))
         self.disparity_range_px = (float(d_min), float(d_max))
 
+    def start_from_mono(self, mono: DepthNet) -> None:
+        """A stereo net (``eyes`` 2) set to begin as the trained mono net `mono` of the same
+        camera and widths: its decoder, and its encoder's matching layers
+        (`inference.nets.stereo_encoder.StereoEncoder.start_from_mono`)."""
+        if self.eyes != 2 or mono.eyes != 1:
+            raise ValueError(f"a stereo net starts from a mono one, not {mono.eyes} → {self.eyes}")
+        if mono.focal_baseline != self.focal_baseline or (
+            mono.disparity_range_px != self.disparity_range_px
+        ):
+            raise ValueError("the mono net was made for another camera or disparity range")
+        self.encoder.start_from_mono(mono.encoder)
+        self.decoder.load_state_dict(mono.decoder.state_dict())
+
     @property
     def depth_range_mm(self) -> tuple[float, float]:
         """(nearest, farthest) depth the net can output, mm."""

@@ -22,7 +22,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from inference.nets.mobile import separable
+from inference.nets.mobile import SeparableEncoder, separable
 
 CORRELATION_STEPS = 16  # disparities 0 … 15 at 1/4 resolution: 0–60 px of the input
 
@@ -55,16 +55,40 @@ class StereoEncoder(nn.Module):
         )
         self.quarter = separable(widths[0], widths[1], 2)
         self.quarter_refine = separable(widths[1], widths[1], 1)
+        # no BatchNorm: `start_from_mono` makes it pass the left features through exactly
         self.fuse = nn.Sequential(
-            nn.Conv2d(steps + widths[1], widths[1], 3, 1, 1, bias=False),
-            nn.BatchNorm2d(widths[1]),
-            nn.ReLU(inplace=True),
+            nn.Conv2d(steps + widths[1], widths[1], 3, 1, 1), nn.ReLU(inplace=True)
         )
         self.stages = nn.ModuleList(
             nn.ModuleList([separable(c_in, c_out, 2), separable(c_out, c_out, 1)])
             for c_in, c_out in itertools.pairwise(widths[1:])
         )
         self.channels = tuple(widths)
+
+    @torch.no_grad()
+    def start_from_mono(self, mono: SeparableEncoder) -> None:
+        """Start as the mono encoder `mono` of the same widths: its stem, first and later
+        stages for the matching layers, the refinement adding nothing and the fuse layer
+        passing the left features through with the cost volume weighted 0, so that the stereo
+        net begins as the mono net it starts from (whatever the right image) and learns from
+        the volume from there."""
+        if mono.channels != self.channels or mono.in_frames != 1 or len(mono.stages[0]) != 1:
+            raise ValueError(
+                f"a stereo encoder of widths {self.channels} starts from a one-frame separable "
+                f"encoder of the same widths with one block in its first stage"
+            )
+        self.stem.load_state_dict(mono.stem.state_dict())
+        self.quarter.load_state_dict(mono.stages[0][0].state_dict())
+        for mine, theirs in zip(self.stages, mono.stages[1:], strict=True):
+            mine.load_state_dict(theirs.state_dict())
+        last_norm = self.quarter_refine[4]
+        last_norm.weight.zero_()
+        last_norm.bias.zero_()
+        conv = self.fuse[0]
+        conv.weight.zero_()
+        conv.bias.zero_()
+        for c in range(self.channels[1]):  # the left features (ReLU'd, >= 0) pass through
+            conv.weight[c, self.steps + c, 1, 1] = 1.0
 
     def tower(self, eye: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """One eye's (B, 3, H, W) features at 1/2 and 1/4 (the same weights for both eyes)."""

@@ -299,9 +299,13 @@ def depth_figures(depth_mm: torch.Tensor, true_mm: torch.Tensor) -> dict[str, to
     }
 
 
-def _initialise(depth_net: DepthNet, pose_net: PoseNet, path: Path, profile: str) -> None:
+def _initialise(
+    depth_net: DepthNet, pose_net: PoseNet, path: Path, profile: str, *, pose_only: bool
+) -> None:
     """The nets' weights from the depth-pose checkpoint at `path` (`init`), refusing one of
-    another profile or one made for another rectified camera."""
+    another profile or one made for another rectified camera. A stereo run from a mono
+    checkpoint starts its depth net from the mono one (not in the pose stage, which keeps the
+    init's depth net as it is)."""
     from inference.train.checkpoint import load_checkpoint, load_weights
 
     state = load_checkpoint(path, kind=KIND, profile=profile)
@@ -312,13 +316,22 @@ def _initialise(depth_net: DepthNet, pose_net: PoseNet, path: Path, profile: str
             f"sessions have {float(depth_net.focal_px):.6g} px"
         )
     init_eyes = 2 if state["config"].get("stereo_input", False) else 1
-    if init_eyes != depth_net.eyes:
+    warm_start = init_eyes == 1 and depth_net.eyes == 2 and not pose_only
+    if init_eyes != depth_net.eyes and not warm_start:
         flag = "add --stereo-input" if init_eyes == 2 else "drop --stereo-input"
         raise InferenceUsageError(
             f"--init {path}: its depth net sees {init_eyes} eye(s), this run's "
             f"{depth_net.eyes}; {flag}"
+            + (" (the pose stage keeps the depth net as it is)" if pose_only else "")
         )
-    load_weights(path, state, "depth", depth_net)
+    if warm_start:  # the stereo net begins as the mono one (`DepthNet.start_from_mono`)
+        mono = build_depth_net(
+            profile, focal_px=float(depth_net.focal_px), baseline_mm=float(depth_net.baseline_mm)
+        )
+        load_weights(path, state, "depth", mono)
+        depth_net.start_from_mono(mono)
+    else:
+        load_weights(path, state, "depth", depth_net)
     load_weights(path, state, "pose", pose_net)
 
 
@@ -411,7 +424,9 @@ def train_depth_pose(
         config, focal_px=float(train.K[0, 0]), baseline_mm=train.baseline_mm
     )
     if config.init and resume is None:
-        _initialise(depth_net, pose_net, Path(config.init), config.profile)
+        _initialise(
+            depth_net, pose_net, Path(config.init), config.profile, pose_only=config.pose_only
+        )
     objective = DepthPoseObjective(depth_net, pose_net, config)
     optimizer = torch.optim.Adam(objective.trained_parameters(), lr=config.lr)
     rectified = {"K": train.K.tolist(), "baseline_mm": train.baseline_mm, "metric": config.metric}

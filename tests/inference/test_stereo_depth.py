@@ -1,6 +1,6 @@
 """The stereo depth net (`train depth-pose --stereo-input`): its correlation layer finds a known
-shift, it learns from the right eye, a run trains, evaluates and exports it, and what it cannot
-be is refused before training."""
+shift, it reads the right eye, it can begin as a trained mono net, a run trains (from scratch or
+from a mono run), evaluates and exports it, and what it cannot be is refused before training."""
 
 from __future__ import annotations
 
@@ -45,6 +45,26 @@ def test_the_stereo_net_sees_the_right_eye_and_the_mono_net_does_not_take_it():
         build_depth_net("paper", focal_px=122.1, baseline_mm=1.52, eyes=2)
 
 
+def test_a_stereo_net_started_from_a_mono_one_begins_as_it():
+    from tests.export.conftest import randomise_batch_norm
+
+    torch.manual_seed(1)
+    mono = randomise_batch_norm(build_depth_net("realtime", focal_px=122.1, baseline_mm=1.52), 2)
+    stereo = build_depth_net("realtime", focal_px=122.1, baseline_mm=1.52, eyes=2)
+    stereo.start_from_mono(mono.eval())
+    stereo.eval()
+    left = torch.rand(2, 3, 256, 256)
+    with torch.no_grad():
+        want = mono(left)[0]
+        for right in (left, torch.rand(2, 3, 256, 256)):  # the volume is weighted 0 at first
+            torch.testing.assert_close(stereo(torch.cat([left, right], 1))[0], want)
+    with pytest.raises(ValueError, match="starts from a mono one"):
+        mono.start_from_mono(mono)
+    other = build_depth_net("realtime", focal_px=150.0, baseline_mm=1.52)
+    with pytest.raises(ValueError, match="another camera"):
+        stereo.start_from_mono(other)
+
+
 def test_a_stereo_run_trains_evaluates_and_exports(printed_sessions, tmp_path):
     out = tmp_path / "run"
     assert train(printed_sessions, out, "--stereo-input", "--depth-truth", "1") == 0
@@ -63,12 +83,23 @@ def test_a_stereo_run_trains_evaluates_and_exports(printed_sessions, tmp_path):
     assert load_net(tmp_path / "st_depth.onnx", "depth", threads=1).eyes == 2
 
 
+def test_a_stereo_run_can_start_from_a_mono_run(printed_sessions, trained_runs, tmp_path):
+    init = trained_runs[0] / "checkpoint.pt"
+    out = tmp_path / "warm"
+    assert train(printed_sessions, out, "--stereo-input", "--init", str(init)) == 0
+    state, depth_net, _ = load_depth_pose(out / "checkpoint.pt")
+    assert depth_net.eyes == 2 and state["config"]["init"] == str(init)
+    _, mono, _ = load_depth_pose(init)
+    torch.testing.assert_close(depth_net.decoder.heads["1"][1].weight,
+                               mono.decoder.heads["1"][1].weight, atol=0.05, rtol=0)  # fmt: skip
+
+
 @pytest.mark.parametrize(
     ("extra", "match"),
     [
         (["--stereo-input", "--mono"], "--stereo-input must be off for --mono"),
         (["--pose-only", "--init", "{init}", "--stereo-input"],
-         "its depth net sees 1 eye(s), this run's 2; drop --stereo-input"),
+         "its depth net sees 1 eye(s), this run's 2; drop --stereo-input (the pose stage keeps"),
     ],
 )  # fmt: skip
 def test_what_the_stereo_net_cannot_be_is_refused(
