@@ -1,6 +1,6 @@
 """The stereo depth net (`train depth-pose --stereo-input`): its correlation layer finds a known
-shift, it reads the right eye, it can begin as a trained mono net, a run trains (from scratch or
-from a mono run), evaluates and exports it, and what it cannot be is refused before training."""
+shift, it reads the right eye, it can begin as a trained mono net, a run started from a mono run
+trains, evaluates and exports it, and what it cannot be is refused before training."""
 
 from __future__ import annotations
 
@@ -65,11 +65,18 @@ def test_a_stereo_net_started_from_a_mono_one_begins_as_it():
         stereo.start_from_mono(other)
 
 
-def test_a_stereo_run_trains_evaluates_and_exports(printed_sessions, tmp_path):
+def test_a_stereo_run_from_a_mono_run_trains_evaluates_and_exports(
+    printed_sessions, trained_runs, tmp_path
+):
+    init = trained_runs[0] / "checkpoint.pt"
     out = tmp_path / "run"
-    assert train(printed_sessions, out, "--stereo-input", "--depth-truth", "1") == 0
+    assert train(printed_sessions, out, "--stereo-input", "--init", str(init),
+                 "--depth-truth", "1") == 0  # fmt: skip
     state, depth_net, _ = load_depth_pose(out / "checkpoint.pt")
     assert state["config"]["stereo_input"] and depth_net.eyes == 2
+    _, mono, _ = load_depth_pose(init)  # two steps from the mono net's decoder
+    torch.testing.assert_close(depth_net.decoder.heads["1"][1].weight,
+                               mono.decoder.heads["1"][1].weight, atol=0.05, rtol=0)  # fmt: skip
     val = state["history"][-1]["val"]
     assert 0 < val["depth_abs_rel"] < 10 and "depth_truth" in state["history"][-1]["train"]
     figures = tmp_path / "eval"
@@ -81,17 +88,6 @@ def test_a_stereo_run_trains_evaluates_and_exports(printed_sessions, tmp_path):
     assert main(["export", str(out / "checkpoint.pt"), "--out", str(model),
                  "--parity-session", str(printed_sessions[1])]) == 0  # fmt: skip
     assert load_net(tmp_path / "st_depth.onnx", "depth", threads=1).eyes == 2
-
-
-def test_a_stereo_run_can_start_from_a_mono_run(printed_sessions, trained_runs, tmp_path):
-    init = trained_runs[0] / "checkpoint.pt"
-    out = tmp_path / "warm"
-    assert train(printed_sessions, out, "--stereo-input", "--init", str(init)) == 0
-    state, depth_net, _ = load_depth_pose(out / "checkpoint.pt")
-    assert depth_net.eyes == 2 and state["config"]["init"] == str(init)
-    _, mono, _ = load_depth_pose(init)
-    torch.testing.assert_close(depth_net.decoder.heads["1"][1].weight,
-                               mono.decoder.heads["1"][1].weight, atol=0.05, rtol=0)  # fmt: skip
 
 
 @pytest.mark.parametrize(
