@@ -66,7 +66,7 @@ def test_a_stereo_net_started_from_a_mono_one_begins_as_it():
 
 
 def test_a_stereo_run_from_a_mono_run_trains_evaluates_and_exports(
-    printed_sessions, trained_runs, tmp_path
+    printed_sessions, trained_runs, tmp_path, capsys
 ):
     init = trained_runs[0] / "checkpoint.pt"
     out = tmp_path / "run"
@@ -88,6 +88,12 @@ def test_a_stereo_run_from_a_mono_run_trains_evaluates_and_exports(
     assert main(["export", str(out / "checkpoint.pt"), "--out", str(model),
                  "--parity-session", str(printed_sessions[1])]) == 0  # fmt: skip
     assert load_net(tmp_path / "st_depth.onnx", "depth", threads=1).eyes == 2
+    mono_run = tmp_path / "mono"  # a mono run cannot start from the stereo one
+    assert train(printed_sessions, mono_run, "--init", str(out / "checkpoint.pt")) == 2
+    assert (
+        "its depth net sees 2 eye(s), this run's 1; add --stereo-input" in capsys.readouterr().err
+    )
+    assert not mono_run.exists()
 
 
 @pytest.mark.parametrize(
