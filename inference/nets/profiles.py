@@ -107,6 +107,9 @@ def build_depth_net(name: str, *, focal_px: float, baseline_mm: float, eyes: int
     return DepthNet(encoder, decoder, focal_px=focal_px, baseline_mm=baseline_mm)
 
 
-def build_pose_net(name: str) -> PoseNet:
+def build_pose_net(name: str, *, input_scale: float | None = None) -> PoseNet:
+    """The pose net of profile `name`; `input_scale`: the factor it resizes its pair by inside
+    the graph (None: the profile's). Its weights do not depend on it (the head pools)."""
     p = profile(name)
-    return PoseNet(_encoder(p, 2, p.pose_widths), p.pose_hidden, p.pose_input_scale)
+    scale = p.pose_input_scale if input_scale is None else input_scale
+    return PoseNet(_encoder(p, 2, p.pose_widths), p.pose_hidden, scale)

@@ -56,6 +56,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     dp.add_argument("--stride", type=number(int, least=1), help="frames between t and t+1 (3)")
     dp.add_argument(
+        "--pose-input-scale",
+        type=number(float, above=0),
+        metavar="SCALE",
+        help="the pose net resizes its pair by this factor inside its graph, at most 1 "
+        "(default: the profile's; realtime 0.5, 128² from 256²)",
+    )
+    dp.add_argument(
         "--pose-filter-s",
         type=number(float, least=0),
         help="Gaussian window (s) of the tracker-pose smoothing for the targets (0.15)",
@@ -293,7 +300,8 @@ def _depth_pose(args: argparse.Namespace) -> int:
     for name in ("encoder_weights", "init"):
         if getattr(args, name) is not None:
             setattr(args, name, str(getattr(args, name)))
-    names = (*COMMON, "stereo", "stereo_input", "supervised", "stride", "pose_filter_s",
+    names = (*COMMON, "stereo", "stereo_input", "supervised", "stride", "pose_input_scale",
+             "pose_filter_s",
              "encoder_weights", "angle_lever_mm", "hints", "full_resolution", "depth_truth",
              "self_supervised_sessions", "init", "pose_only", "reversed_pairs")  # fmt: skip
     return _run(args, "depth-pose", DepthPoseConfig, names, train_depth_pose)

@@ -69,7 +69,8 @@ class DepthPoseConfig(DictConfig):
     net alone on the supervised pose loss, keeping `init`'s depth net (the pose stage, see
     module), and `reversed_pairs` (pose stage only) adds every pair backwards;
     `stereo_input`: the depth net sees both rectified eyes (`inference.nets.stereo_encoder`)
-    instead of the left one alone.
+    instead of the left one alone; `pose_input_scale`: the factor the pose net resizes its
+    pair by before its encoder (None: the profile's, `DepthPoseProfile.pose_input_scale`).
     """
 
     profile: str = "realtime"
@@ -84,6 +85,7 @@ class DepthPoseConfig(DictConfig):
     warmup_steps: int = 0
     seed: int = 0
     stride: int = 3
+    pose_input_scale: float | None = None
     pose_filter_s: float = 0.15
     angle_lever_mm: float = 20.0
     hints: bool = False
@@ -125,6 +127,11 @@ class DepthPoseConfig(DictConfig):
         )
         check("device", self.device in DEVICES, f"one of {DEVICES}")
         check("stride", self.stride >= 1, ">= 1")
+        check(
+            "pose_input_scale",
+            self.pose_input_scale is None or 0 < self.pose_input_scale <= 1,
+            "in (0, 1]",
+        )
         check("pose_filter_s", self.pose_filter_s >= 0, ">= 0")
         check("jitter_p", 0 <= self.jitter_p <= 1, "in [0, 1]")
         check("val_block_s", self.val_block_s > 0, "> 0")
@@ -347,7 +354,7 @@ def build_nets(
         baseline_mm=baseline_mm,
         eyes=2 if config.stereo_input else 1,
     )
-    pose_net = build_pose_net(config.profile)
+    pose_net = build_pose_net(config.profile, input_scale=config.pose_input_scale)
     if config.encoder_weights:
         for encoder in (depth_net.encoder, pose_net.encoder):
             if not isinstance(encoder, ResNetEncoder):

@@ -274,13 +274,16 @@ def test_a_reversed_pair_swaps_the_frames_and_inverts_the_motion(printed_session
 def test_the_pose_stage_trains_the_pose_net_alone_from_the_init_run(
     printed_sessions, trained_runs, tmp_path
 ):
-    """`--pose-only`: the depth net is --init's, bit for bit; the pose net moves; validation
-    logs the pose errors against truth beside no motion's, and no photometric term."""
+    """`--pose-only`: the depth net is --init's, bit for bit; the pose net moves (here at the
+    full 256² input, from an init that ran at the profile's 128²); validation logs the pose
+    errors against truth beside no motion's, and no photometric term."""
+    from inference.train.checkpoint import load_depth_pose
+
     run, _ = trained_runs
     init = run / "checkpoint.pt"
     out = tmp_path / "pose"
     assert train(printed_sessions, out, "--pose-only", "--init", str(init),
-                 "--reversed-pairs", "--lr", "1e-3") == 0  # fmt: skip
+                 "--reversed-pairs", "--lr", "1e-3", "--pose-input-scale", "1") == 0  # fmt: skip
     before = load_checkpoint(init, kind="depth-pose")["models"]
     after = load_checkpoint(out / "checkpoint.pt", kind="depth-pose")
     for key, value in before["depth"].items():
@@ -291,6 +294,8 @@ def test_the_pose_stage_trains_the_pose_net_alone_from_the_init_run(
     assert val["trans_no_motion_mm"] > 0.1 and val["trans_err_true_mm"] > 0
     assert "photometric" not in val and "photometric" not in after["history"][-1]["train"]
     assert after["config"]["pose_only"] and after["config"]["reversed_pairs"]
+    assert load_depth_pose(init)[2].input_scale == 0.5
+    assert load_depth_pose(out / "checkpoint.pt")[2].input_scale == 1.0
 
 
 @pytest.mark.parametrize(
@@ -302,6 +307,7 @@ def test_the_pose_stage_trains_the_pose_net_alone_from_the_init_run(
         (["--pose-only", "--init", "{init}", "--self-supervised-only"],
          "drop --self-supervised-only"),
         (["--reversed-pairs"], "--reversed-pairs must be off without --pose-only"),
+        (["--pose-input-scale", "1.5"], "--pose-input-scale must be in (0, 1], got 1.5"),
     ],
 )  # fmt: skip
 def test_the_pose_stage_refuses_what_trains_depth(
