@@ -301,9 +301,9 @@ def _depth_pose(args: argparse.Namespace) -> int:
         if getattr(args, name) is not None:
             setattr(args, name, str(getattr(args, name)))
     names = (*COMMON, "stereo", "stereo_input", "supervised", "stride", "pose_input_scale",
-             "pose_filter_s",
-             "encoder_weights", "angle_lever_mm", "hints", "full_resolution", "depth_truth",
-             "self_supervised_sessions", "init", "pose_only", "reversed_pairs")  # fmt: skip
+             "pose_filter_s", "encoder_weights", "angle_lever_mm", "hints", "full_resolution",
+             "depth_truth", "self_supervised_sessions", "init", "pose_only",
+             "reversed_pairs")  # fmt: skip
     return _run(args, "depth-pose", DepthPoseConfig, names, train_depth_pose)
 
 
