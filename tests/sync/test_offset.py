@@ -21,8 +21,10 @@ def test_offset_sim_through_the_real_driver(tmp_path: Path) -> None:
                         plot=str(tmp_path / "sim.png"))  # fmt: skip
     assert result["frames"] == 250 and result["tracker_samples"] > 300
     # The jackknife's uncertainty is the chunk-to-chunk spread: it cannot see an error common
-    # to the whole run, so the error is bounded by itself (0.4-2.6 ms over 6 runs, one on CI
-    # with an uncertainty of 0.17 ms; 2 busy processes beside it changed neither figure).
-    assert abs(result["error_ms"]) < 4.0 and 0 < result["uncertainty_ms"] < 10.0, result
+    # to the whole run, so the error is bounded by itself. Over 16 runs (alone, beside 2-3 busy
+    # processes, and in the suite) it averaged -0.1 ms with an RMS of 2.1 ms, at most 5.0 ms
+    # (in the suite, where a 4 ms bound failed); 8 ms is ~4 of those RMS, still a fifth of a
+    # frame period (40 ms): a frame slip or a sign error costs 40 ms or more.
+    assert abs(result["error_ms"]) < 8.0 and 0 < result["uncertainty_ms"] < 10.0, result
     assert 49.0 < result["true_offset_ms"] < 65.0
     assert (tmp_path / "sim.png").is_file()
