@@ -139,6 +139,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="without the 6x augmentation",
     )
     seg.add_argument("--momentum", type=number(float, least=0), help="SGD momentum, < 1 (0.9)")
+    seg.add_argument(
+        "--init",
+        type=Path,
+        metavar="CHECKPOINT",
+        help="start from this seg checkpoint's net (fine-tuning, e.g. on more sessions)",
+    )
     seg.set_defaults(handler=_seg)
 
 
@@ -310,4 +316,6 @@ def _depth_pose(args: argparse.Namespace) -> int:
 def _seg(args: argparse.Namespace) -> int:
     from inference.train.seg import SegConfig, train_seg
 
-    return _run(args, "seg", SegConfig, (*COMMON, "augment", "momentum"), train_seg)
+    if args.init is not None:
+        args.init = str(args.init)
+    return _run(args, "seg", SegConfig, (*COMMON, "augment", "momentum", "init"), train_seg)

@@ -1,6 +1,7 @@
 """Segmentation training, the paper's recipe: the spectral U-Net (`inference.nets.segnet`,
 RGB → 36 bands inside the graph) with softmax cross-entropy, SGD, and the 6× augmentation of
-`inference.train.data.SegData`. Trained in-distribution (cadaver-like sessions) as in the paper.
+`inference.train.data.SegData`. Trained in-distribution (cadaver-like sessions) as in the paper;
+``init``: a seg checkpoint whose net the run starts from (fine-tuning on more sessions).
 
 Logged per epoch: ``ce`` (= ``total``), ``accuracy`` (pixel accuracy), ``miou`` (the mean IoU
 of the four tissues, background left out, as the model cards give it) and ``iou_<class>``,
@@ -48,6 +49,7 @@ class SegConfig(DictConfig):
     val_sessions: tuple[str, ...] = ()
     max_steps: int | None = None
     device: str = "auto"
+    init: str | None = None
 
     def __post_init__(self) -> None:
         for name, ok, wanted in (
@@ -122,6 +124,15 @@ def build_seg_net(profile: str) -> nn.Module:
     return SegNet(profile)
 
 
+def _initialise(net: nn.Module, path: Path, profile: str) -> None:
+    """The net's weights from the seg checkpoint at `path` (`init`: fine-tuning), refusing one
+    of another profile."""
+    from inference.train.checkpoint import load_checkpoint, load_weights
+
+    state = load_checkpoint(path, kind=KIND, profile=profile)
+    load_weights(path, state, "seg", net)
+
+
 def train_seg(
     config: SegConfig,
     sessions: Sequence[str | Path],
@@ -156,7 +167,10 @@ def train_seg(
             f"({len(train_pairs)} frames), {len(val)} validation frames",
             file=log,
         )
-    objective = SegObjective(build_seg_net(config.profile))
+    net = build_seg_net(config.profile)
+    if config.init and resume is None:
+        _initialise(net, Path(config.init), config.profile)
+    objective = SegObjective(net)
     optimizer = torch.optim.SGD(objective.parameters(), lr=config.lr, momentum=config.momentum)
     return start_run(
         objective,

@@ -145,7 +145,8 @@ def test_a_run_writes_its_folder_and_resumes_bit_exactly(printed_sessions, tmp_p
 @pytest.mark.slow
 def test_two_processes_train_through_ddp_on_gloo(printed_sessions, tmp_path):
     out = tmp_path / "ddp"
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "MASTER_PORT": "29517"}
+    # TMPDIR: torchrun's per-run log folder goes under tmp_path, not into the machine's /tmp
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MASTER_PORT": "29517", "TMPDIR": str(tmp_path)}
     command = [
         sys.executable,
         "-m",

@@ -263,6 +263,33 @@ def test_a_run_logs_the_figures_that_matter_and_resumes_with_unchanged_options(
     assert len(json.loads((copy / "history.json").read_text())) == 2
 
 
+def test_a_seg_run_fine_tunes_from_another_runs_net(
+    trained_runs, cadaver_sessions, tmp_path, capsys
+):
+    """``train seg --init``: the new run's net starts as the checkpoint's (with a learning rate
+    of 1e-12 it is still that net after its steps); a depth-pose checkpoint is refused before
+    any training, and no run folder is left."""
+    from inference.train.checkpoint import load_checkpoint
+
+    dp, seg = trained_runs
+    data = ["--data", *map(str, cadaver_sessions), "--val-sessions", "c1", "--epochs", "1",
+            "--batch-size", "2", "--max-steps", "2"]  # fmt: skip
+    tuned = tmp_path / "tuned"
+    assert main(["train", "seg", *data, "--out", str(tuned), "--init", str(seg / "best.pt"),
+                 "--lr", "1e-12"]) == 0  # fmt: skip
+    before = load_checkpoint(seg / "best.pt", kind="seg")["models"]["seg"]
+    after = load_checkpoint(tuned / "checkpoint.pt", kind="seg")
+    weights = [k for k, v in before.items() if v.is_floating_point() and "running" not in k]
+    assert len(weights) > 20
+    for key in weights:
+        torch.testing.assert_close(after["models"]["seg"][key], before[key], rtol=0, atol=1e-9)
+    assert after["config"]["init"] == str(seg / "best.pt")
+    wrong = tmp_path / "wrong"
+    assert main(["train", "seg", *data, "--out", str(wrong), "--init", str(dp / "best.pt")]) == 2
+    assert "a depth-pose checkpoint, not seg" in capsys.readouterr().err
+    assert not wrong.exists()
+
+
 def test_configs_read_back_the_lists_json_keeps():
     config = DepthPoseConfig(val_sessions=("p1",))
     assert isinstance(config, DictConfig)
