@@ -140,6 +140,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     seg.add_argument("--momentum", type=number(float, least=0), help="SGD momentum, < 1 (0.9)")
     seg.add_argument(
+        "--freeze-batch-norm",
+        action="store_true",
+        default=None,
+        help="BatchNorm statistics estimated once over the training samples, then fixed "
+        "(the net trains as it runs; off)",
+    )
+    seg.add_argument(
         "--init",
         type=Path,
         metavar="CHECKPOINT",
@@ -318,4 +325,10 @@ def _seg(args: argparse.Namespace) -> int:
 
     if args.init is not None:
         args.init = str(args.init)
-    return _run(args, "seg", SegConfig, (*COMMON, "augment", "momentum", "init"), train_seg)
+    return _run(
+        args,
+        "seg",
+        SegConfig,
+        (*COMMON, "augment", "momentum", "init", "freeze_batch_norm"),
+        train_seg,
+    )

@@ -3,6 +3,13 @@ RGB → 36 bands inside the graph) with softmax cross-entropy, SGD, and the 6× 
 `inference.train.data.SegData`. Trained in-distribution (cadaver-like sessions) as in the paper;
 ``init``: a seg checkpoint whose net the run starts from (fine-tuning on more sessions).
 
+``freeze_batch_norm``: the BatchNorm layers normalise with fixed statistics, estimated once at the
+start over `BATCH_NORM_SAMPLES` training samples (`estimate_batch_norm`), and stay in eval mode
+while the other weights train, so that the net trains as it will run. Without it, the running
+statistics follow the last ~10 batches (momentum 0.1), and the validation mIoU of a run swung by
+0.1–0.2 from one epoch to the next while the training mIoU (batch statistics) held at 0.85 and
+the learning rate was near 0.
+
 Logged per epoch: ``ce`` (= ``total``), ``accuracy`` (pixel accuracy), ``miou`` (the mean IoU
 of the four tissues, background left out, as the model cards give it) and ``iou_<class>``,
 train and validation; the IoUs come from intersection and union counts summed over the epoch,
@@ -12,7 +19,7 @@ not from per-batch ratios.
 from __future__ import annotations
 
 import sys
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TextIO
@@ -27,6 +34,7 @@ from inference.nets.profiles import PROFILES
 from inference.train.config import DEVICES, SCHEDULES, DictConfig
 
 KIND = "seg"
+BATCH_NORM_SAMPLES = 1024
 
 
 @dataclass(frozen=True)
@@ -50,6 +58,7 @@ class SegConfig(DictConfig):
     max_steps: int | None = None
     device: str = "auto"
     init: str | None = None
+    freeze_batch_norm: bool = False
 
     def __post_init__(self) -> None:
         for name, ok, wanted in (
@@ -81,9 +90,20 @@ class SegObjective(nn.Module):
         *(f"{part}_{c}" for c in range(1, len(CLASS_NAMES)) for part in ("inter", "union")),
     )
 
-    def __init__(self, net: nn.Module) -> None:
+    def __init__(self, net: nn.Module, *, freeze_batch_norm: bool = False) -> None:
         super().__init__()
         self.net = net
+        self.freeze_batch_norm = freeze_batch_norm
+
+    def train(self, mode: bool = True) -> SegObjective:
+        """As `nn.Module.train`; with `freeze_batch_norm` the BatchNorm layers stay in eval
+        mode (their statistics fixed, their scale and shift still trained)."""
+        super().train(mode)
+        if self.freeze_batch_norm:
+            for module in self.net.modules():
+                if isinstance(module, nn.modules.batchnorm._BatchNorm):
+                    module.eval()
+        return self
 
     @staticmethod
     def finish_epoch(stats: dict[str, float]) -> dict[str, float]:
@@ -122,6 +142,24 @@ def build_seg_net(profile: str) -> nn.Module:
     from inference.nets.segnet import SegNet
 
     return SegNet(profile)
+
+
+def estimate_batch_norm(net: nn.Module, batches: Iterable[torch.Tensor]) -> None:
+    """Replace the running statistics of `net`'s BatchNorm layers by their averages over
+    `batches` (B, 3, H, W) (a cumulative average of each batch's mean and variance, the
+    weights untouched); `net` is left in eval mode."""
+    layers = [m for m in net.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
+    momenta = [m.momentum for m in layers]
+    for m in layers:
+        m.reset_running_stats()
+        m.momentum = None
+    net.train()
+    with torch.no_grad():
+        for images in batches:
+            net(images)
+    for m, momentum in zip(layers, momenta, strict=True):
+        m.momentum = momentum
+    net.eval()
 
 
 def _initialise(net: nn.Module, path: Path, profile: str) -> None:
@@ -170,7 +208,17 @@ def train_seg(
     net = build_seg_net(config.profile)
     if config.init and resume is None:
         _initialise(net, Path(config.init), config.profile)
-    objective = SegObjective(net)
+    if config.freeze_batch_norm and resume is None:
+        picked = torch.randperm(len(train), generator=torch.Generator().manual_seed(config.seed))
+        picked = picked[:BATCH_NORM_SAMPLES].tolist()
+        estimate_batch_norm(
+            net,
+            (
+                torch.stack([train[i][0] for i in picked[k : k + config.batch_size]])
+                for k in range(0, len(picked), config.batch_size)
+            ),
+        )
+    objective = SegObjective(net, freeze_batch_norm=config.freeze_batch_norm)
     optimizer = torch.optim.SGD(objective.parameters(), lr=config.lr, momentum=config.momentum)
     return start_run(
         objective,

@@ -290,6 +290,49 @@ def test_a_seg_run_fine_tunes_from_another_runs_net(
     assert not wrong.exists()
 
 
+def test_batch_norm_statistics_are_estimated_over_the_batches_given():
+    from inference.train.seg import estimate_batch_norm
+
+    torch.manual_seed(0)
+    net = nn.Sequential(nn.Conv2d(3, 4, 3), nn.BatchNorm2d(4, momentum=0.1))
+    batches = [torch.rand(2, 3, 8, 8) * (1 + k) for k in range(3)]
+    estimate_batch_norm(net, batches)
+    with torch.no_grad():
+        features = [net[0](b) for b in batches]
+    bn = net[1]
+    torch.testing.assert_close(
+        bn.running_mean, torch.stack([f.mean((0, 2, 3)) for f in features]).mean(0)
+    )
+    torch.testing.assert_close(
+        bn.running_var, torch.stack([f.var((0, 2, 3)) for f in features]).mean(0)
+    )
+    assert bn.momentum == 0.1 and not net.training and int(bn.num_batches_tracked) == 3
+
+
+def test_a_seg_run_with_frozen_batch_norm_trains_the_net_as_it_runs(
+    trained_runs, cadaver_sessions, tmp_path
+):
+    """``--freeze-batch-norm``: the statistics are estimated once over the training samples
+    (here fewer than `BATCH_NORM_SAMPLES`: all of them, in batches of 2) and the training steps
+    leave them as they are, while the other weights move."""
+    from inference.train.checkpoint import load_checkpoint
+
+    _, seg = trained_runs
+    out = tmp_path / "frozen"
+    assert main(["train", "seg", "--data", *map(str, cadaver_sessions), "--val-sessions", "c1",
+                 "--out", str(out), "--init", str(seg / "best.pt"), "--freeze-batch-norm",
+                 "--epochs", "1", "--batch-size", "2", "--max-steps", "3"]) == 0  # fmt: skip
+    before = load_checkpoint(seg / "best.pt", kind="seg")["models"]["seg"]
+    state = load_checkpoint(out / "checkpoint.pt", kind="seg")
+    after = state["models"]["seg"]
+    counts = {int(v) for k, v in after.items() if k.endswith("num_batches_tracked")}
+    assert len(counts) == 1 and counts.pop() > 3  # the estimate's batches, no training step
+    means = [k for k in after if k.endswith("running_mean")]
+    assert means and all(not torch.equal(after[k], before[k]) for k in means)
+    moved = [k for k, v in after.items() if k.endswith(".weight") and not torch.equal(v, before[k])]
+    assert moved and state["config"]["freeze_batch_norm"] is True
+
+
 def test_configs_read_back_the_lists_json_keeps():
     config = DepthPoseConfig(val_sessions=("p1",))
     assert isinstance(config, DictConfig)
