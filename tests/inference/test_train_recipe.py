@@ -8,6 +8,7 @@ import itertools
 import json
 import math
 import os
+import re
 import shutil
 import socket
 
@@ -310,12 +311,13 @@ def test_batch_norm_statistics_are_estimated_over_the_batches_given():
 
 
 def test_a_seg_run_with_frozen_batch_norm_trains_the_net_as_it_runs(
-    trained_runs, cadaver_sessions, tmp_path
+    trained_runs, cadaver_sessions, tmp_path, capsys
 ):
     """``--freeze-batch-norm``: the statistics are estimated once over the training samples
     (here fewer than `BATCH_NORM_SAMPLES`: all of them, in batches of 2) and the training steps
     leave them as they are, while the other weights move."""
     from inference.train.checkpoint import load_checkpoint
+    from inference.train.seg import BATCH_NORM_SAMPLES
 
     _, seg = trained_runs
     out = tmp_path / "frozen"
@@ -325,8 +327,10 @@ def test_a_seg_run_with_frozen_batch_norm_trains_the_net_as_it_runs(
     before = load_checkpoint(seg / "best.pt", kind="seg")["models"]["seg"]
     state = load_checkpoint(out / "checkpoint.pt", kind="seg")
     after = state["models"]["seg"]
+    samples = int(re.search(r"(\d+) training samples", capsys.readouterr().err).group(1))
+    estimate_batches = math.ceil(min(samples, BATCH_NORM_SAMPLES) / 2)
     counts = {int(v) for k, v in after.items() if k.endswith("num_batches_tracked")}
-    assert len(counts) == 1 and counts.pop() > 3  # the estimate's batches, no training step
+    assert counts == {estimate_batches}  # the estimate's batches, none of the 3 training steps
     means = [k for k in after if k.endswith("running_mean")]
     assert means and all(not torch.equal(after[k], before[k]) for k in means)
     moved = [k for k, v in after.items() if k.endswith(".weight") and not torch.equal(v, before[k])]
