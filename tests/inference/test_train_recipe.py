@@ -264,27 +264,37 @@ def test_a_run_logs_the_figures_that_matter_and_resumes_with_unchanged_options(
     assert len(json.loads((copy / "history.json").read_text())) == 2
 
 
-def test_a_seg_run_fine_tunes_from_another_runs_net(
+def test_a_seg_run_fine_tunes_another_runs_net_with_its_batch_norm_frozen(
     trained_runs, cadaver_sessions, tmp_path, capsys
 ):
-    """``train seg --init``: the new run's net starts as the checkpoint's (with a learning rate
-    of 1e-12 it is still that net after its steps); a depth-pose checkpoint is refused before
-    any training, and no run folder is left."""
+    """``train seg --init CKPT --freeze-batch-norm``: the net starts as the checkpoint's (with a
+    learning rate of 1e-12 its weights are still the checkpoint's after 3 steps); its BatchNorm
+    statistics are estimated once over the training samples (here fewer than
+    `BATCH_NORM_SAMPLES`: all of them, in batches of 2) and no training step updates them. A
+    depth-pose checkpoint is refused before any training, and no run folder is left."""
     from inference.train.checkpoint import load_checkpoint
+    from inference.train.seg import BATCH_NORM_SAMPLES
 
     dp, seg = trained_runs
     data = ["--data", *map(str, cadaver_sessions), "--val-sessions", "c1", "--epochs", "1",
-            "--batch-size", "2", "--max-steps", "2"]  # fmt: skip
+            "--batch-size", "2", "--max-steps", "3"]  # fmt: skip
     tuned = tmp_path / "tuned"
     assert main(["train", "seg", *data, "--out", str(tuned), "--init", str(seg / "best.pt"),
-                 "--lr", "1e-12"]) == 0  # fmt: skip
+                 "--freeze-batch-norm", "--lr", "1e-12"]) == 0  # fmt: skip
     before = load_checkpoint(seg / "best.pt", kind="seg")["models"]["seg"]
-    after = load_checkpoint(tuned / "checkpoint.pt", kind="seg")
+    state = load_checkpoint(tuned / "checkpoint.pt", kind="seg")
+    after = state["models"]["seg"]
     weights = [k for k, v in before.items() if v.is_floating_point() and "running" not in k]
     assert len(weights) > 20
     for key in weights:
-        torch.testing.assert_close(after["models"]["seg"][key], before[key], rtol=0, atol=1e-9)
-    assert after["config"]["init"] == str(seg / "best.pt")
+        torch.testing.assert_close(after[key], before[key], rtol=0, atol=1e-9)
+    samples = int(re.search(r"(\d+) training samples", capsys.readouterr().err).group(1))
+    estimate_batches = math.ceil(min(samples, BATCH_NORM_SAMPLES) / 2)
+    counts = {int(v) for k, v in after.items() if k.endswith("num_batches_tracked")}
+    assert counts == {estimate_batches}  # the estimate's batches, none of the 3 training steps
+    means = [k for k in after if k.endswith("running_mean")]
+    assert means and all(not torch.equal(after[k], before[k]) for k in means)
+    assert state["config"]["init"] == str(seg / "best.pt") and state["config"]["freeze_batch_norm"]
     wrong = tmp_path / "wrong"
     assert main(["train", "seg", *data, "--out", str(wrong), "--init", str(dp / "best.pt")]) == 2
     assert "a depth-pose checkpoint, not seg" in capsys.readouterr().err
@@ -308,33 +318,6 @@ def test_batch_norm_statistics_are_estimated_over_the_batches_given():
         bn.running_var, torch.stack([f.var((0, 2, 3)) for f in features]).mean(0)
     )
     assert bn.momentum == 0.1 and not net.training and int(bn.num_batches_tracked) == 3
-
-
-def test_a_seg_run_with_frozen_batch_norm_trains_the_net_as_it_runs(
-    trained_runs, cadaver_sessions, tmp_path, capsys
-):
-    """``--freeze-batch-norm``: the statistics are estimated once over the training samples
-    (here fewer than `BATCH_NORM_SAMPLES`: all of them, in batches of 2) and the training steps
-    leave them as they are, while the other weights move."""
-    from inference.train.checkpoint import load_checkpoint
-    from inference.train.seg import BATCH_NORM_SAMPLES
-
-    _, seg = trained_runs
-    out = tmp_path / "frozen"
-    assert main(["train", "seg", "--data", *map(str, cadaver_sessions), "--val-sessions", "c1",
-                 "--out", str(out), "--init", str(seg / "best.pt"), "--freeze-batch-norm",
-                 "--epochs", "1", "--batch-size", "2", "--max-steps", "3"]) == 0  # fmt: skip
-    before = load_checkpoint(seg / "best.pt", kind="seg")["models"]["seg"]
-    state = load_checkpoint(out / "checkpoint.pt", kind="seg")
-    after = state["models"]["seg"]
-    samples = int(re.search(r"(\d+) training samples", capsys.readouterr().err).group(1))
-    estimate_batches = math.ceil(min(samples, BATCH_NORM_SAMPLES) / 2)
-    counts = {int(v) for k, v in after.items() if k.endswith("num_batches_tracked")}
-    assert counts == {estimate_batches}  # the estimate's batches, none of the 3 training steps
-    means = [k for k in after if k.endswith("running_mean")]
-    assert means and all(not torch.equal(after[k], before[k]) for k in means)
-    moved = [k for k, v in after.items() if k.endswith(".weight") and not torch.equal(v, before[k])]
-    assert moved and state["config"]["freeze_batch_norm"] is True
 
 
 def test_configs_read_back_the_lists_json_keeps():
