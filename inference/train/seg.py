@@ -100,9 +100,8 @@ class SegObjective(nn.Module):
         mode (their statistics fixed, their scale and shift still trained)."""
         super().train(mode)
         if self.freeze_batch_norm:
-            for module in self.net.modules():
-                if isinstance(module, nn.modules.batchnorm._BatchNorm):
-                    module.eval()
+            for layer in _batch_norms(self.net):
+                layer.eval()
         return self
 
     @staticmethod
@@ -144,11 +143,15 @@ def build_seg_net(profile: str) -> nn.Module:
     return SegNet(profile)
 
 
+def _batch_norms(net: nn.Module) -> list[nn.modules.batchnorm._BatchNorm]:
+    return [m for m in net.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
+
+
 def estimate_batch_norm(net: nn.Module, batches: Iterable[torch.Tensor]) -> None:
     """Replace the running statistics of `net`'s BatchNorm layers by their averages over
     `batches` (B, 3, H, W) (a cumulative average of each batch's mean and variance, the
     weights untouched); `net` is left in eval mode."""
-    layers = [m for m in net.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
+    layers = _batch_norms(net)
     momenta = [m.momentum for m in layers]
     for m in layers:
         m.reset_running_stats()
