@@ -15,6 +15,7 @@ import pytest
 from hw.endoscope.fake_v4l2 import FakeCamera, FakeFormat
 from inference.fusion.chunks import ChunkFuser, ChunkPolicy
 from inference.live.arrivals import MAX_FRAMES
+from inference.live.devices import START_MARGIN_S
 from inference.live.inference_stage import InferenceStage
 from inference.live.pipeline import LiveConfig
 from inference.live.run import load_models, run_live
@@ -73,17 +74,20 @@ def test_an_inference_failure_still_writes_the_last_chunk(live_cache, tmp_path, 
 
 class FailingObserver(SlowObserver):
     """An output whose `on_frame` raises at frame `at` (a bug in an output: the fusion stage
-    fails), `seconds` a frame before that, so that frames wait for fusion."""
+    fails), `seconds` a frame before that and `hold_s` at that frame before it raises, so that
+    frames wait for fusion however slowly a loaded machine infers them (CI once inferred no
+    frame in the 0.1 s the 7th frame took)."""
 
     name = "failing"
 
-    def __init__(self, seconds: float, at: int) -> None:
+    def __init__(self, seconds: float, at: int, hold_s: float) -> None:
         super().__init__(seconds)
-        self.at = at
+        self.at, self.hold_s = at, hold_s
 
     def on_frame(self, frame, prediction, T_world_cam) -> None:
         super().on_frame(frame, prediction, T_world_cam)
         if self.frames == self.at:
+            time.sleep(self.hold_s)
             raise RuntimeError(f"output failed at frame {self.at}")
 
 
@@ -97,7 +101,7 @@ def test_a_fusion_failure_counts_the_frames_it_let_go_and_closes_the_last_chunk(
     # the whole cache: the failure ends the run
     figures = run_live(out, LiveConfig(pose="gt", depth="gt"), sim=SIM, seconds=LONGEST_S,
                        cache_root=live_cache, status=None, progress=None,
-                       outputs=(FailingObserver(0.1, at=7),))  # fmt: skip
+                       outputs=(FailingObserver(0.1, at=7, hold_s=2.0),))  # fmt: skip
     assert figures["state"] == "failed"
     assert figures["error"] == "RuntimeError: output failed at frame 7"
     frames = figures["frames"]
@@ -208,16 +212,19 @@ def test_a_slow_synchroniser_drops_at_the_bounded_arrival_queue_and_counts_it(li
 
 
 def test_processed_fps_counts_the_frames_fused_only(live_cache, tmp_path):
-    """Issue 21, item 7: with a noisy tracker and a tight pose-jump bound, fusion skips frames;
-    ``processed_fps`` is frames fused per wall second (`inference.live.report`), not frames
-    through fusion."""
-    sim = dataclasses.replace(SIM, position_noise_mm=2.0)
-    config = LiveConfig(pose="tracker", depth="gt", policy=ChunkPolicy(max_step_mm=1.5))
+    """Issue 21, item 7: the sensor leaves the field for the middle 0.6 s of a 1.5 s run, so
+    fusion skips frames (``no_pose``); ``processed_fps`` is frames fused per wall second
+    (`inference.live.report`), not frames through fusion. (A noisy tracker and a tight
+    pose-jump bound skipped none on a loaded CI machine: the bound grows with the time between
+    the frames fusion takes.)"""
+    gap = (START_MARGIN_S + 0.45, START_MARGIN_S + 1.05)  # trajectory seconds
+    sim = dataclasses.replace(SIM, sensor_missing_s=gap)
+    config = LiveConfig(pose="tracker", depth="gt")
     figures = run_live(tmp_path / "run", config, sim=sim, seconds=1.5, cache_root=live_cache,
                        status=None, progress=None)  # fmt: skip
     assert figures["state"] == "complete", figures["error"]
     s, frames = figures["summary"], figures["frames"]
-    assert figures["fusion_skipped"]["pose_jump"] > 0 and frames["frames_fused"] > 0
+    assert figures["fusion_skipped"]["no_pose"] > 0 and frames["frames_fused"] >= 2
     assert s["processed_fps"] == pytest.approx(frames["frames_fused"] / s["fused_span_s"])
     assert 0 < s["fused_span_s"] < figures["seconds"]
     accounting_holds(figures)
