@@ -19,7 +19,10 @@ alternates), `--repeats` times after a warm-up:
 spectral front end inside seg, conversions included) over a sequence of frames, with the
 median ``realtime_net_ms`` of each net's session run. Fresh realtime nets also time the stereo
 depth net (``depth_stereo``, both eyes in) and the call with it in place of the mono one
-(``realtime_stereo_total_ms``, ``realtime_stereo_net_ms``). ``load_avg``: the 1-minute load average
+(``realtime_stereo_total_ms``, ``realtime_stereo_net_ms``). The realtime seg net is also
+timed flip-averaged (``seg_flip``: the image and its mirror image in one batch of 2, as
+``export --seg-flip-average`` writes it), alone and in the call in place of the plain one
+(``realtime_flip_total_ms``, ``realtime_flip_net_ms``). ``load_avg``: the 1-minute load average
 before and after (read the times with it on a shared machine).
 
 torch runs with ``OMP_WAIT_POLICY=PASSIVE`` (unless set otherwise), the counterpart of the
@@ -162,6 +165,19 @@ def bench_frame_nets(paths: dict[str, Path], threads: int, frames: int) -> dict:
     }
 
 
+def bench_in_place(export: NetExport, name: str, paths: dict[str, Path], folder: Path,
+                   args: argparse.Namespace, figures: dict) -> dict:  # fmt: skip
+    """Time `export` alone (into ``figures[name]``) and in the `FrameNets` call in place of
+    the net of its kind in `paths`; the call's figures, ``realtime_<variant>_...``."""
+    paths = {**paths, export.kind: folder / f"realtime_{name}.onnx"}
+    (written,) = export_nets([export], paths)
+    figures[name] = bench_net(export, paths[export.kind], args.threads, args.repeats,
+                              written.figures)  # fmt: skip
+    timed = bench_frame_nets(paths, args.threads, args.frames)
+    prefix = f"realtime_{name.split('_')[1]}_"
+    return {k.replace("realtime_", prefix, 1): v for k, v in timed.items() if k != "providers"}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--profiles", default="realtime", help="comma-separated (realtime)")
@@ -182,8 +198,10 @@ def main() -> None:
     if args.seg:
         exports = nets_of_checkpoint(args.depth_pose) + nets_of_checkpoint(args.seg)
         profiles = {exports[0].metadata["profile"]: exports}
+        (seg_flip,) = nets_of_checkpoint(args.seg, seg_flip_average=True)
     else:
         profiles = {p: fresh_nets(p) for p in args.profiles.split(",")}
+        seg_flip = seg_export(SegNet("realtime"), "realtime", FRESH, flip_average=True)
     with tempfile.TemporaryDirectory() as folder:
         for profile, exports in profiles.items():
             paths = {e.kind: Path(folder) / f"{profile}_{e.kind}.onnx" for e in exports}
@@ -194,16 +212,12 @@ def main() -> None:
             }
             if profile == "realtime":
                 result.update(bench_frame_nets(paths, args.threads, args.frames))
-            if profile == "realtime" and not args.seg:
-                stereo = fresh_stereo_depth()
-                paths["depth"] = Path(folder) / "realtime_depth_stereo.onnx"
-                (w,) = export_nets([stereo], paths)
-                result["nets"][profile]["depth_stereo"] = bench_net(
-                    stereo, paths["depth"], args.threads, args.repeats, w.figures
-                )
-                timed = bench_frame_nets(paths, args.threads, args.frames)
-                result.update({k.replace("realtime_", "realtime_stereo_", 1): v
-                               for k, v in timed.items() if k != "providers"})  # fmt: skip
+                variants = [("seg_flip", seg_flip)]
+                if not args.seg:
+                    variants.append(("depth_stereo", fresh_stereo_depth()))
+                for name, variant in variants:
+                    result.update(bench_in_place(variant, name, paths, Path(folder), args,
+                                                 result["nets"][profile]))  # fmt: skip
     result["targets"] = {"realtime_total_ms": 40, "ratio": 0.75}
     result["load_avg"] = [load_before, os.getloadavg()[0]]
     print(json.dumps(result))

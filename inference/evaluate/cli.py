@@ -26,6 +26,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--depth-pose", type=Path, metavar="CHECKPOINT", help="a depth-pose run's checkpoint.pt"
     )
     p.add_argument("--seg", type=Path, metavar="CHECKPOINT", help="a seg run's checkpoint.pt")
+    p.add_argument(
+        "--seg-flip-average",
+        action="store_true",
+        help="score the seg net's labels averaged over each image and its mirror image (as "
+        "export --seg-flip-average runs it)",
+    )
     p.add_argument("--chunk", type=number(int, least=2), default=100,
                    help="frames per ATE chunk, >= 2 (100)")  # fmt: skip
     p.add_argument("--out", type=Path, required=True, help="new folder for the figures")
@@ -50,6 +56,7 @@ def _evaluate(args: argparse.Namespace) -> int:
             depth_pose_ckpt=args.depth_pose,
             seg_ckpt=args.seg,
             chunk=args.chunk,
+            seg_flip_average=args.seg_flip_average,
         )
     except (InferenceError, CaptureError) as exc:
         print(f"arthromap evaluate: {exc}", file=sys.stderr)

@@ -8,7 +8,8 @@ apart (the training stride) chained into a trajectory of the rectified left came
 ATE after SE(3) alignment over the whole sequence and per chunk of `chunk` frames, and RPE; the
 tracker's own poses scored the same way for scale; the self-supervised losses on the test pairs
 (photometric, translation, angle, as during training). With a segmentation checkpoint:
-per-class IoU, mIoU and the confusion matrix over every frame with true labels. Writes
+per-class IoU, mIoU and the confusion matrix over every frame with true labels (of the
+probabilities averaged over each image and its mirror image with `seg_flip_average`). Writes
 ``figures.json``, TUM files of the estimated, tracked and true trajectories (evo reads them)
 and PNGs. A session that a checkpoint was trained or validated on (same checksum,
 `inference.evaluate.held_out`) is scored all the same, under a loud warning, and marked so in
@@ -57,12 +58,14 @@ def open_for_evaluation(session_path: Path) -> tuple[Any, TruthFrames]:
 
 def evaluate_session(
     session: Any, frames: TruthFrames, out: Path, *, depth_pose: tuple | None,
-    seg: tuple | None, chunk: int,
+    seg: tuple | None, chunk: int, seg_flip_average: bool = False,
 ) -> dict[str, Any]:  # fmt: skip
     """Figures of one session and its `frames` (`open_for_evaluation`, see module); files go to
-    ``out/<session name>/``."""
+    ``out/<session name>/``. `seg_flip_average`: the labels of the probabilities averaged
+    over each image and its mirror image, as a model exported with it gives them."""
     from inference.evaluate import plots
     from inference.evaluate.metrics import DepthAccumulator, SegAccumulator
+    from inference.nets.segnet import class_probabilities
     from inference.train.data import to_tensor
 
     folder = out / session.name
@@ -97,7 +100,8 @@ def evaluate_session(
             for batch in _batches(len(frames)):
                 samples = [frames[i] for i in batch]
                 rgb = torch.stack([to_tensor(s.left_rgb) for s in samples])
-                labels = seg_net(rgb).argmax(1).numpy().astype(np.uint8)
+                probs = class_probabilities(seg_net, rgb, flip_average=seg_flip_average)
+                labels = probs.argmax(1).numpy().astype(np.uint8)
                 for s, p in zip(samples, labels, strict=True):
                     if s.labels is not None:
                         acc.update(p, s.labels)
@@ -195,6 +199,7 @@ def evaluate(
     depth_pose_ckpt: Path | None,
     seg_ckpt: Path | None,
     chunk: int = 100,
+    seg_flip_average: bool = False,
     log: TextIO | None = None,
 ) -> dict[str, Any]:
     """Score the checkpoints on every session; writes ``out/figures.json`` and per-session
@@ -211,6 +216,8 @@ def evaluate(
         raise InferenceUsageError("give --depth-pose CHECKPOINT and/or --seg CHECKPOINT")
     if chunk < 2:
         raise InferenceUsageError(f"--chunk must be >= 2 frames, got {chunk}")
+    if seg_flip_average and seg_ckpt is None:
+        raise InferenceUsageError("--seg-flip-average needs --seg CHECKPOINT")
     check_new_run(out)
     depth_pose = None if depth_pose_ckpt is None else load_depth_pose(depth_pose_ckpt)
     seg = None if seg_ckpt is None else load_seg(seg_ckpt)
@@ -223,14 +230,16 @@ def evaluate(
     result: dict[str, Any] = {
         "depth_pose_checkpoint": None if depth_pose_ckpt is None else str(depth_pose_ckpt),
         "seg_checkpoint": None if seg_ckpt is None else str(seg_ckpt),
+        "seg_flip_average": seg_flip_average,
         "scored_on_seen_data": bool(seen),
         "sessions": [],
     }
     for session, frames in opened:
         print(f"evaluating {session.path} ...", file=log, flush=True)
         figures = evaluate_session(
-            session, frames, out, depth_pose=depth_pose, seg=seg, chunk=chunk
-        )
+            session, frames, out, depth_pose=depth_pose, seg=seg, chunk=chunk,
+            seg_flip_average=seg_flip_average,
+        )  # fmt: skip
         figures["seen_by"] = [s.as_dict() for s in seen if s.path == session.path]
         result["sessions"].append(figures)
     warn(seen, log)  # again, after the progress lines, beside the figures

@@ -36,6 +36,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         metavar="SESSION",
         help="compare on this recorded session's frames (default: synthetic frames)",
     )
+    p.add_argument(
+        "--seg-flip-average",
+        action="store_true",
+        help="a seg net's probabilities averaged over the image and its mirror image (a second "
+        "pass, in the same batch)",
+    )
     p.add_argument("--force", action="store_true", help="replace existing model files")
     p.set_defaults(handler=_export)
 
@@ -55,6 +61,7 @@ def _export(args: argparse.Namespace) -> int:
             opset=args.opset,
             force=args.force,
             parity_session=args.parity_session,
+            seg_flip_average=args.seg_flip_average,
         )
     except InferenceError as exc:
         print(f"error: {' '.join(str(exc).split())}", file=sys.stderr)  # one line

@@ -13,6 +13,7 @@ from torch import nn
 
 from inference.nets.depth import DepthNet
 from inference.nets.pose import PoseNet
+from inference.nets.segnet import class_probabilities
 
 
 class DepthGraph(nn.Module):
@@ -45,20 +46,19 @@ class PoseGraph(nn.Module):
 
 class SegGraph(nn.Module):
     """``image`` (N, 3, H, W) RGB in [0, 1] → ``probs`` (N, C, H, W) softmax and ``labels``
-    (N, H, W) uint8, the most probable class.
+    (N, H, W) uint8, the most probable class; with `flip_average`, the probabilities averaged
+    over the image and its mirror image (`inference.nets.segnet.class_probabilities`).
 
     The softmax is written out (max, exp, sum, divide): onnxruntime's ``Softmax`` over the
     channel axis of an NCHW tensor transposes around a last-axis kernel and took 25 ms for
     (1, 5, 256, 256) here (2 threads), the written-out form 2 ms, equal to 2.4e-7.
     """
 
-    def __init__(self, net: nn.Module) -> None:
+    def __init__(self, net: nn.Module, *, flip_average: bool = False) -> None:
         super().__init__()
-        self.net = net
+        self.net, self.flip_average = net, flip_average
         self.eval()
 
     def forward(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        logits = self.net(image)
-        exp = torch.exp(logits - logits.amax(dim=1, keepdim=True))
-        probs = exp / exp.sum(dim=1, keepdim=True)
-        return probs, logits.argmax(dim=1).to(torch.uint8)
+        probs = class_probabilities(self.net, image, flip_average=self.flip_average)
+        return probs, probs.argmax(dim=1).to(torch.uint8)

@@ -45,12 +45,12 @@ from inference.nets.pose import PoseNet
 from inference.runtime.contract import (
     BATCH,
     MOTION_CONVENTION,
-    OUTPUT_DESCRIPTION,
     OUTPUTS,
     encode_metadata,
     input_description,
     input_specs,
     model_eyes,
+    output_description,
 )
 from inference.runtime.models import net_from_bytes
 
@@ -88,8 +88,12 @@ def output_paths(out: Path, kinds: Sequence[str]) -> dict[str, Path]:
     return {kind: out.with_name(f"{out.stem}_{kind}.onnx") for kind in kinds}
 
 
-def nets_of_checkpoint(path: Path, net: str | None = None) -> list[NetExport]:
-    """The nets of the checkpoint at `path` (all, or only `net`), with their metadata."""
+def nets_of_checkpoint(
+    path: Path, net: str | None = None, *, seg_flip_average: bool = False
+) -> list[NetExport]:
+    """The nets of the checkpoint at `path` (all, or only `net`), with their metadata;
+    `seg_flip_average`: a seg net's graph averages over the image and its mirror image
+    (`seg_export`), refused for a depth-pose checkpoint."""
     from inference.train.checkpoint import load_checkpoint, load_depth_pose, load_seg
 
     kind = load_checkpoint(path)["kind"]
@@ -102,9 +106,13 @@ def nets_of_checkpoint(path: Path, net: str | None = None) -> list[NetExport]:
         raise InferenceUsageError(
             f"{path}: a {kind} checkpoint has no {net} net (it holds: {', '.join(kinds)})"
         )
+    if seg_flip_average and kind != "seg":
+        raise InferenceUsageError(f"{path}: --seg-flip-average is for a seg checkpoint, not a "
+                                  f"{kind} one")  # fmt: skip
     if kind == "seg":
         state, seg_net = load_seg(path)
-        exports = [seg_export(seg_net, state["profile"], training_metadata(path, state))]
+        training = training_metadata(path, state)
+        exports = [seg_export(seg_net, state["profile"], training, flip_average=seg_flip_average)]
     else:
         state, depth_net, pose_net = load_depth_pose(path)
         training = training_metadata(path, state)
@@ -156,12 +164,16 @@ def pose_export(
     return NetExport("pose", PoseGraph(net), _metadata(profile, training, motion=motion))
 
 
-def seg_export(net: nn.Module, profile: str, training: Mapping[str, Any]) -> NetExport:
+def seg_export(
+    net: nn.Module, profile: str, training: Mapping[str, Any], *, flip_average: bool = False
+) -> NetExport:
     """The segmentation net `net` (RGB → logits) of `profile`, with the class names and
-    colours."""
+    colours; `flip_average`: its probabilities averaged over the image and its mirror image
+    (a second pass, in one batch; metadata ``flip_average``)."""
     from hw.classes import class_records
 
-    return NetExport("seg", SegGraph(net), _metadata(profile, training, classes=class_records()))
+    metadata = _metadata(profile, training, classes=class_records(), flip_average=flip_average)
+    return NetExport("seg", SegGraph(net, flip_average=flip_average), metadata)
 
 
 def training_metadata(path: Path, state: Mapping[str, Any]) -> dict[str, Any]:
@@ -223,12 +235,14 @@ def export_checkpoint(
     opset: int = DEFAULT_OPSET,
     force: bool = False,
     parity_session: Path | None = None,
+    seg_flip_average: bool = False,
 ) -> list[Written]:
     """`export_nets` of the checkpoint's nets (all, or `net`) to `output_paths`; parity on
-    `parity_session`'s frames (pairs at the run's stride) when given, else on synthetic ones."""
+    `parity_session`'s frames (pairs at the run's stride) when given, else on synthetic ones;
+    `seg_flip_average`: see `nets_of_checkpoint`."""
     if opset < MIN_OPSET:
         raise InferenceUsageError(f"--opset must be >= {MIN_OPSET}, got {opset}")
-    exports = nets_of_checkpoint(checkpoint, net)
+    exports = nets_of_checkpoint(checkpoint, net, seg_flip_average=seg_flip_average)
     paths = output_paths(out, [e.kind for e in exports])
     if any(p.resolve() == checkpoint.resolve() for p in paths.values()):
         raise InferenceUsageError(f"--out {out}: would replace the checkpoint {checkpoint}")
@@ -280,7 +294,7 @@ def _checked_model(
     values = {
         "net": export.kind,
         "input": _input(export.kind, export.metadata),
-        "outputs": _outputs(export.kind),
+        "outputs": _outputs(export.kind, export.metadata),
         **export.metadata,
     }
     exported: dict[str, Any] = {
@@ -319,10 +333,11 @@ def _input(kind: str, metadata: Mapping[str, Any]) -> dict[str, Any]:
     }
 
 
-def _outputs(kind: str) -> list[dict[str, Any]]:
+def _outputs(kind: str, metadata: Mapping[str, Any]) -> list[dict[str, Any]]:
+    description = output_description(kind, metadata)
     return [
         {"name": s.name, "dtype": s.dtype, "shape": list(s.shape),
-         "description": OUTPUT_DESCRIPTION[kind][s.name]}
+         "description": description[s.name]}
         for s in OUTPUTS[kind]
     ]  # fmt: skip
 

@@ -237,3 +237,22 @@ class SegNet(nn.Module):
         int64 (the most probable class)."""
         probs = torch.softmax(self(rgb), dim=1)
         return probs, probs.argmax(dim=1)
+
+
+def class_probabilities(
+    net: nn.Module, rgb: torch.Tensor, *, flip_average: bool = False
+) -> torch.Tensor:
+    """(B, n_classes, H, W) class probabilities of the seg net `net` (RGB → logits) for `rgb`
+    (B, 3, H, W) sRGB in [0, 1]: the softmax of its logits, or with `flip_average` the mean of
+    that and the mirrored softmax of the left-right mirror image (one pass of batch 2B; the
+    classes have no side, so the mirror image is an image of the same tissues).
+
+    The softmax is written out (max, exp, sum, divide), as the exported graph needs it
+    (`inference.export.graphs.SegGraph`)."""
+    logits = net(torch.cat([rgb, torch.flip(rgb, dims=(3,))]) if flip_average else rgb)
+    exp = torch.exp(logits - logits.amax(dim=1, keepdim=True))
+    probs = exp / exp.sum(dim=1, keepdim=True)
+    if not flip_average:
+        return probs
+    direct, mirrored = probs.chunk(2)
+    return (direct + torch.flip(mirrored, dims=(3,))) * 0.5

@@ -28,8 +28,10 @@ versions, the opset and the parity figures), and
 per kind those of :data:`KIND_KEYS` (``camera`` for depth: ``K``, ``focal_px``,
 ``baseline_mm``, ``disparity_range_px``, ``depth_range_mm``, ``metric`` and ``eyes``, 1 or 2,
 absent in the mono models made before stereo ones were); ``classes`` for seg:
-a list of ``{"id", "name", "colour_bgr"}``; ``motion`` for pose: the convention and the
-training ``stride_frames``).
+a list of ``{"id", "name", "colour_bgr"}``, and ``flip_average`` (true: ``probs`` is the mean
+over the image and its left-right mirror image, `output_description`; absent in the models
+made before it, which do not); ``motion`` for pose: the convention and the training
+``stride_frames``).
 """
 
 from __future__ import annotations
@@ -114,6 +116,10 @@ OUTPUT_DESCRIPTION = {
         "labels": "(N, 256, 256) uint8 the most probable class",
     },
 }
+FLIP_AVERAGED_PROBS = (
+    "(N, 5, 256, 256) float32 class probabilities: the mean of the softmax for the image and "
+    "the mirrored softmax for its left-right mirror image (flip_average), classes as in 'classes'"
+)
 MOTION_CONVENTION = (
     "X_{t->t+1}: the pose of the camera at t+1 in the camera frame at t (maps points of frame "
     "t+1 into frame t), rectified left camera; pose = scipy extrinsic Euler xyz (rad) and "
@@ -138,6 +144,13 @@ def input_description(net: str, values: Mapping[str, Any]) -> str:
     if model_eyes(net, values) == 2:
         return STEREO_DEPTH_INPUT_DESCRIPTION
     return INPUT_DESCRIPTION[net]
+
+
+def output_description(net: str, values: Mapping[str, Any]) -> dict[str, str]:
+    """What each output of a model of kind `net` with metadata `values` holds, in words."""
+    if net == "seg" and values.get("flip_average") is True:
+        return {**OUTPUT_DESCRIPTION[net], "probs": FLIP_AVERAGED_PROBS}
+    return OUTPUT_DESCRIPTION[net]
 
 
 @dataclass(frozen=True)

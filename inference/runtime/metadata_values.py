@@ -17,7 +17,8 @@ field and the value, instead of failing later in the middle of a run. Checked pe
   between the images of the training pairs, `FrameNets.pose_stride_frames`); ``input_scale``
   in (0, 1];
 - seg, ``classes``: the project's class table (`hw.classes`) in id order, same ids and names
-  (the classes fusion accumulates), each ``colour_bgr`` three integers 0–255.
+  (the classes fusion accumulates), each ``colour_bgr`` three integers 0–255; ``flip_average``,
+  where present, a boolean.
 """
 
 from __future__ import annotations
@@ -123,6 +124,9 @@ def _check_classes(info: ModelInfo) -> None:
         if not (isinstance(colour, list) and len(colour) == 3
                 and all(_is_int(v) and 0 <= v <= 255 for v in colour)):  # fmt: skip
             _refuse(f"{where}.colour_bgr", "three integers 0-255", colour)
+    flip_average = info.values.get("flip_average", False)
+    if not isinstance(flip_average, bool):
+        _refuse("flip_average", "true or false", flip_average)
 
 
 # -- field checks -----------------------------------------------------------------------------

@@ -78,6 +78,8 @@ CASES = {
     "classes short": ("seg", "classes", lambda c: c[:4], r"classes: expected a list of the 5"),
     "colour": ("seg", "classes", lambda c: [*c[:4], {**c[4], "colour_bgr": [0, 0, 256]}],
                r"classes\[4\]\.colour_bgr: expected three integers 0-255"),
+    "flip average text": ("seg", "flip_average", lambda v: "yes",
+                          r"flip_average: expected true or false, got 'yes'"),
     "run id": ("depth", "training", setting("run_id", ""), r"training\.run_id: .*non-empty"),
     "digest": ("seg", "training", setting("data", [{"name": "c1", "sha256": "abc"}]),
                r"training\.data\[0\]\.sha256: expected 64 lower-case hex digits, got 'abc'"),

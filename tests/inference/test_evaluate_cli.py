@@ -44,9 +44,20 @@ def test_evaluate_writes_figures_trajectories_and_plots(checkpoints, cadaver_ses
     for png in ("depth.png", "confusion.png", "trajectory.png"):
         assert (out / session.name / png).stat().st_size > 1000
     assert {"photometric", "trans_err_true_mm"} <= set(s["losses"])
+    # the labels averaged over each image and its mirror image: the same pixels, other labels
+    flipped = tmp_path / "eval_flip"
+    args = ["evaluate", "--data", str(session), "--seg", str(seg), "--seg-flip-average",
+            "--out", str(flipped)]  # fmt: skip
+    assert main(args) == 0
+    figures = json.loads((flipped / "figures.json").read_text())
+    confusion, plain = (np.asarray(f["seg"]["confusion"]) for f in (figures["sessions"][0], s))
+    assert figures["seg_flip_average"] and confusion.sum() == plain.sum()
+    assert not np.array_equal(confusion, plain)
 
 
-@pytest.mark.parametrize("case", ["no-checkpoint", "no-truth", "existing-out", "wrong-kind"])
+@pytest.mark.parametrize(
+    "case", ["no-checkpoint", "flip-without-seg", "no-truth", "existing-out", "wrong-kind"]
+)
 def test_evaluate_refuses_bad_input_with_one_line(case, checkpoints, cadaver_sessions, tmp_path,
                                                   capsys):  # fmt: skip
     dp, seg = checkpoints
@@ -54,6 +65,8 @@ def test_evaluate_refuses_bad_input_with_one_line(case, checkpoints, cadaver_ses
     args = ["--depth-pose", str(dp)]
     if case == "no-checkpoint":
         args, match = [], "give --depth-pose"
+    elif case == "flip-without-seg":
+        args, match = [*args, "--seg-flip-average"], "--seg-flip-average needs --seg"
     elif case == "no-truth":
         session = tmp_path / "c0"
         shutil.copytree(cadaver_sessions[0], session)
