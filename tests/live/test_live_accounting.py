@@ -76,7 +76,8 @@ class FailingObserver(SlowObserver):
     """An output whose `on_frame` raises at frame `at` (a bug in an output: the fusion stage
     fails), `seconds` a frame before that and `hold_s` at that frame before it raises, so that
     frames wait for fusion however slowly a loaded machine infers them (CI once inferred no
-    frame in the 0.1 s the 7th frame took)."""
+    frame in the 0.1 s the 7th frame took; at load 5 on 2 cores, the 7th frame was the last
+    of the 3 s the run inferred)."""
 
     name = "failing"
 
@@ -101,11 +102,11 @@ def test_a_fusion_failure_counts_the_frames_it_let_go_and_closes_the_last_chunk(
     # the whole cache: the failure ends the run
     figures = run_live(out, LiveConfig(pose="gt", depth="gt"), sim=SIM, seconds=LONGEST_S,
                        cache_root=live_cache, status=None, progress=None,
-                       outputs=(FailingObserver(0.1, at=7, hold_s=2.0),))  # fmt: skip
+                       outputs=(FailingObserver(0.1, at=3, hold_s=2.0),))  # fmt: skip
     assert figures["state"] == "failed"
-    assert figures["error"] == "RuntimeError: output failed at frame 7"
+    assert figures["error"] == "RuntimeError: output failed at frame 3"
     frames = figures["frames"]
-    assert frames["frames_fused"] + sum(figures["fusion_skipped"].values()) == 7
+    assert frames["frames_fused"] + sum(figures["fusion_skipped"].values()) == 3
     assert figures["dropped"]["failed_fusion"] >= 1  # queued between inference and fusion
     accounting_holds(figures)
     assert [chunk["frames"] for chunk in figures["chunks"]] == [frames["frames_fused"]]
