@@ -152,6 +152,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         metavar="CHECKPOINT",
         help="start from this seg checkpoint's net (fine-tuning, e.g. on more sessions)",
     )
+    seg.add_argument(
+        "--dice-weight",
+        type=number(float, least=0),
+        metavar="W",
+        help="add W times a soft Dice loss over the tissues to the cross-entropy (0)",
+    )
     seg.set_defaults(handler=_seg)
 
 
@@ -329,6 +335,6 @@ def _seg(args: argparse.Namespace) -> int:
         args,
         "seg",
         SegConfig,
-        (*COMMON, "augment", "momentum", "init", "freeze_batch_norm"),
+        (*COMMON, "augment", "momentum", "init", "freeze_batch_norm", "dice_weight"),
         train_seg,
     )

@@ -10,10 +10,15 @@ statistics follow the last ~10 batches (momentum 0.1), and the validation mIoU o
 0.1–0.2 from one epoch to the next while the training mIoU (batch statistics) held at 0.85 and
 the learning rate was near 0.
 
-Logged per epoch: ``ce`` (= ``total``), ``accuracy`` (pixel accuracy), ``miou`` (the mean IoU
-of the four tissues, background left out, as the model cards give it) and ``iou_<class>``,
-train and validation; the IoUs come from intersection and union counts summed over the epoch,
-not from per-batch ratios.
+``dice_weight``: adds that weight times a soft Dice loss over the four tissues (one minus
+the mean, over the classes, of 2·Σ p·t / (Σ p + Σ t) on the batch's softmax p and one-hot
+labels t), a term on the overlap the mIoU scores, which a thin class (the meniscus) moves as
+much as a large one; 0 (the paper): cross-entropy alone.
+
+Logged per epoch: ``ce``, ``dice`` (with ``dice_weight``), ``total``, ``accuracy`` (pixel
+accuracy), ``miou`` (the mean IoU of the four tissues, background left out, as the model cards
+give it) and ``iou_<class>``, train and validation; the IoUs come from intersection and union
+counts summed over the epoch, not from per-batch ratios.
 """
 
 from __future__ import annotations
@@ -59,6 +64,7 @@ class SegConfig(DictConfig):
     device: str = "auto"
     init: str | None = None
     freeze_batch_norm: bool = False
+    dice_weight: float = 0.0
 
     def __post_init__(self) -> None:
         for name, ok, wanted in (
@@ -75,6 +81,7 @@ class SegConfig(DictConfig):
             ("val_block_s", self.val_block_s > 0, "> 0"),
             ("val_every", self.val_every >= 2, ">= 2"),
             ("max_steps", self.max_steps is None or self.max_steps >= 1, "None or >= 1"),
+            ("dice_weight", self.dice_weight >= 0, ">= 0"),
         ):
             if not ok:
                 raise InferenceUsageError(
@@ -86,14 +93,17 @@ class SegObjective(nn.Module):
     LOGGED = (
         "total",
         "ce",
+        "dice",
         "accuracy",
         *(f"{part}_{c}" for c in range(1, len(CLASS_NAMES)) for part in ("inter", "union")),
     )
 
-    def __init__(self, net: nn.Module, *, freeze_batch_norm: bool = False) -> None:
+    def __init__(
+        self, net: nn.Module, *, freeze_batch_norm: bool = False, dice_weight: float = 0.0
+    ) -> None:
         super().__init__()
         self.net = net
-        self.freeze_batch_norm = freeze_batch_norm
+        self.freeze_batch_norm, self.dice_weight = freeze_batch_norm, dice_weight
 
     def train(self, mode: bool = True) -> SegObjective:
         """As `nn.Module.train`; with `freeze_batch_norm` the BatchNorm layers stay in eval
@@ -130,11 +140,25 @@ class SegObjective(nn.Module):
         ce = F.cross_entropy(logits, labels)
         predicted = logits.detach().argmax(1)
         out = {"total": ce, "ce": ce, "accuracy": (predicted == labels).float().mean()}
+        if self.dice_weight > 0:
+            out["dice"] = soft_dice_loss(logits, labels)
+            out["total"] = ce + self.dice_weight * out["dice"]
         for c in range(1, len(CLASS_NAMES)):
             p, t = predicted == c, labels == c
             out[f"inter_{c}"] = (p & t).float().sum()
             out[f"union_{c}"] = (p | t).float().sum()
         return out
+
+
+def soft_dice_loss(logits: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
+    """One minus the mean soft Dice of the tissues (classes 1…, background left out) over the
+    batch: `logits` (B, C, H, W), `labels` (B, H, W) int64. A class absent from both the batch's
+    labels and its probabilities counts as a perfect overlap."""
+    probs = torch.softmax(logits, dim=1)[:, 1:]
+    truth = F.one_hot(labels, logits.shape[1]).permute(0, 3, 1, 2)[:, 1:].to(probs.dtype)
+    overlap = (probs * truth).sum(dim=(0, 2, 3))
+    size = probs.sum(dim=(0, 2, 3)) + truth.sum(dim=(0, 2, 3))
+    return 1 - ((2 * overlap + 1.0) / (size + 1.0)).mean()
 
 
 def build_seg_net(profile: str) -> nn.Module:
@@ -221,7 +245,8 @@ def train_seg(
                 for k in range(0, len(picked), config.batch_size)
             ),
         )
-    objective = SegObjective(net, freeze_batch_norm=config.freeze_batch_norm)
+    objective = SegObjective(net, freeze_batch_norm=config.freeze_batch_norm,
+                             dice_weight=config.dice_weight)  # fmt: skip
     optimizer = torch.optim.SGD(objective.parameters(), lr=config.lr, momentum=config.momentum)
     return start_run(
         objective,

@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 import torch
 import torch.multiprocessing as mp
+import torch.nn.functional as F
 from torch import nn
 
 from arthromap.cli import main
@@ -271,7 +272,9 @@ def test_a_seg_run_fine_tunes_another_runs_net_with_its_batch_norm_frozen(
     learning rate of 1e-12 its weights are still the checkpoint's after 3 steps); its BatchNorm
     statistics are estimated once over the training samples (here fewer than
     `BATCH_NORM_SAMPLES`: all of them, in batches of 2) and no training step updates them. A
-    depth-pose checkpoint is refused before any training, and no run folder is left."""
+    depth-pose checkpoint is refused before any training, and no run folder is left. With
+    ``--dice-weight 0.5`` the loss minimised is the cross-entropy plus half the soft Dice loss,
+    both logged."""
     from inference.train.checkpoint import load_checkpoint
     from inference.train.seg import BATCH_NORM_SAMPLES
 
@@ -280,7 +283,7 @@ def test_a_seg_run_fine_tunes_another_runs_net_with_its_batch_norm_frozen(
             "--batch-size", "2", "--max-steps", "3"]  # fmt: skip
     tuned = tmp_path / "tuned"
     assert main(["train", "seg", *data, "--out", str(tuned), "--init", str(seg / "best.pt"),
-                 "--freeze-batch-norm", "--lr", "1e-12"]) == 0  # fmt: skip
+                 "--freeze-batch-norm", "--lr", "1e-12", "--dice-weight", "0.5"]) == 0  # fmt: skip
     before = load_checkpoint(seg / "best.pt", kind="seg")["models"]["seg"]
     state = load_checkpoint(tuned / "checkpoint.pt", kind="seg")
     after = state["models"]["seg"]
@@ -295,10 +298,33 @@ def test_a_seg_run_fine_tunes_another_runs_net_with_its_batch_norm_frozen(
     means = [k for k in after if k.endswith("running_mean")]
     assert means and all(not torch.equal(after[k], before[k]) for k in means)
     assert state["config"]["init"] == str(seg / "best.pt") and state["config"]["freeze_batch_norm"]
+    (epoch,) = json.loads((tuned / "history.json").read_text())
+    for split in ("train", "val"):
+        figures = epoch[split]
+        assert 0 < figures["dice"] < 1
+        assert figures["total"] == pytest.approx(figures["ce"] + 0.5 * figures["dice"], rel=1e-5)
     wrong = tmp_path / "wrong"
     assert main(["train", "seg", *data, "--out", str(wrong), "--init", str(dp / "best.pt")]) == 2
     assert "a depth-pose checkpoint, not seg" in capsys.readouterr().err
     assert not wrong.exists()
+
+
+def test_the_soft_dice_loss_scores_the_overlap_of_the_tissues():
+    from inference.train.seg import soft_dice_loss
+
+    labels = torch.zeros(2, 8, 8, dtype=torch.long)
+    labels[:, :4, :4], labels[:, 4:, 4:] = 1, 2  # two tissues; classes 3 and 4 absent
+    exact = F.one_hot(labels, 5).permute(0, 3, 1, 2).float() * 40.0
+    assert soft_dice_loss(exact, labels) == pytest.approx(0.0, abs=1e-3)
+    # uniform probabilities: each present tissue overlaps 32 · 0.2 of 128 · 0.2 + 32 pixels,
+    # each absent one scores (0 + 1) / (25.6 + 1)
+    uniform = torch.zeros(2, 5, 8, 8, requires_grad=True)
+    present = (2 * 6.4 + 1) / (25.6 + 32 + 1)
+    absent = 1 / (25.6 + 1)
+    loss = soft_dice_loss(uniform, labels)
+    assert loss.item() == pytest.approx(1 - (2 * present + 2 * absent) / 4, rel=1e-5)
+    loss.backward()
+    assert uniform.grad.abs().sum() > 0
 
 
 def test_batch_norm_statistics_are_estimated_over_the_batches_given():
