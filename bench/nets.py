@@ -165,8 +165,8 @@ def bench_frame_nets(paths: dict[str, Path], threads: int, frames: int) -> dict:
     }
 
 
-def bench_in_place(export: NetExport, name: str, paths: dict[str, Path], folder: Path,
-                   args: argparse.Namespace, figures: dict) -> dict:  # fmt: skip
+def bench_in_place(export: NetExport, name: str, variant: str, paths: dict[str, Path],
+                   folder: Path, args: argparse.Namespace, figures: dict) -> dict:  # fmt: skip
     """Time `export` alone (into ``figures[name]``) and in the `FrameNets` call in place of
     the net of its kind in `paths`; the call's figures, ``realtime_<variant>_...``."""
     paths = {**paths, export.kind: folder / f"realtime_{name}.onnx"}
@@ -174,7 +174,7 @@ def bench_in_place(export: NetExport, name: str, paths: dict[str, Path], folder:
     figures[name] = bench_net(export, paths[export.kind], args.threads, args.repeats,
                               written.figures)  # fmt: skip
     timed = bench_frame_nets(paths, args.threads, args.frames)
-    prefix = f"realtime_{name.split('_')[1]}_"
+    prefix = f"realtime_{variant}_"
     return {k.replace("realtime_", prefix, 1): v for k, v in timed.items() if k != "providers"}
 
 
@@ -212,11 +212,11 @@ def main() -> None:
             }
             if profile == "realtime":
                 result.update(bench_frame_nets(paths, args.threads, args.frames))
-                variants = [("seg_flip", seg_flip)]
+                variants = [("seg_flip", "flip", seg_flip)]
                 if not args.seg:
-                    variants.append(("depth_stereo", fresh_stereo_depth()))
-                for name, variant in variants:
-                    result.update(bench_in_place(variant, name, paths, Path(folder), args,
+                    variants.append(("depth_stereo", "stereo", fresh_stereo_depth()))
+                for name, variant, export in variants:
+                    result.update(bench_in_place(export, name, variant, paths, Path(folder), args,
                                                  result["nets"][profile]))  # fmt: skip
     result["targets"] = {"realtime_total_ms": 40, "ratio": 0.75}
     result["load_avg"] = [load_before, os.getloadavg()[0]]
