@@ -35,8 +35,8 @@ demo: $(STAMP)
 # real-time camera and their child processes for about a third of their time (two workers used
 # 70 % of both cores), and the real-time tests are written to hold on a loaded machine. The
 # whole suite, side by side on one afternoon: 291 s with two workers, 257 s with three; on a
-# later morning, idle: 313 s with three, 291 s with four (the live and inference groups, ~240 s
-# each on one worker, are then the longest path). The fast tests: 121 s -> 102 s (two -> three).
+# later morning, idle: 313 s with three, then 291, 301 and 313 s with four (the live and
+# inference groups, ~240 s each on one worker, are then the longest path). The fast tests: 121 s -> 102 s (two -> three).
 PYTEST = $(PY) -m pytest -q -n $(1) --dist loadgroup
 
 test: $(STAMP)
