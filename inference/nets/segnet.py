@@ -235,7 +235,7 @@ class SegNet(nn.Module):
     def predict(self, rgb: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(B, 3, H, W) RGB → probabilities (B, n_classes, H, W) float and labels (B, H, W)
         int64 (the most probable class)."""
-        probs = torch.softmax(self(rgb), dim=1)
+        probs = class_probabilities(self, rgb)
         return probs, probs.argmax(dim=1)
 
 

@@ -41,7 +41,7 @@ def check_values(info: ModelInfo) -> None:
     module docstring."""
     _text(info["profile"], "profile")
     _check_training(info["training"])
-    {"depth": _check_camera, "pose": _check_motion, "seg": _check_classes}[info.net](info)
+    {"depth": _check_camera, "pose": _check_motion, "seg": _check_seg}[info.net](info)
 
 
 def _check_training(training: Any) -> None:
@@ -124,6 +124,10 @@ def _check_classes(info: ModelInfo) -> None:
         if not (isinstance(colour, list) and len(colour) == 3
                 and all(_is_int(v) and 0 <= v <= 255 for v in colour)):  # fmt: skip
             _refuse(f"{where}.colour_bgr", "three integers 0-255", colour)
+
+
+def _check_seg(info: ModelInfo) -> None:
+    _check_classes(info)
     flip_average = info.values.get("flip_average", False)
     if not isinstance(flip_average, bool):
         _refuse("flip_average", "true or false", flip_average)

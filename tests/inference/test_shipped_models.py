@@ -24,13 +24,13 @@ NETS = ("depth", "pose", "seg")
 MAX_MB = 5.0
 # Pairs here: 12 of one short session against the cards' ~295 of hc (depth, seg) and hc2
 # (pose); the margins are what a short, different sweep moves the figures by (measured with
-# the models of this release: abs-rel 0.072 against the card's 0.103, pixel accuracy 0.963
-# against 0.947, translation RMSE 0.52 against 0.37 mm; with earlier depth and pose nets
+# the models of the release before this one: abs-rel 0.072 against the card's 0.103, pixel
+# accuracy 0.963 against 0.947, translation RMSE 0.52 against 0.37 mm; with earlier nets
 # 0.090 against 0.116 and 1.09 against 0.97; with the 320-step models 0.19 / 0.24, 0.837 /
 # 0.841, 1.66 / 1.41), below what a broken model or input costs (an untrained depth net,
 # σ ≈ 0.5, gives f·B / 40.5 px ≈ 4.6 mm everywhere: abs-rel ≈ 0.8 at 20 mm). The pose bound is
 # loose by nature: assuming no motion errs by the true motion, 15 mm/s × 0.12 s = 1.8 mm a
-# pair here, and the shipped pose net is 0.24-0.26× that error on held-out knees.
+# pair here, and the shipped pose net is 0.22-0.23× that error on held-out knees.
 ABS_REL_MARGIN, ACCURACY_MARGIN, TRANSLATION_MARGIN_MM = 0.12, 0.12, 0.5
 
 
