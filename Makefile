@@ -31,19 +31,20 @@ demo: $(STAMP)
 	$(VENV)/bin/arthromap live --sim --seconds 10 --out build/demo --force
 
 # pytest-xdist workers, the tests grouped so that costly fixtures are built once
-# (tests/conftest.py). Four workers on the two cores: the tests wait on the 40 Hz tracker, the
+# (tests/conftest.py). Three workers on the two cores: the tests wait on the 40 Hz tracker, the
 # real-time camera and their child processes for about a third of their time (two workers used
 # 70 % of both cores), and the real-time tests are written to hold on a loaded machine. The
-# whole suite, side by side on one afternoon: 291 s with two workers, 257 s with three; on a
-# later morning, idle: 313 s with three, then 291, 301 and 313 s with four (the live and
-# inference groups, ~240 s each on one worker, are then the longest path). The fast tests: 121 s -> 102 s (two -> three).
+# whole suite, side by side on one afternoon: 291 s with two workers, 257 s with three; the
+# fast tests 121 s -> 102 s. Four workers ran it in 291-313 s against 313 s with three, within
+# the run-to-run spread, and the added load made the replay test's recording refuse a frame
+# its replay then posed (a fresh clone, idle machine): three it stays.
 PYTEST = $(PY) -m pytest -q -n $(1) --dist loadgroup
 
 test: $(STAMP)
-	$(call PYTEST,4)
+	$(call PYTEST,3)
 
 test-fast: $(STAMP)
-	$(call PYTEST,4) -m "not slow"
+	$(call PYTEST,3) -m "not slow"
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check . && $(VENV)/bin/ruff format --check .

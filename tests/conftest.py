@@ -1,5 +1,5 @@
 """Command-line options shared by the test tiers; the grouping of tests for parallel runs
-(`make test` runs four pytest-xdist workers with ``--dist loadgroup``); one OpenMP thread per
+(`make test` runs three pytest-xdist workers with ``--dist loadgroup``); one OpenMP thread per
 process; and a check that no test leaves a thread running that would keep the interpreter from
 exiting."""
 
