@@ -82,7 +82,10 @@ class InferenceStage:
         """Rectify, predict and pose one frame; the frames posed now (see the module
         docstring)."""
         frame, truth = job.synced.frame, job.truth
-        ms: dict[str, float] = {"sync_wait": (job.t_synced_ns - job.t_received_ns) / 1e6}
+        ms: dict[str, float] = {
+            "sync_wait": (job.t_synced_ns - job.t_received_ns) / 1e6,
+            "slot_wait": (time.monotonic_ns() - job.t_synced_ns) / 1e6,
+        }
         start = time.perf_counter()
         left_bgr, right_bgr = self.rectifier.apply(frame.left, frame.right)
         depth_true = labels_true = T_true = None

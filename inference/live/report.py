@@ -52,7 +52,8 @@ FIGURES_JSON = "figures.json"
 REPORT_MD = "report.md"
 TRAJECTORY_PNG = "trajectory.png"
 REPORT_FILES = (FIGURES_JSON, REPORT_MD, TRAJECTORY_PNG)
-STAGES = ("sync_wait", "rectify", "depth", "seg", "pose", "fusion", "partial_map", "latency")
+STAGES = ("sync_wait", "slot_wait", "rectify", "depth", "seg", "pose", "fusion", "partial_map",
+          "latency")  # fmt: skip
 
 
 def finish_chunks(result: LiveResult, out: Path, truth: Any, K: np.ndarray, volume: Any,
@@ -242,9 +243,10 @@ def _markdown(figures: dict[str, Any], config: LiveConfig) -> str:
         lines += [f"| {d['chunk']} | {d['frames']} | {d['error_first_mm']:.2f} | "
                   f"{d['error_last_mm']:.2f} | {d['drift_mm']:+.2f} | "
                   f"{d['drift_mm_per_100_frames']:+.2f} |" for d in figures["drift"]]  # fmt: skip
-    lines += ["", "`sync_wait`: frame receipt to its pose being ready; `latency`: frame receipt "
-              "to fused. Files: the chunk maps (`chunk_NNN_mesh.ply`, `_points.ply`, `.png`), "
-              "`trajectory.png`, `figures.json`.", ""]  # fmt: skip
+    lines += ["", "`sync_wait`: frame receipt to its pose being ready; `slot_wait`: pose ready "
+              "to the networks taking the frame (the skip point keeps the newest); `latency`: "
+              "frame receipt to fused. Files: the chunk maps (`chunk_NNN_mesh.ply`, "
+              "`_points.ply`, `.png`), `trajectory.png`, `figures.json`.", ""]  # fmt: skip
     return "\n".join(lines)
 
 

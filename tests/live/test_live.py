@@ -69,8 +69,10 @@ def test_a_pipeline_slower_than_the_camera_skips_at_one_point_and_counts_it(
     # ≥ 120 ms a frame against 40 ms between frames: at most a third get through
     assert frames["frames_inferred"] <= 0.4 * frames["frames_synced"]
     assert figures["dropped"]["busy"] >= 0.6 * frames["frames_synced"]
-    # what was skipped was the older frame: the latency stays within one slot and one stage
-    assert figures["timing_ms"]["latency"]["p50"] < 1000
+    # what was skipped was the older frame: the frame the networks take is the latest offered
+    # (one camera period old, 12-15 ms idle and at load 6), where keeping the older would make
+    # it wait a whole stage (≥ 120 ms); the latency itself is a figure of the machine's load
+    assert figures["timing_ms"]["slot_wait"]["p50"] < 60
 
 
 @pytest.mark.slow

@@ -181,29 +181,35 @@ def test_the_camera_drops_are_those_of_the_frames_the_run_read(tmp_path, monkeyp
     accounting_holds(figures)
 
 
-class SlowSampleObserver(SlowObserver):
-    """An output that, once a frame has been fused, holds the synchroniser's thread `seconds`
-    on each tracker sample (outputs must not): the arrivals pile up in front of it."""
+class HoldingSampleObserver(SlowObserver):
+    """An output that holds the synchroniser's thread `hold_s` (outputs must not) once, on the
+    first tracker sample measured `after_s` past the simulated Aurora's power-up (its frame
+    number at 40 Hz, the rig's clock): the arrivals pile up in front of it."""
 
-    def __init__(self, seconds: float) -> None:
+    def __init__(self, hold_s: float, after_s: float) -> None:
         super().__init__(0.0)
-        self.sample_s = seconds
+        self.hold_s, self.first_frame, self.held = hold_s, round(after_s * 40), False
 
     def on_sample(self, sample) -> None:
-        if self.frames:
-            time.sleep(self.sample_s)
+        if sample.frame >= self.first_frame and not self.held:
+            self.held = True
+            time.sleep(self.hold_s)
 
 
 def test_a_slow_synchroniser_drops_at_the_bounded_arrival_queue_and_counts_it(live_cache, tmp_path):
-    """Issue 21, item 3: at 200 ms a tracker sample (40 Hz) once frames flow, the
-    synchroniser's thread takes in about 5 of the 40 samples and the frames between them; the
-    frames waiting for it never exceed the queue's bound, and every frame the camera delivered
-    is received or counted (dropped by the queue, or left in it when the run stopped). (At
-    60 ms a sample and 1.5 s, a loaded machine's camera once sent too few frames to fill it.)"""
+    """Issue 21, item 3: the synchroniser's thread held 1.5 s (37 camera frames) 0.3 s of rig
+    time after the camera's first frame: the frames waiting for it never exceed the queue's
+    bound, and every frame the camera delivered is received or counted (dropped by the queue,
+    or left in it when the run stopped). The hold is on the rig's clock, not on the first
+    frame fused: on a loaded machine that came so late in a 2.5 s run that 4 frames waited at
+    most. (At 60 ms a sample and 1.5 s, a loaded machine's camera once sent too few frames to
+    fill the queue.)"""
+    observer = HoldingSampleObserver(1.5, after_s=START_MARGIN_S + 0.3)
     figures = run_live(tmp_path / "run", LiveConfig(pose="gt", depth="gt", seconds=2.5),
                        sim=SIM, seconds=3.0, cache_root=live_cache, status=None, progress=None,
-                       outputs=(SlowSampleObserver(0.2),))  # fmt: skip
+                       outputs=(observer,))  # fmt: skip
     assert figures["state"] == "complete", figures["error"]
+    assert observer.held
     arrivals, dropped = figures["arrivals"], figures["dropped"]
     assert arrivals["peak_frames"] == MAX_FRAMES
     assert dropped["arrivals"] >= arrivals["frames_dropped"] > 0

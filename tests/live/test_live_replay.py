@@ -52,17 +52,22 @@ def test_a_replay_gives_each_frame_the_pose_the_recording_gave_it(recorded_sessi
     T_cam_rect = RemapRectifier(load_calibration(session / "calibration")).T_cam_rect
     rows = {row.index: row for row in layout.read_sync_csv(session)}
     index_of = {f.sequence: f.index for f in frames}
-    compared = refused = 0
+    compared = refused = late = 0
     for sequence, T in poses.poses.items():
-        recorded = rows[index_of[sequence]].T_world_cam
-        assert (T is None) == (recorded is None), sequence  # refused alike
-        if T is not None:
-            error = np.abs(T - recorded @ T_cam_rect)
+        row = rows[index_of[sequence]]
+        if row.T_world_cam is not None:
+            assert T is not None, sequence  # the replay poses every frame the recording posed
+            error = np.abs(T - row.T_world_cam @ T_cam_rect)
             assert error[:3, 3].max() < 1e-6 and error[:3, :3].max() < 1e-8, sequence
             compared += 1
-        else:  # the recorder refused it too (a loaded machine's late tracker samples)
-            refused += 1
-    assert compared + refused == len(poses.poses) == figures["frames"]["frames_inferred"]
+        elif T is None:
+            refused += 1  # refused alike
+        else:
+            # a loaded recorder let this frame go before the tracker sample after it had come
+            # through its pipe; the replay takes the arrivals in receipt order and has it
+            assert row.reason == "NO_SAMPLE_AFTER", (sequence, row.reason)
+            late += 1
+    assert compared + refused + late == len(poses.poses) == figures["frames"]["frames_inferred"]
     assert compared >= len(poses.poses) // 2
     # how many frames a replay fuses at the recorded pace is a figure of the machine's speed
     # (measured with `arthromap live --replay`, not bounded here): frames the recorder refused

@@ -47,9 +47,9 @@ def test_connect_configure_and_track_100_frames(make_sim, tools: int) -> None:
         assert tracker.api_revision == "D.001.008"
         assert sim.model.baud == 115200 and sim.model.mode is Mode.TRACKING
         samples = stop_and_drain(tracker, collect(tracker, 100))
-    # Zero loss at 40 Hz is a bench figure (bench/ndi.py); on a loaded 2-core machine a late
-    # thread may miss frames, but every miss must be counted.
-    assert tracker.stats.lost == frame_gaps(samples) <= 0.25 * len(samples)
+    # Zero loss at 40 Hz is a bench figure (bench/ndi.py); how many frames a late thread
+    # misses is a figure of the machine's load, but every miss must be counted.
+    assert tracker.stats.lost == frame_gaps(samples)
     assert tracker.stats.crc_errors == tracker.stats.garbage == 0
     _check_against_sim(sim, samples)
     # Host receipt times follow the device's 40 Hz frame clock.
