@@ -142,18 +142,19 @@ def test_a_stalled_camera_is_reported_and_the_run_ends(tmp_path):
         "/dev/video0",
         formats=(FakeFormat("MJPG", ((768, 384),), (25,)),),
         frame_source=sbs_frame,
-        lost_frames=frozenset(range(20, 100_000)),
+        lost_frames=frozenset(range(50, 100_000)),
     )
     figures = real_rig_run(tmp_path, camera, config=LiveConfig(seconds=20.0, stall_s=1.0))
-    assert figures["seconds"] < 10  # 20 frames and the 1 s stall bound, not the 20 s asked
+    assert figures["seconds"] < 10  # 50 frames and the 1 s stall bound, not the 20 s asked
     assert figures["state"] == "failed"
     assert figures["error"] == "the camera delivered no frame for 1.0 s (stalled or unplugged)"
     dropped = figures["dropped"]
     received = figures["frames"]["frames_received"]
     # the frames the camera sent before it stopped, each received or counted as dropped (those
-    # lost after the last received one have no later frame to count them: at most 20 in all)
+    # lost after the last received one have no later frame to count them: at most 50 in all).
+    # 2 s of frames: at load 11 a run's reader once started after all of 20 had been lost.
     counted = received + dropped.get("camera", 0) + dropped.get("camera_queue", 0)
-    assert 0 < received <= counted <= 20
+    assert 0 < received <= counted <= 50
     accounting_holds(figures)
     assert (tmp_path / "run" / "report.md").is_file()
 

@@ -128,8 +128,8 @@ def test_a_chunk_that_cannot_be_read_back_fails_the_run_and_the_report_is_writte
 
     monkeypatch.setattr("inference.live.run.write_chunk", damaging)
     out = tmp_path / "run"
-    # chunks of 4 frames: two chunks need 5 of the ~37 frames fused, on a busy machine too
-    config = LiveConfig(pose="gt", depth="gt", policy=ChunkPolicy(max_frames=4))
+    # chunks of 2 frames: two chunks need 3 of the ~37 frames fused (at load 11 a run fused 4)
+    config = LiveConfig(pose="gt", depth="gt", policy=ChunkPolicy(max_frames=2))
     figures = run_live(out, config, sim=SIM, seconds=1.5, cache_root=live_cache, status=None,
                        progress=None)  # fmt: skip
     assert figures["state"] == "failed"
