@@ -137,25 +137,26 @@ def test_hybrid_bridges_a_short_tracking_gap_and_gives_up_a_longer_one(gap_sessi
     assert figures["bridged"] == bridged and figures["skipped"]["no_pose"] == given_up
 
 
-def test_stride_chained_network_poses_drift_less_than_every_frame(gap_session, tmp_path, capsys):
+def test_network_poses_are_chained_at_the_models_stride(gap_session, tmp_path, capsys):
+    """``fuse --pose network`` chains the pose net at the stride its metadata gives: its
+    trajectory error is that of the same nets chained here at that stride, and well below
+    predicting no motion. (Whether that stride beats chaining every frame is the model's
+    figure, not the code's: the shipped `ps11` drifted 0.66 against 1.27 mm over every frame
+    on this session, `ps12` 0.68 against 0.58 mm.)"""
     code, out, err, figures = fuse(gap_session, tmp_path / "maps", "--depth", "gt", "--pose",
                                    "network", capsys=capsys)  # fmt: skip
     assert code == 0, err
     error = figures["trajectory_error"]
     assert "ATE per 100 frames:" in out and error["frames"] == 60
-    stride_ate = error["ate_mm"]
-    # the same nets chained over every frame
     session = Session(gap_session)
     rectifier = RemapRectifier(session.calibration())
     frames = list(rectified_frames(session, rectifier))
     nets = load_nets(SHIPPED_MODELS, threads=1, K=rectifier.K, baseline_mm=rectifier.baseline_mm)
     assert nets.pose_stride_frames > 1
-    chain = StrideChain(1, pose_net_motion(nets))
+    chain = StrideChain(nets.pose_stride_frames, pose_net_motion(nets))
     poses = [T for f in frames for _, T in chain.push(f.index, f.left, f.T_world_cam)]
-    every_ate = chunked_ate(np.array(poses), np.array([f.T_world_cam_true for f in frames]),
-                            chunk=100)["mean_rmse_mm"]  # fmt: skip
-    print(
-        f"ATE per 100 frames: stride {nets.pose_stride_frames} {stride_ate:.3f} mm, every "
-        f"frame {every_ate:.3f} mm, no motion {error['no_motion_ate_mm']:.3f} mm"
-    )
-    assert stride_ate < every_ate
+    poses += [T for _, T in chain.flush()]
+    truth = np.array([f.T_world_cam_true for f in frames])
+    chained = chunked_ate(np.array(poses), truth, chunk=100)["mean_rmse_mm"]
+    assert error["ate_mm"] == pytest.approx(chained, rel=1e-6)
+    assert error["ate_mm"] < 0.6 * error["no_motion_ate_mm"]
