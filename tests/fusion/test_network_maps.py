@@ -141,8 +141,8 @@ def test_network_poses_are_chained_at_the_models_stride(gap_session, tmp_path, c
     """``fuse --pose network`` chains the pose net at the stride its metadata gives: its
     trajectory error is that of the same nets chained here at that stride, and well below
     predicting no motion. (Whether that stride beats chaining every frame is the model's
-    figure, not the code's: the shipped `ps11` drifted 0.66 against 1.27 mm over every frame
-    on this session, `ps12` 0.68 against 0.58 mm.)"""
+    figure, not the code's: on this 60-frame session `ps11` drifted 0.66 mm against 1.27 mm
+    over every frame, `ps12` 0.68 against 0.58 mm; on the held-out hc2, 1.05 against 2.80.)"""
     code, out, err, figures = fuse(gap_session, tmp_path / "maps", "--depth", "gt", "--pose",
                                    "network", capsys=capsys)  # fmt: skip
     assert code == 0, err
