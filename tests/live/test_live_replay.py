@@ -71,7 +71,8 @@ def test_a_replay_gives_each_frame_the_pose_the_recording_gave_it(recorded_sessi
     assert compared >= len(poses.poses) // 2
     # how many frames a replay fuses at the recorded pace is a figure of the machine's speed
     # (measured with `arthromap live --replay`, not bounded here): frames the recorder refused
-    # are refused again, and every frame is accounted for (above)
+    # are refused again or, let go early by a loaded recorder, posed, and every frame is
+    # accounted for (above)
     assert figures["summary"]["chamfer_mm"] < 0.15 and figures["summary"]["label_acc"] > 0.95
     replay = figures["about"]["devices"]["replay"]
     assert replay["session"] == str(session) and replay["truth"] and replay["speed"] == 1.0
