@@ -37,7 +37,8 @@ demo: $(STAMP)
 # whole suite, side by side on one afternoon: 291 s with two workers, 257 s with three; the
 # fast tests 121 s -> 102 s. Four workers ran it in 291-313 s against 313 s with three, within
 # the run-to-run spread, and the added load made the replay test's recording refuse a frame
-# its replay then posed (a fresh clone, idle machine): three it stays.
+# its replay then posed (a fresh clone, idle machine; the test now allows that case, and
+# four workers were not measured again): three it stays.
 PYTEST = $(PY) -m pytest -q -n $(1) --dist loadgroup
 
 test: $(STAMP)

@@ -13,6 +13,7 @@ from pathlib import Path
 import pytest
 
 from hw.endoscope.fake_v4l2 import FakeCamera, FakeFormat
+from hw.ndi.sim_model import FRAME_PERIOD_NS
 from inference.fusion.chunks import ChunkFuser, ChunkPolicy
 from inference.live.arrivals import MAX_FRAMES
 from inference.live.devices import START_MARGIN_S
@@ -184,11 +185,12 @@ def test_the_camera_drops_are_those_of_the_frames_the_run_read(tmp_path, monkeyp
 class HoldingSampleObserver(SlowObserver):
     """An output that holds the synchroniser's thread `hold_s` (outputs must not) once, on the
     first tracker sample measured `after_s` past the simulated Aurora's power-up (its frame
-    number at 40 Hz, the rig's clock): the arrivals pile up in front of it."""
+    number, one per `FRAME_PERIOD_NS`: the rig's clock): the arrivals pile up in front of it."""
 
     def __init__(self, hold_s: float, after_s: float) -> None:
         super().__init__(0.0)
-        self.hold_s, self.first_frame, self.held = hold_s, round(after_s * 40), False
+        self.hold_s, self.held = hold_s, False
+        self.first_frame = round(after_s * 1e9 / FRAME_PERIOD_NS)
 
     def on_sample(self, sample) -> None:
         if sample.frame >= self.first_frame and not self.held:
