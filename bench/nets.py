@@ -16,8 +16,11 @@ alternates), `--repeats` times after a warm-up:
 - ``parity``: the export's parity figures.
 
 ``realtime_total_ms``: the median wall time of one `FrameNets` call (depth + seg + pose, the
-spectral front end inside seg, conversions included) over a sequence of frames, with the
-median ``realtime_net_ms`` of each net's session run. Fresh realtime nets also time the stereo
+spectral front end inside seg, the pose refinement, conversions included) over a sequence of
+frames, with the median ``realtime_net_ms`` of each net's session run and of the photometric
+refinement of the motion (``pose_refine``, `inference.runtime.pose_refine`). The call runs the
+pose net and its refinement on every frame; the pipelines run them once a pose stride (3
+frames), so the call's time is an upper bound. Fresh realtime nets also time the stereo
 depth net (``depth_stereo``, both eyes in) and the call with it in place of the mono one
 (``realtime_stereo_total_ms``, ``realtime_stereo_net_ms``). The realtime seg net is also
 timed flip-averaged (``seg_flip``: the image and its mirror image in one batch of 2, as
@@ -68,6 +71,7 @@ from inference.nets.segnet import SegNet  # noqa: E402
 from inference.runtime.contract import model_eyes  # noqa: E402
 from inference.runtime.frame_nets import FrameNets  # noqa: E402
 from inference.runtime.models import load_net  # noqa: E402
+from inference.runtime.pose_refine import PoseRefiner  # noqa: E402
 from inference.runtime.sessions import create_session  # noqa: E402
 
 # The simulated rig's rectified left camera, rounded (focal px, principal point px, baseline mm).
@@ -145,14 +149,16 @@ def bench_net(
 
 
 def bench_frame_nets(paths: dict[str, Path], threads: int, frames: int) -> dict:
-    nets = FrameNets(*(load_net(paths[k], k, threads=threads) for k in ("depth", "seg", "pose")))
+    nets = [load_net(paths[k], k, threads=threads) for k in ("depth", "seg", "pose")]
+    camera = nets[0].info["camera"]
+    frame_nets = FrameNets(*nets, refiner=PoseRefiner(camera["K"], camera["baseline_mm"]))
     base = parity.synthetic_frames(4, seed=1).frames_t
-    totals, per_net = [], {"depth": [], "seg": [], "pose": []}
+    totals, per_net = [], {"depth": [], "seg": [], "pose": [], "pose_refine": []}
     for i in range(frames + 2):
         left = np.roll(base[i % 4], shift=(i, 2 * i), axis=(0, 1))
         right = np.roll(left, shift=-8, axis=1)  # a mono depth net does not read it
         start = time.perf_counter()
-        prediction = nets(left, right)
+        prediction = frame_nets(left, right)
         wall = (time.perf_counter() - start) * 1e3
         if i >= 2:  # the first call has no pose; one more to warm up
             totals.append(wall)
@@ -161,7 +167,7 @@ def bench_frame_nets(paths: dict[str, Path], threads: int, frames: int) -> dict:
     return {
         "realtime_total_ms": round(statistics.median(totals), 2),
         "realtime_net_ms": {k: round(statistics.median(v), 2) for k, v in per_net.items()},
-        "providers": nets.providers,
+        "providers": frame_nets.providers,
     }
 
 

@@ -68,6 +68,13 @@ def _evaluate(args: argparse.Namespace) -> int:
             summary["rmse_mm"] = round(s["depth"]["rmse_mm"], 3)
             summary["ate_mm"] = round(s["pose"]["ate"]["rmse_mm"], 3)
             summary["ate_chunk_mm"] = round(s["pose"]["ate_per_chunk"]["mean_rmse_mm"], 3)
+            for name, key in (("net", "pose"), ("refined", "pose_refined")):
+                rpe, still = s[key]["rpe"], s[key]["rpe_no_motion"]
+                mm, deg = rpe["rmse_mm"], rpe["rmse_deg"]
+                summary[f"rpe_{name}"] = (
+                    f"{mm:.3f} mm ({mm / still['rmse_mm']:.2f}x no motion), "
+                    f"{deg:.3f} deg ({deg / still['rmse_deg']:.2f}x)"
+                )
         if "seg" in s:
             summary["miou"] = round(s["seg"]["miou"], 4)
         if s["seen_by"]:

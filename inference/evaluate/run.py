@@ -5,8 +5,12 @@ Per session, with a depth+pose checkpoint: depth metrics on every frame with tru
 by the tracker or not (`frames.TruthFrames`; metric, no median scaling:
 `metrics.DepthAccumulator`); the pose net's relative motions over pairs `stride` frames
 apart (the training stride) chained into a trajectory of the rectified left camera, scored by
-ATE after SE(3) alignment over the whole sequence and per chunk of `chunk` frames, and RPE; the
-tracker's own poses scored the same way for scale; the self-supervised losses on the test pairs
+ATE after SE(3) alignment over the whole sequence and per chunk of `chunk` frames, and RPE,
+beside the RPE of assuming no motion (``rpe_no_motion``); the same motions refined
+photometrically through the depth net's depth of each pair's first frame
+(`inference.runtime.pose_refine`, as the runtime refines them), scored alike
+(``pose_refined``, with how many refinements were kept); the tracker's own poses scored the
+same way for scale; the self-supervised losses on the test pairs
 (photometric, translation, angle, as during training). With a segmentation checkpoint:
 per-class IoU, mIoU and the confusion matrix over every frame with true labels (of the
 probabilities averaged over each image and its mirror image with `seg_flip_average`). Writes
@@ -91,7 +95,9 @@ def evaluate_session(
         figures["depth"] = acc.result()
         if examples:
             plots.plot_depth_examples(*map(list, zip(*examples, strict=True)), folder / "depth.png")
-        figures["pose"] = _pose_figures(session, pose_net, state, folder, chunk)
+        figures["pose"], figures["pose_refined"] = _pose_figures(
+            session, depth_net, pose_net, state, folder, chunk
+        )
         figures["losses"] = _loss_figures(session, depth_net, pose_net, state)
     if seg is not None:
         _, seg_net = seg
@@ -113,10 +119,17 @@ def evaluate_session(
 
 
 def _pose_figures(
-    session: Any, pose_net: torch.nn.Module, state: dict[str, Any], folder: Path, chunk: int
-) -> dict[str, Any]:
+    session: Any,
+    depth_net: torch.nn.Module,
+    pose_net: torch.nn.Module,
+    state: dict[str, Any],
+    folder: Path,
+    chunk: int,
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    """(the pose net's figures, those of its motions refined), see module."""
     from capture.dataset import StereoPairDataset
     from inference.evaluate import plots, trajectory
+    from inference.runtime.pose_refine import PoseRefiner
     from inference.train.data import to_tensor
 
     stride = int(state["config"]["stride"])
@@ -133,36 +146,63 @@ def _pose_figures(
         [session], stride=stride, pairs=[(0, a, a + stride) for a in keep[:-1]]
     )
     T_cam_rect = pairs.rectifier(0).T_cam_rect  # T_world_rect = T_world_cam @ T_cam_rect
-    X = []
+    rect = state["rectified"]
+    refiner = PoseRefiner(np.asarray(rect["K"]), float(rect["baseline_mm"]))
+    X, X_refined, kept = [], [], 0
     with torch.no_grad():
-        images = {}
-        for i in range(len(pairs)):
-            s = pairs[i]
-            images[i] = (to_tensor(s.left_t[..., ::-1]), to_tensor(s.left_t1[..., ::-1]))
         for batch in _batches(len(pairs)):
-            a = torch.stack([images[i][0] for i in batch])
-            b = torch.stack([images[i][1] for i in batch])
-            X.append(pose_net(a, b)[1].double().numpy())
+            samples = [pairs[i] for i in batch]
+            left_a = [np.ascontiguousarray(s.left_t[..., ::-1]) for s in samples]
+            left_b = [np.ascontiguousarray(s.left_t1[..., ::-1]) for s in samples]
+            a = torch.stack([to_tensor(x) for x in left_a])
+            b = torch.stack([to_tensor(x) for x in left_b])
+            motions = pose_net(a, b)[1].double().numpy()
+            if depth_net.eyes == 2:
+                a = torch.cat(
+                    [a, torch.stack([to_tensor(s.right_t[..., ::-1]) for s in samples])], 1
+                )
+            depths = depth_net(a)[0][:, 0].numpy()
+            for k, T in enumerate(motions):
+                refinement = refiner.refine(left_a[k], left_b[k], depths[k], T)
+                X_refined.append(refinement.T_a_b)
+                kept += refinement.accepted
+            X.append(motions)
     T_gt = session.T_world_cam_gt[keep] @ T_cam_rect
     T_est = trajectory.chain_relative(np.concatenate(X), T_gt[0])
+    T_refined = trajectory.chain_relative(np.stack(X_refined), T_gt[0])
     T_tracker = session.T_world_cam[keep] @ T_cam_rect  # NaN rows stay NaN
     t_ns = session.t_ns[keep]
     trajectory.write_tum(folder / "estimated.tum", t_ns, T_est)
+    trajectory.write_tum(folder / "refined.tum", t_ns, T_refined)
     trajectory.write_tum(folder / "truth.tum", t_ns, T_gt)
-    figures: dict[str, Any] = {"stride": stride, "poses": len(keep)}
-    figures["ate"] = trajectory.ate(T_est, T_gt)
-    per_chunk = max(2, chunk // stride)
-    figures["ate_per_chunk"] = trajectory.chunked_ate(
-        T_est, T_gt, per_chunk, min_chunk=min(10, per_chunk)
-    )
-    figures["rpe"] = trajectory.rpe(T_est, T_gt)
+    figures = _chain_figures(T_est, T_gt, stride, chunk)
+    refined = {**_chain_figures(T_refined, T_gt, stride, chunk), "kept": kept, "pairs": len(pairs)}
     tracked = ~np.isnan(T_tracker[:, 0, 0])
     if tracked.sum() >= 3:
         trajectory.write_tum(folder / "tracker.tum", t_ns[tracked], T_tracker[tracked])
         figures["tracker_ate"] = trajectory.ate(T_tracker[tracked], T_gt[tracked])
     t_s = (t_ns - t_ns[0]) / 1e9
     plots.plot_trajectory_axes(t_s, T_est, T_gt, folder / "trajectory.png")
-    return figures
+    plots.plot_trajectory_axes(t_s, T_refined, T_gt, folder / "trajectory_refined.png")
+    return figures, refined
+
+
+def _chain_figures(T_est: np.ndarray, T_gt: np.ndarray, stride: int, chunk: int) -> dict[str, Any]:
+    """ATE (whole and per chunk of `chunk` frames) and RPE of the chained poses `T_est` (N, 4, 4)
+    against `T_gt`, `stride` frames apart, and the RPE of assuming no motion."""
+    from inference.evaluate import trajectory
+
+    per_chunk = max(2, chunk // stride)
+    return {
+        "stride": stride,
+        "poses": len(T_est),
+        "ate": trajectory.ate(T_est, T_gt),
+        "ate_per_chunk": trajectory.chunked_ate(
+            T_est, T_gt, per_chunk, min_chunk=min(10, per_chunk)
+        ),
+        "rpe": trajectory.rpe(T_est, T_gt),
+        "rpe_no_motion": trajectory.rpe(np.repeat(T_gt[:1], len(T_gt), axis=0), T_gt),
+    }
 
 
 def _loss_figures(

@@ -35,6 +35,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     fuse.add_argument("--models", type=Path, default=None, metavar="DIR",
                       help="the networks: one *_depth.onnx, *_seg.onnx and *_pose.onnx; "
                       "default the shipped models/")  # fmt: skip
+    fuse.add_argument("--no-pose-refine", action="store_true",
+                      help="--pose network/hybrid: the pose net's motions as they come, without "
+                      "the photometric refinement through the depth")  # fmt: skip
     fuse.add_argument("--bridge-frames", type=number(int, least=0), default=25, metavar="N",
                       help="--pose hybrid: the longest tracking gap bridged by the pose net, "
                       "frames; default 25 (1 s)")  # fmt: skip
@@ -83,6 +86,7 @@ def run_fuse(args: argparse.Namespace) -> int:
         config = FuseConfig(pose=args.pose, depth=args.depth,
                             models=None if args.models is None else str(args.models),
                             bridge_frames=args.bridge_frames,
+                            refine_pose=not args.no_pose_refine,
                             volume=VolumeConfig(voxel_mm=args.voxel_mm, threads=threads),
                             policy=ChunkPolicy(max_frames=args.chunk), colour=args.colour,
                             evaluate=not args.no_eval, threads=threads)  # fmt: skip

@@ -87,9 +87,10 @@ Progress = Callable[[int], None]
 class FuseConfig:
     """One run: the `pose` and `depth` sources (names in `POSE_SOURCES`, `DEPTH_SOURCES`), the
     `models` folder of the networks (None: the shipped `models/`) and `bridge_frames` (the
-    longest tracking gap ``hybrid`` bridges), the volume and the chunking, the PLY and picture
-    `colour` ("class" or "image"), whether to `evaluate` simulated sessions, Open3D, OpenCV and
-    onnxruntime `threads` per session, `view_px` (the size of each rendered view),
+    longest tracking gap ``hybrid`` bridges), `refine_pose` (the pose net's motions refined
+    photometrically, `inference.runtime.pose_refine`), the volume and the chunking, the PLY and
+    picture `colour` ("class" or "image"), whether to `evaluate` simulated sessions, Open3D,
+    OpenCV and onnxruntime `threads` per session, `view_px` (the size of each rendered view),
     `stereo_every` (the stereo agreement compares every n-th frame) and `queue_frames` (the
     frames posed ahead of the fusion). The volume keeps the image colour only for maps shown
     in it (``colour="image"``; `volume.image_colour` is set so): class-coloured maps are the
@@ -99,6 +100,7 @@ class FuseConfig:
     depth: str = "network"
     models: str | None = None
     bridge_frames: int = DEFAULT_BRIDGE_FRAMES
+    refine_pose: bool = True
     volume: VolumeConfig = field(default_factory=VolumeConfig)
     policy: ChunkPolicy = field(default_factory=ChunkPolicy)
     colour: str = "class"
@@ -251,7 +253,8 @@ def fuse_session(path: str | Path, out_dir: str | Path, config: FuseConfig,
         "bridged": len(pose_source.bridged),
         "config": config.as_dict(),
         "models": None if context.nets is None else {
-            k: str(getattr(context.nets, k).source) for k in ("depth", "seg", "pose")},
+            **{k: str(getattr(context.nets, k).source) for k in ("depth", "seg", "pose")},
+            "pose_refined": [context.nets.refined, context.nets.refinements]},
         "chunks": [c.summary for c in record.chunks],
         "stereo_agreement": agreement.result(),
         "trajectory_error": _trajectory_error(record, config),
@@ -286,9 +289,8 @@ def _nets(config: FuseConfig, rectifier: Any) -> Any:
     from inference.fusion.network import SHIPPED_MODELS, load_nets
 
     folder = SHIPPED_MODELS if config.models is None else Path(config.models)
-    return load_nets(
-        folder, threads=config.threads, K=rectifier.K, baseline_mm=rectifier.baseline_mm
-    )
+    return load_nets(folder, threads=config.threads, K=rectifier.K,
+                     baseline_mm=rectifier.baseline_mm, refine_pose=config.refine_pose)  # fmt: skip
 
 
 _END = object()

@@ -14,14 +14,18 @@ The one API, for offline fusion and the live pipeline alike (it never looks ahea
 pose comes at most ``stride - 1`` frames after the frame, `lag_frames`)::
 
     chain = StrideChain(nets.pose_stride_frames, pose_net_motion(nets))
-    for frame in frames:                                  # in order; indices may skip
-        for index, T_world_cam in chain.push(frame.index, frame.left, frame.T_world_cam):
+    for frame, prediction in frames:                      # in order; indices may skip
+        resolved = chain.push(frame.index, frame.left, frame.T_world_cam, prediction.depth_mm)
+        for index, T_world_cam in resolved:
             ...                                           # poses resolved now, in order
     for index, T_world_cam in chain.flush():              # at the end: the held frames
         ...                                               # take the last key's pose
 
 `push` returns, in frame order, every frame whose pose became known: nothing for a frame held
-until the next key, the held frames and the key itself at a key. A live pipeline that cannot
+until the next key, the held frames and the key itself at a key. A frame's depth (its
+`Prediction.depth_mm`), when pushed, goes to `relative` with the key it belongs to: the pose
+net's motion from a key is refined photometrically through the key's depth
+(`inference.runtime.pose_refine`). A live pipeline that cannot
 wait holds each frame (image, prediction) until `push` returns its index (at 25 fps and stride
 3: up to 80 ms), or fuses with `latest` — the last key's pose — at once. `T_anchor` is read only
 for the first frame pushed (after construction or `reset`). Images are the rectified left
@@ -38,19 +42,20 @@ import numpy as np
 from inference.fusion.errors import FusionUsageError
 from sync.interpolate import interpolate_poses
 
-RelativePose = Callable[[np.ndarray, np.ndarray], np.ndarray]
-"""(left image at frame a, left image at frame b) → ``T_a_b`` (4×4 mm): the camera at b in
-the camera at a, which maps points of b's camera into a's."""
+RelativePose = Callable[[np.ndarray, np.ndarray, np.ndarray | None], np.ndarray]
+"""(left image at frame a, left image at frame b, frame a's depth (mm) or None) → ``T_a_b``
+(4×4 mm): the camera at b in the camera at a, which maps points of b's camera into a's."""
 
 Resolved = list[tuple[int, np.ndarray]]
 
 
 def pose_net_motion(nets: Any) -> RelativePose:
     """The `RelativePose` of the pose net of a `inference.runtime.frame_nets.FrameNets`: one
-    run of the net on the pair (a, b) (`FrameNets.pair_motion`)."""
+    run of the net on the pair (a, b), refined through a's depth where the nets refine and the
+    depth is given (`FrameNets.pair_motion`)."""
 
-    def relative(left_a: np.ndarray, left_b: np.ndarray) -> np.ndarray:
-        return nets.pair_motion(left_a, left_b)[0]
+    def relative(left_a: np.ndarray, left_b: np.ndarray, depth_a: np.ndarray | None) -> np.ndarray:
+        return nets.pair_motion(left_a, left_b, depth_a)[0]
 
     return relative
 
@@ -82,15 +87,23 @@ class StrideChain:
         """Start a new chain: the next frame pushed is its anchor."""
         self._key_index: int | None = None
         self._key_image: np.ndarray | None = None
+        self._key_depth: np.ndarray | None = None
         self._key_pose: np.ndarray | None = None
         self._held: list[int] = []
 
-    def push(self, index: int, left: np.ndarray, T_anchor: np.ndarray | None = None) -> Resolved:
-        """The next frame, `index` (the session's frame index, increasing) and its `left`
-        image; the (index, T_world_cam) of the frames resolved now, in order."""
+    def push(
+        self,
+        index: int,
+        left: np.ndarray,
+        T_anchor: np.ndarray | None = None,
+        depth_mm: np.ndarray | None = None,
+    ) -> Resolved:
+        """The next frame, `index` (the session's frame index, increasing), its `left` image
+        and its depth `depth_mm` (256, 256) mm when known; the (index, T_world_cam) of the
+        frames resolved now, in order."""
         if self._key_index is None:
             anchor = np.eye(4) if T_anchor is None else np.asarray(T_anchor, np.float64)
-            self._new_key(index, left, anchor.copy())
+            self._new_key(index, left, depth_mm, anchor.copy())
             return [(index, anchor.copy())]
         last = self._held[-1] if self._held else self._key_index
         if index <= last:
@@ -101,9 +114,9 @@ class StrideChain:
             return []
         assert self._key_image is not None and self._key_pose is not None
         a, T_a = self._key_index, self._key_pose
-        T_b = T_a @ self.relative(self._key_image, left)
+        T_b = T_a @ self.relative(self._key_image, left, self._key_depth)
         resolved = self._between(a, T_a, index, T_b)
-        self._new_key(index, left, T_b)
+        self._new_key(index, left, depth_mm, T_b)
         return [*resolved, (index, T_b.copy())]
 
     def flush(self) -> Resolved:
@@ -111,8 +124,11 @@ class StrideChain:
         held, self._held = self._held, []
         return [(i, self._key_pose.copy()) for i in held] if self._key_pose is not None else []
 
-    def _new_key(self, index: int, left: np.ndarray, T_world_cam: np.ndarray) -> None:
+    def _new_key(
+        self, index: int, left: np.ndarray, depth_mm: np.ndarray | None, T_world_cam: np.ndarray
+    ) -> None:
         self._key_index, self._key_image, self._key_pose = index, left, T_world_cam
+        self._key_depth = depth_mm
         self._held = []
         self.keys += 1
 

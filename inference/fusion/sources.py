@@ -148,7 +148,8 @@ class NetworkPose:
 
     def push(self, frame: RectifiedFrame, prediction: Prediction) -> list[Posed]:
         self._waiting[frame.index] = (frame, prediction)
-        return self._posed(self.chain.push(frame.index, frame.left, frame.T_world_cam))
+        resolved = self.chain.push(frame.index, frame.left, frame.T_world_cam, prediction.depth_mm)
+        return self._posed(resolved)
 
     def flush(self) -> list[Posed]:
         return self._posed(self.chain.flush())
@@ -174,14 +175,14 @@ class HybridPose:
             raise FusionUsageError(f"--bridge-frames must be >= 0, got {context.bridge_frames}")
         self.nets, self.limit = context.nets, context.bridge_frames
         self.bridged: list[int] = []
-        self._last: RectifiedFrame | None = None  # the last tracked frame
+        self._last: tuple[RectifiedFrame, Prediction] | None = None  # the last tracked frame
         self._gap: list[tuple[RectifiedFrame, Prediction]] = []
         self._given_up = False  # the current gap is too long: its frames pass without a pose
 
     def push(self, frame: RectifiedFrame, prediction: Prediction) -> list[Posed]:
         if frame.T_world_cam is not None:
             out = self.flush()
-            self._last, self._given_up = frame, False
+            self._last, self._given_up = (frame, prediction), False
             return [*out, (frame, prediction, frame.T_world_cam)]
         if self._last is None or self._given_up:
             return [(frame, prediction, None)]
@@ -198,11 +199,12 @@ class HybridPose:
         if not gap:
             return []
         assert self._last is not None
+        last, last_prediction = self._last
         chain = StrideChain(self.nets.pose_stride_frames, pose_net_motion(self.nets))
-        chain.push(self._last.index, self._last.left, self._last.T_world_cam)
+        chain.push(last.index, last.left, last.T_world_cam, last_prediction.depth_mm)
         poses: dict[int, np.ndarray] = {}
-        for frame, _ in gap:
-            poses.update(chain.push(frame.index, frame.left))
+        for frame, prediction in gap:
+            poses.update(chain.push(frame.index, frame.left, depth_mm=prediction.depth_mm))
         poses.update(chain.flush())
         self.bridged += [f.index for f, _ in gap]
         return [(f, p, poses[f.index]) for f, p in gap]

@@ -88,8 +88,9 @@ class LiveConfig:
     nothing (5 s: a camera's first frame can come a second or two after its stream starts, a
     busy host's later); `first_sample_timeout_s` for the tracker's first sample;
     `fusion_queue` frames between inference and fusion; Open3D and OpenCV `threads`, and
-    onnxruntime's `onnx_threads`; `status_every_s` between status lines; `partial_every_s`
-    between partial maps for the outputs that want them."""
+    onnxruntime's `onnx_threads`; `refine_pose`: the pose net's motions refined
+    photometrically (`inference.runtime.pose_refine`); `status_every_s` between status lines;
+    `partial_every_s` between partial maps for the outputs that want them."""
 
     pose: str = "tracker"
     depth: str = "network"
@@ -101,6 +102,7 @@ class LiveConfig:
     fusion_queue: int = 1
     threads: int = 2
     onnx_threads: int = 2
+    refine_pose: bool = True
     status_every_s: float = 1.0
     partial_every_s: float = 10.0
 

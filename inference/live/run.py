@@ -67,7 +67,9 @@ def run_live(out: str | Path, config: LiveConfig, *, sim: Any = None, seconds: f
 
         devices = replay_devices(replay, speed)  # checked before the models load
     yield_to_devices()
-    nets = load_models(models, config.onnx_threads) if config.needs_nets else None
+    nets = (
+        load_models(models, config.onnx_threads, config.refine_pose) if config.needs_nets else None
+    )
     cv2.setNumThreads(config.threads)
     out.mkdir(parents=True, exist_ok=True)
     if sim is not None:
@@ -200,16 +202,16 @@ def prepare_output(out: Path, force: bool, inputs: Sequence[tuple[str, Path]] = 
             calibration.rmdir()
 
 
-def load_models(folder: Path, threads: int) -> Any:
+def load_models(folder: Path, threads: int, refine_pose: bool = True) -> Any:
     """The depth, seg and pose models of `folder` (one ``*_depth.onnx``, ``*_seg.onnx`` and
     ``*_pose.onnx`` each: `inference.fusion.network.load_nets`, the one finder of a folder's
     models), checked (`inference.runtime`); the depth model is checked against the rig once
-    its calibration is read."""
+    its calibration is read. `refine_pose`: refine the pose net's motions (`FrameNets.load`)."""
     from inference.fusion.errors import FusionUsageError
     from inference.fusion.network import load_nets
 
     try:
-        return load_nets(folder, threads=threads)
+        return load_nets(folder, threads=threads, refine_pose=refine_pose)
     except FusionUsageError as exc:
         raise LiveUsageError(str(exc)) from exc
 

@@ -8,6 +8,11 @@ one's"): ``T_prev_cur = X_{prev→cur}``, no inversion, and ``T_world_cur = T_wo
 T_prev_cur``. The net was trained on pairs a fixed number of frames apart
 (`FrameNets.pose_stride_frames`, the model's ``motion.stride_frames``); motions between frames
 closer or further apart than that are outside what it learned.
+
+Photometric refinement. With a `PoseRefiner` (`FrameNets.load` makes one from the depth
+model's camera unless ``refine_pose=False``), each motion the pose net gives is refined by
+direct alignment of the two frames through the first frame's depth (`inference.runtime.
+pose_refine`), started from the net's motion; ``net_ms["pose_refine"]`` is its time.
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ from inference.fusion.types import Prediction
 from inference.runtime.errors import ModelError
 from inference.runtime.inputs import image_batch, pair_batch
 from inference.runtime.models import OnnxNet, check_rig, load_net
+from inference.runtime.pose_refine import PoseRefiner
 
 # Depth at or beyond the ends of the model's range is a saturated sigmoid: marked invalid.
 _RANGE_MARGIN = 1e-6
@@ -42,7 +48,8 @@ class FrameNets:
     model cannot tell (at or beyond the ends of its depth range); `labels` uint8 (H, W); `probs`
     float32 (5, H, W); `T_prev_cur` float64 4×4 (mm) from the previous frame given, None for
     the first frame after construction or `reset`; `net_ms` the milliseconds of each net's
-    session run ("depth", "seg", and "pose" from the second frame on).
+    session run ("depth", "seg", and "pose" from the second frame on; "pose_refine" the
+    milliseconds of the refinement, with a `refiner`).
 
     Use::
 
@@ -51,7 +58,9 @@ class FrameNets:
         T_world_1 = T_world_0 @ second.T_prev_cur  # the camera at frame 1 from frame 0's
     """
 
-    def __init__(self, depth: OnnxNet, seg: OnnxNet, pose: OnnxNet) -> None:
+    def __init__(
+        self, depth: OnnxNet, seg: OnnxNet, pose: OnnxNet, *, refiner: PoseRefiner | None = None
+    ) -> None:
         for name, net in (("depth", depth), ("seg", seg), ("pose", pose)):
             if net.kind != name:
                 raise InferenceUsageError(f"{net.source}: a {net.kind} model given as {name}")
@@ -62,10 +71,12 @@ class FrameNets:
                 "none), and fusion needs depth in mm; export a model trained with the stereo "
                 "baseline or the supervised pose",
             )
-        self.depth, self.seg, self.pose = depth, seg, pose
+        self.depth, self.seg, self.pose, self.refiner = depth, seg, pose, refiner
         near, far = depth.info["camera"]["depth_range_mm"]
         self._valid_mm = (near * (1 + _RANGE_MARGIN), far * (1 - _RANGE_MARGIN))
-        self._previous: np.ndarray | None = None  # the previous frame's (1, 3, H, W) input
+        # the previous frame: its (1, 3, H, W) input, RGB uint8 image and depth (mm)
+        self._previous: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self.refined, self.refinements = 0, 0  # motions the refiner kept, and was given
 
     @classmethod
     def load(
@@ -78,10 +89,13 @@ class FrameNets:
         providers: Sequence[str] | None = None,
         K: np.ndarray | None = None,
         baseline_mm: float | None = None,
+        refine_pose: bool = True,
     ) -> FrameNets:
         """The three model files, checked (`inference.runtime.models`); with the rig's
         rectified `K` (3×3) and `baseline_mm`, the depth model must agree with them within
-        1 % (`check_rig`). `threads`: intra-op threads of each session (they run in turn)."""
+        1 % (`check_rig`). `threads`: intra-op threads of each session (they run in turn).
+        `refine_pose`: refine the pose net's motions photometrically (module docstring), with
+        the depth model's camera."""
         if (K is None) != (baseline_mm is None):
             raise InferenceUsageError("give both K and baseline_mm to check the rig, or neither")
         nets = [
@@ -90,7 +104,9 @@ class FrameNets:
         ]
         if K is not None and baseline_mm is not None:
             check_rig(nets[0], K, baseline_mm)
-        return cls(*nets)
+        camera = nets[0].info["camera"]
+        refiner = PoseRefiner(camera["K"], camera["baseline_mm"]) if refine_pose else None
+        return cls(*nets, refiner=refiner)
 
     @property
     def providers(self) -> dict[str, str]:
@@ -135,11 +151,11 @@ class FrameNets:
         net_ms: dict[str, float] = {}
         depth = self._timed(self.depth, depth_input, net_ms)["depth_mm"][0, 0]
         seg = self._timed(self.seg, image, net_ms)
-        T_prev_cur = self._motion(image, net_ms) if motion else None
         near, far = self._valid_mm
-        valid = (depth > near) & (depth < far)
+        depth = np.where((depth > near) & (depth < far), depth, np.float32(0))
+        T_prev_cur = self._motion((image, left, depth), net_ms) if motion else None
         return Prediction(
-            depth_mm=np.where(valid, depth, np.float32(0)),
+            depth_mm=depth,
             labels=seg["labels"][0],
             probs=seg["probs"][0],
             T_prev_cur=T_prev_cur,
@@ -147,23 +163,49 @@ class FrameNets:
         )
 
     def pair_motion(
-        self, left_a: np.ndarray, left_b: np.ndarray
+        self, left_a: np.ndarray, left_b: np.ndarray, depth_a_mm: np.ndarray | None = None
     ) -> tuple[np.ndarray, dict[str, float]]:
-        """``T_a_b`` (4×4, mm: maps points of b's camera into a's) of two frames, the pose net
-        run once on the pair, and its `net_ms`; the previous frame stays what it was."""
+        """``T_a_b`` (4×4, mm: maps points of b's camera into a's) of two frames (RGB uint8
+        (256, 256, 3)), the pose net run once on the pair, refined with frame a's depth
+        `depth_a_mm` (the `Prediction.depth_mm` of a) when given and the nets have a refiner;
+        and its `net_ms`. The previous frame stays what it was."""
         net_ms: dict[str, float] = {}
-        return self._pair_T(image_batch(left_a), image_batch(left_b), net_ms), net_ms
+        T = self._pair_T(image_batch(left_a), image_batch(left_b), net_ms)
+        if depth_a_mm is not None:
+            T = self._refined(left_a, left_b, depth_a_mm, T, net_ms)
+        return T, net_ms
 
-    def _motion(self, image: np.ndarray, net_ms: dict[str, float]) -> np.ndarray | None:
+    def _motion(
+        self, current: tuple[np.ndarray, np.ndarray, np.ndarray], net_ms: dict[str, float]
+    ) -> np.ndarray | None:
         T_prev_cur = None
         if self._previous is not None:
-            T_prev_cur = self._pair_T(self._previous, image, net_ms)
-        self._previous = image
+            image, left, depth = self._previous
+            T_prev_cur = self._pair_T(image, current[0], net_ms)
+            T_prev_cur = self._refined(left, current[1], depth, T_prev_cur, net_ms)
+        self._previous = current
         return T_prev_cur
 
     def _pair_T(self, a: np.ndarray, b: np.ndarray, net_ms: dict[str, float]) -> np.ndarray:
         """``T_a_b`` (float64) of two image batches (`image_batch`), the pose net run once."""
         return self._timed(self.pose, pair_batch(a, b), net_ms)["T"][0].astype(np.float64)
+
+    def _refined(
+        self,
+        left_a: np.ndarray,
+        left_b: np.ndarray,
+        depth_a_mm: np.ndarray,
+        T_a_b: np.ndarray,
+        net_ms: dict[str, float],
+    ) -> np.ndarray:
+        if self.refiner is None:
+            return T_a_b
+        start = time.perf_counter_ns()
+        refinement = self.refiner.refine(left_a, left_b, depth_a_mm, T_a_b)
+        net_ms["pose_refine"] = (time.perf_counter_ns() - start) / 1e6
+        self.refined += refinement.accepted
+        self.refinements += 1
+        return refinement.T_a_b
 
     @staticmethod
     def _timed(net: OnnxNet, x: np.ndarray, net_ms: dict[str, float]) -> dict[str, np.ndarray]:

@@ -154,9 +154,12 @@ def test_network_poses_are_chained_at_the_models_stride(gap_session, tmp_path, c
     nets = load_nets(SHIPPED_MODELS, threads=1, K=rectifier.K, baseline_mm=rectifier.baseline_mm)
     assert nets.pose_stride_frames > 1
     chain = StrideChain(nets.pose_stride_frames, pose_net_motion(nets))
-    poses = [T for f in frames for _, T in chain.push(f.index, f.left, f.T_world_cam)]
+    # as fuse pushes them: each frame with its depth (true here), which the key's refinement uses
+    poses = [T for f in frames for _, T in chain.push(f.index, f.left, f.T_world_cam, f.depth_mm)]
     poses += [T for _, T in chain.flush()]
     truth = np.array([f.T_world_cam_true for f in frames])
     chained = chunked_ate(np.array(poses), truth, chunk=100)["mean_rmse_mm"]
     assert error["ate_mm"] == pytest.approx(chained, rel=1e-6)
+    kept, refinements = figures["models"]["pose_refined"]  # one refinement per key after the first
+    assert refinements == chain.keys - 1 and kept >= 0.75 * refinements
     assert error["ate_mm"] < 0.6 * error["no_motion_ate_mm"]

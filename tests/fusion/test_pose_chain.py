@@ -30,7 +30,7 @@ def exact(T: np.ndarray, noise_mm: float = 0.0, seed: int = 0):
     rng = np.random.default_rng(seed)
     calls = []
 
-    def relative(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    def relative(a: np.ndarray, b: np.ndarray, depth_a: np.ndarray | None) -> np.ndarray:
         calls.append((int(a[0]), int(b[0])))
         X = np.linalg.inv(T[int(a[0])]) @ T[int(b[0])]
         X[:3, 3] += rng.normal(0, noise_mm, 3)
@@ -82,6 +82,20 @@ def test_nearest_key_frames_skipped_indices_and_the_tail():
     np.testing.assert_allclose(poses[6], key[5], atol=1e-9)
     np.testing.assert_allclose(poses[14], key[13], atol=1e-9)  # the tail: the last key
     assert chain.latest is not None and np.allclose(chain.latest, key[13])
+
+
+def test_each_motion_gets_the_depth_pushed_with_its_key():
+    T = trajectory(12)
+    seen = []
+
+    def relative(a: np.ndarray, b: np.ndarray, depth_a: np.ndarray | None) -> np.ndarray:
+        seen.append((int(a[0]), None if depth_a is None else float(depth_a[0])))
+        return np.linalg.inv(T[int(a[0])]) @ T[int(b[0])]
+
+    chain = StrideChain(3, relative)
+    for i in range(12):  # frame 6 comes without a depth
+        chain.push(i, np.array([i]), depth_mm=None if i == 6 else np.array([10.0 + i]))
+    assert seen == [(0, 10.0), (3, 13.0), (6, None)]
 
 
 def test_fewer_chained_steps_accumulate_less_error():

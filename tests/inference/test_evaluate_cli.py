@@ -39,9 +39,18 @@ def test_evaluate_writes_figures_trajectories_and_plots(checkpoints, cadaver_ses
     t_gt, T_gt = read_tum(out / session.name / "truth.tum")
     np.testing.assert_array_equal(t_est, t_gt)
     assert ate(T_est, T_gt)["rmse_mm"] == pytest.approx(pose["ate"]["rmse_mm"], abs=1e-6)
+    # assuming no motion errs by the true motion between the poses
+    steps = np.linalg.norm((np.linalg.inv(T_gt[:-1]) @ T_gt[1:])[:, :3, 3], axis=1)
+    still = np.sqrt(np.mean(steps**2))
+    assert pose["rpe_no_motion"]["rmse_mm"] == pytest.approx(still, rel=1e-6)
+    # the refined motions, chained and scored alike, are what refined.tum says
+    refined = s["pose_refined"]
+    assert refined["pairs"] == pose["poses"] - 1 and 0 <= refined["kept"] <= refined["pairs"]
+    _, T_refined = read_tum(out / session.name / "refined.tum")
+    assert ate(T_refined, T_gt)["rmse_mm"] == pytest.approx(refined["ate"]["rmse_mm"], abs=1e-6)
     # the tracker, scored the same way, is within its simulated noise of the truth
     assert pose["tracker_ate"]["rmse_mm"] < 1.0
-    for png in ("depth.png", "confusion.png", "trajectory.png"):
+    for png in ("depth.png", "confusion.png", "trajectory.png", "trajectory_refined.png"):
         assert (out / session.name / png).stat().st_size > 1000
     assert {"photometric", "trans_err_true_mm"} <= set(s["losses"])
     # the labels averaged over each image and its mirror image: the same pixels, other labels

@@ -30,8 +30,10 @@ def test_trained_checkpoints_export_and_run_as_torch_runs_them(exported, printed
     assert sorted(p.name for p in out.iterdir()) == ["m_depth.onnx", "m_pose.onnx", "m_seg.onnx"]
     session = Session(printed_sessions[0])
     rectifier = RemapRectifier(session.calibration())
+    # the net's motion as torch gives it, so without the runtime's photometric refinement
     nets = FrameNets.load(out / "m_depth.onnx", out / "m_seg.onnx", out / "m_pose.onnx",
-                          threads=1, K=rectifier.K, baseline_mm=rectifier.baseline_mm)  # fmt: skip
+                          threads=1, K=rectifier.K, baseline_mm=rectifier.baseline_mm,
+                          refine_pose=False)  # fmt: skip
     sample = StereoPairDataset([session], stride=nets.pose_stride_frames)[0]
     rgb_t = np.ascontiguousarray(sample.left_t[..., ::-1])
     rgb_t1 = np.ascontiguousarray(sample.left_t1[..., ::-1])

@@ -71,7 +71,7 @@ def test_each_model_is_small_and_comes_from_the_run_its_card_names(held_out):
 def test_held_out_figures_match_the_cards(held_out):
     nets, pairs = held_out
     depth, seg = DepthAccumulator(), SegAccumulator(5, exclude=(0,))
-    translation_errors = []
+    translation_errors, rotation_errors, net_rotation_errors = [], [], []
     for k in range(len(pairs)):
         sample = pairs[k]
         nets.reset()
@@ -79,11 +79,15 @@ def test_held_out_figures_match_the_cards(held_out):
             np.ascontiguousarray(eye[..., ::-1]) for eye in (sample.left_t, sample.right_t)
         )
         first = nets(left_t, right_t)  # a mono depth model does not read the right eye
-        second = nets(np.ascontiguousarray(sample.left_t1[..., ::-1]))
+        left_t1 = np.ascontiguousarray(sample.left_t1[..., ::-1])
+        second = nets(left_t1)
         depth.update(first.depth_mm, sample.depth_mm)
         seg.update(first.labels, sample.labels)
         error = second.T_prev_cur[:3, 3] - sample.T_t_t1_gt[:3, 3]
         translation_errors.append(float(np.linalg.norm(error)))
+        rotation_errors.append(rotation_deg(second.T_prev_cur, sample.T_t_t1_gt))
+        net_alone, _ = nets.pair_motion(left_t, left_t1)  # no depth given: not refined
+        net_rotation_errors.append(rotation_deg(net_alone, sample.T_t_t1_gt))
     depth_card, seg_card = card("depth")["evaluation"], card("seg")["evaluation"]
     pose_card = card("pose")["evaluation"]
     assert len(pairs) >= 8
@@ -92,6 +96,19 @@ def test_held_out_figures_match_the_cards(held_out):
     assert seg.result()["pixel_accuracy"] >= seg_card["pixel_accuracy"] - ACCURACY_MARGIN
     rmse = float(np.sqrt(np.mean(np.square(translation_errors))))
     assert rmse <= pose_card["rpe_rmse_mm"] + TRANSLATION_MARGIN_MM
+    # the motions come refined through the first frame's depth (`FrameNets.load`'s default);
+    # on held-out knees that halves the net's rotation error (the pose card)
+    assert nets.refinements == len(pairs) and nets.refined >= 0.75 * len(pairs)
+    assert rms(rotation_errors) < 0.8 * rms(net_rotation_errors)
+
+
+def rotation_deg(T: np.ndarray, T_true: np.ndarray) -> float:
+    R = T_true[:3, :3].T @ T[:3, :3]
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
+
+
+def rms(values: list[float]) -> float:
+    return float(np.sqrt(np.mean(np.square(values))))
 
 
 def test_shipped_metadata_names_no_machine_paths():

@@ -41,9 +41,9 @@ class SlowNets:
         time.sleep(self.delay_s)
         return self.nets(left, right, motion=motion)
 
-    def pair_motion(self, left_a, left_b):
+    def pair_motion(self, left_a, left_b, depth_a_mm=None):
         time.sleep(self.delay_s)
-        return self.nets.pair_motion(left_a, left_b)
+        return self.nets.pair_motion(left_a, left_b, depth_a_mm)
 
     def __getattr__(self, name):
         return getattr(self.nets, name)
