@@ -16,8 +16,9 @@ alternates), `--repeats` times after a warm-up:
 - ``parity``: the export's parity figures.
 
 ``realtime_total_ms``: the median wall time of one `FrameNets` call (depth + seg + pose, the
-spectral front end inside seg, the pose refinement, conversions included) over a sequence of
-frames, with the median ``realtime_net_ms`` of each net's session run and of the photometric
+spectral front end inside seg, the refinements, conversions included) over a sequence of
+frames, with the median ``realtime_net_ms`` of each net's session run, of the stereo refinement
+of the depth (``depth_refine``, `inference.runtime.depth_refine`) and of the photometric
 refinement of the motion (``pose_refine``, `inference.runtime.pose_refine`). The call runs the
 pose net and its refinement on every frame; the pipelines run them once a pose stride (3
 frames), so the call's time is an upper bound. Fresh realtime nets also time the stereo
@@ -25,8 +26,9 @@ depth net (``depth_stereo``, both eyes in) and the call with it in place of the 
 (``realtime_stereo_total_ms``, ``realtime_stereo_net_ms``). The realtime seg net is also
 timed flip-averaged (``seg_flip``: the image and its mirror image in one batch of 2, as
 ``export --seg-flip-average`` writes it), alone and in the call in place of the plain one
-(``realtime_flip_total_ms``, ``realtime_flip_net_ms``). ``load_avg``: the 1-minute load average
-before and after (read the times with it on a shared machine).
+(``realtime_flip_total_ms``, ``realtime_flip_net_ms``), and over four flips (``seg_flip4``:
+with ``--seg-flip-vertical`` too, a batch of 4; ``realtime_flip4_...``). ``load_avg``: the
+1-minute load average before and after (read the times with it on a shared machine).
 
 torch runs with ``OMP_WAIT_POLICY=PASSIVE`` (unless set otherwise), the counterpart of the
 sessions' no-spinning: with OpenMP's default active wait, 2 torch threads took ~660 ms instead
@@ -69,6 +71,7 @@ from inference.export.onnx_export import (  # noqa: E402
 from inference.nets.profiles import build_depth_net, build_pose_net  # noqa: E402
 from inference.nets.segnet import SegNet  # noqa: E402
 from inference.runtime.contract import model_eyes  # noqa: E402
+from inference.runtime.depth_refine import StereoRefiner  # noqa: E402
 from inference.runtime.frame_nets import FrameNets  # noqa: E402
 from inference.runtime.models import load_net  # noqa: E402
 from inference.runtime.pose_refine import PoseRefiner  # noqa: E402
@@ -151,12 +154,19 @@ def bench_net(
 def bench_frame_nets(paths: dict[str, Path], threads: int, frames: int) -> dict:
     nets = [load_net(paths[k], k, threads=threads) for k in ("depth", "seg", "pose")]
     camera = nets[0].info["camera"]
-    frame_nets = FrameNets(*nets, refiner=PoseRefiner(camera["K"], camera["baseline_mm"]))
+    frame_nets = FrameNets(
+        *nets,
+        refiner=PoseRefiner(camera["K"], camera["baseline_mm"]),
+        depth_refiner=StereoRefiner(camera["K"][0][0], camera["baseline_mm"]),
+    )
     base = parity.synthetic_frames(4, seed=1).frames_t
-    totals, per_net = [], {"depth": [], "seg": [], "pose": [], "pose_refine": []}
+    totals = []
+    per_net: dict[str, list[float]] = {
+        k: [] for k in ("depth", "depth_refine", "seg", "pose", "pose_refine")
+    }
     for i in range(frames + 2):
         left = np.roll(base[i % 4], shift=(i, 2 * i), axis=(0, 1))
-        right = np.roll(left, shift=-8, axis=1)  # a mono depth net does not read it
+        right = np.roll(left, shift=-8, axis=1)  # the stereo refinement reads it
         start = time.perf_counter()
         prediction = frame_nets(left, right)
         wall = (time.perf_counter() - start) * 1e3
@@ -205,9 +215,12 @@ def main() -> None:
         exports = nets_of_checkpoint(args.depth_pose) + nets_of_checkpoint(args.seg)
         profiles = {exports[0].metadata["profile"]: exports}
         (seg_flip,) = nets_of_checkpoint(args.seg, seg_flip_average=True)
+        (seg_flip4,) = nets_of_checkpoint(args.seg, seg_flip_average=True, seg_flip_vertical=True)
     else:
         profiles = {p: fresh_nets(p) for p in args.profiles.split(",")}
         seg_flip = seg_export(SegNet("realtime"), "realtime", FRESH, flip_average=True)
+        seg_flip4 = seg_export(SegNet("realtime"), "realtime", FRESH, flip_average=True,
+                               flip_vertical=True)  # fmt: skip
     with tempfile.TemporaryDirectory() as folder:
         for profile, exports in profiles.items():
             paths = {e.kind: Path(folder) / f"{profile}_{e.kind}.onnx" for e in exports}
@@ -218,7 +231,7 @@ def main() -> None:
             }
             if profile == "realtime":
                 result.update(bench_frame_nets(paths, args.threads, args.frames))
-                variants = [("seg_flip", "flip", seg_flip)]
+                variants = [("seg_flip", "flip", seg_flip), ("seg_flip4", "flip4", seg_flip4)]
                 if not args.seg:
                     variants.append(("depth_stereo", "stereo", fresh_stereo_depth()))
                 for name, variant, export in variants:

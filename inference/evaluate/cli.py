@@ -32,6 +32,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="score the seg net's labels averaged over each image and its mirror image (as "
         "export --seg-flip-average runs it)",
     )
+    p.add_argument(
+        "--seg-flip-vertical",
+        action="store_true",
+        help="with --seg-flip-average: over the upside-down images too (as export "
+        "--seg-flip-vertical runs it)",
+    )
     p.add_argument("--chunk", type=number(int, least=2), default=100,
                    help="frames per ATE chunk, >= 2 (100)")  # fmt: skip
     p.add_argument("--out", type=Path, required=True, help="new folder for the figures")
@@ -57,6 +63,7 @@ def _evaluate(args: argparse.Namespace) -> int:
             seg_ckpt=args.seg,
             chunk=args.chunk,
             seg_flip_average=args.seg_flip_average,
+            seg_flip_vertical=args.seg_flip_vertical,
         )
     except (InferenceError, CaptureError) as exc:
         print(f"arthromap evaluate: {exc}", file=sys.stderr)
@@ -66,6 +73,7 @@ def _evaluate(args: argparse.Namespace) -> int:
         if "depth" in s:
             summary["abs_rel"] = round(s["depth"]["abs_rel"], 4)
             summary["rmse_mm"] = round(s["depth"]["rmse_mm"], 3)
+            summary["abs_rel_refined"] = round(s["depth_refined"]["abs_rel"], 4)
             summary["ate_mm"] = round(s["pose"]["ate"]["rmse_mm"], 3)
             summary["ate_chunk_mm"] = round(s["pose"]["ate_per_chunk"]["mean_rmse_mm"], 3)
             for name, key in (("net", "pose"), ("refined", "pose_refined")):

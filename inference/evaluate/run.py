@@ -3,19 +3,20 @@ their ground truth (true depth, labels and camera poses, never the noisy tracker
 
 Per session, with a depth+pose checkpoint: depth metrics on every frame with true depth, posed
 by the tracker or not (`frames.TruthFrames`; metric, no median scaling:
-`metrics.DepthAccumulator`); the pose net's relative motions over pairs `stride` frames
-apart (the training stride) chained into a trajectory of the rectified left camera, scored by
-ATE after SE(3) alignment over the whole sequence and per chunk of `chunk` frames, and RPE,
-beside the RPE of assuming no motion (``rpe_no_motion``); the same motions refined
-photometrically through the depth net's depth of each pair's first frame
-(`inference.runtime.pose_refine`, as the runtime refines them), scored alike
-(``pose_refined``, with how many refinements were kept); the tracker's own poses scored the
-same way for scale; the self-supervised losses on the test pairs
-(photometric, translation, angle, as during training). With a segmentation checkpoint:
-per-class IoU, mIoU and the confusion matrix over every frame with true labels (of the
-probabilities averaged over each image and its mirror image with `seg_flip_average`). Writes
-``figures.json``, TUM files of the estimated, tracked and true trajectories (evo reads them)
-and PNGs. A session that a checkpoint was trained or validated on (same checksum,
+`metrics.DepthAccumulator`), of the net's depth and of it refined by stereo as the runtime
+refines it (``depth_refined``, `inference.runtime.depth_refine`); the pose net's relative
+motions over pairs `stride` frames apart (the training stride) chained into a trajectory of the
+rectified left camera, scored by ATE after SE(3) alignment over the whole sequence and per chunk
+of `chunk` frames, and RPE, beside the RPE of assuming no motion (``rpe_no_motion``); the same
+motions refined photometrically through the depth net's depth of each pair's first frame
+(`inference.runtime.pose_refine`, as the runtime refines them), scored alike (``pose_refined``,
+with how many refinements were kept); the tracker's own poses scored the same way for scale; the
+self-supervised losses on the test pairs (photometric, translation, angle, as during training).
+With a segmentation checkpoint: per-class IoU, mIoU and the confusion matrix over every frame
+with true labels (of the probabilities averaged over each image and its mirror image with
+`seg_flip_average`, and their upside-down images with `seg_flip_vertical`). Writes
+``figures.json``, TUM files of the estimated, tracked and true trajectories (evo reads them) and
+PNGs. A session that a checkpoint was trained or validated on (same checksum,
 `inference.evaluate.held_out`) is scored all the same, under a loud warning, and marked so in
 the figures.
 """
@@ -63,13 +64,16 @@ def open_for_evaluation(session_path: Path) -> tuple[Any, TruthFrames]:
 def evaluate_session(
     session: Any, frames: TruthFrames, out: Path, *, depth_pose: tuple | None,
     seg: tuple | None, chunk: int, seg_flip_average: bool = False,
+    seg_flip_vertical: bool = False,
 ) -> dict[str, Any]:  # fmt: skip
     """Figures of one session and its `frames` (`open_for_evaluation`, see module); files go to
     ``out/<session name>/``. `seg_flip_average`: the labels of the probabilities averaged
-    over each image and its mirror image, as a model exported with it gives them."""
+    over each image and its mirror image, as a model exported with it gives them;
+    `seg_flip_vertical`: over their upside-down images too."""
     from inference.evaluate import plots
     from inference.evaluate.metrics import DepthAccumulator, SegAccumulator
     from inference.nets.segnet import class_probabilities
+    from inference.runtime.depth_refine import StereoRefiner
     from inference.train.data import to_tensor
 
     folder = out / session.name
@@ -78,7 +82,9 @@ def evaluate_session(
     examples: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
     if depth_pose is not None:
         state, depth_net, pose_net = depth_pose
-        acc = DepthAccumulator()
+        rect = state["rectified"]
+        stereo = StereoRefiner(float(rect["K"][0][0]), float(rect["baseline_mm"]))
+        acc, acc_refined = DepthAccumulator(), DepthAccumulator()
         with torch.no_grad():
             for k, batch in enumerate(_batches(len(frames))):
                 samples = [frames[i] for i in batch]
@@ -90,9 +96,11 @@ def evaluate_session(
                 for s, d in zip(samples, depth, strict=True):
                     if s.depth_mm is not None:
                         acc.update(d, s.depth_mm)
+                        refined = stereo.refine(s.left_rgb, s.right_rgb, d).depth_mm
+                        acc_refined.update(refined, s.depth_mm)
                 if k % 5 == 0 and len(examples) < 3 and samples[0].depth_mm is not None:
                     examples.append((samples[0].left_rgb, depth[0], samples[0].depth_mm))
-        figures["depth"] = acc.result()
+        figures["depth"], figures["depth_refined"] = acc.result(), acc_refined.result()
         if examples:
             plots.plot_depth_examples(*map(list, zip(*examples, strict=True)), folder / "depth.png")
         figures["pose"], figures["pose_refined"] = _pose_figures(
@@ -106,7 +114,8 @@ def evaluate_session(
             for batch in _batches(len(frames)):
                 samples = [frames[i] for i in batch]
                 rgb = torch.stack([to_tensor(s.left_rgb) for s in samples])
-                probs = class_probabilities(seg_net, rgb, flip_average=seg_flip_average)
+                probs = class_probabilities(seg_net, rgb, flip_average=seg_flip_average,
+                                            flip_vertical=seg_flip_vertical)  # fmt: skip
                 labels = probs.argmax(1).numpy().astype(np.uint8)
                 for s, p in zip(samples, labels, strict=True):
                     if s.labels is not None:
@@ -240,6 +249,7 @@ def evaluate(
     seg_ckpt: Path | None,
     chunk: int = 100,
     seg_flip_average: bool = False,
+    seg_flip_vertical: bool = False,
     log: TextIO | None = None,
 ) -> dict[str, Any]:
     """Score the checkpoints on every session; writes ``out/figures.json`` and per-session
@@ -258,6 +268,8 @@ def evaluate(
         raise InferenceUsageError(f"--chunk must be >= 2 frames, got {chunk}")
     if seg_flip_average and seg_ckpt is None:
         raise InferenceUsageError("--seg-flip-average needs --seg CHECKPOINT")
+    if seg_flip_vertical and not seg_flip_average:
+        raise InferenceUsageError("--seg-flip-vertical needs --seg-flip-average")
     check_new_run(out)
     depth_pose = None if depth_pose_ckpt is None else load_depth_pose(depth_pose_ckpt)
     seg = None if seg_ckpt is None else load_seg(seg_ckpt)
@@ -271,6 +283,7 @@ def evaluate(
         "depth_pose_checkpoint": None if depth_pose_ckpt is None else str(depth_pose_ckpt),
         "seg_checkpoint": None if seg_ckpt is None else str(seg_ckpt),
         "seg_flip_average": seg_flip_average,
+        "seg_flip_vertical": seg_flip_vertical,
         "scored_on_seen_data": bool(seen),
         "sessions": [],
     }
@@ -278,7 +291,7 @@ def evaluate(
         print(f"evaluating {session.path} ...", file=log, flush=True)
         figures = evaluate_session(
             session, frames, out, depth_pose=depth_pose, seg=seg, chunk=chunk,
-            seg_flip_average=seg_flip_average,
+            seg_flip_average=seg_flip_average, seg_flip_vertical=seg_flip_vertical,
         )  # fmt: skip
         figures["seen_by"] = [s.as_dict() for s in seen if s.path == session.path]
         result["sessions"].append(figures)

@@ -42,6 +42,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="a seg net's probabilities averaged over the image and its mirror image (a second "
         "pass, in the same batch)",
     )
+    p.add_argument(
+        "--seg-flip-vertical",
+        action="store_true",
+        help="with --seg-flip-average: also over the upside-down image and its mirror image "
+        "(four passes, in one batch)",
+    )
     p.add_argument("--force", action="store_true", help="replace existing model files")
     p.set_defaults(handler=_export)
 
@@ -62,6 +68,7 @@ def _export(args: argparse.Namespace) -> int:
             force=args.force,
             parity_session=args.parity_session,
             seg_flip_average=args.seg_flip_average,
+            seg_flip_vertical=args.seg_flip_vertical,
         )
     except InferenceError as exc:
         print(f"error: {' '.join(str(exc).split())}", file=sys.stderr)  # one line

@@ -47,18 +47,23 @@ class PoseGraph(nn.Module):
 class SegGraph(nn.Module):
     """``image`` (N, 3, H, W) RGB in [0, 1] → ``probs`` (N, C, H, W) softmax and ``labels``
     (N, H, W) uint8, the most probable class; with `flip_average`, the probabilities averaged
-    over the image and its mirror image (`inference.nets.segnet.class_probabilities`).
+    over the image and its mirror image, with `flip_vertical` too over their upside-down images
+    (`inference.nets.segnet.class_probabilities`).
 
     The softmax is written out (max, exp, sum, divide): onnxruntime's ``Softmax`` over the
     channel axis of an NCHW tensor transposes around a last-axis kernel and took 25 ms for
     (1, 5, 256, 256) here (2 threads), the written-out form 2 ms, equal to 2.4e-7.
     """
 
-    def __init__(self, net: nn.Module, *, flip_average: bool = False) -> None:
+    def __init__(
+        self, net: nn.Module, *, flip_average: bool = False, flip_vertical: bool = False
+    ) -> None:
         super().__init__()
-        self.net, self.flip_average = net, flip_average
+        self.net, self.flip_average, self.flip_vertical = net, flip_average, flip_vertical
         self.eval()
 
     def forward(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        probs = class_probabilities(self.net, image, flip_average=self.flip_average)
+        probs = class_probabilities(
+            self.net, image, flip_average=self.flip_average, flip_vertical=self.flip_vertical
+        )
         return probs, probs.argmax(dim=1).to(torch.uint8)

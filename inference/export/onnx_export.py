@@ -89,11 +89,16 @@ def output_paths(out: Path, kinds: Sequence[str]) -> dict[str, Path]:
 
 
 def nets_of_checkpoint(
-    path: Path, net: str | None = None, *, seg_flip_average: bool = False
+    path: Path,
+    net: str | None = None,
+    *,
+    seg_flip_average: bool = False,
+    seg_flip_vertical: bool = False,
 ) -> list[NetExport]:
     """The nets of the checkpoint at `path` (all, or only `net`), with their metadata;
-    `seg_flip_average`: a seg net's graph averages over the image and its mirror image
-    (`seg_export`), refused for a depth-pose checkpoint."""
+    `seg_flip_average`: a seg net's graph averages over the image and its mirror image,
+    `seg_flip_vertical` over their upside-down images too (`seg_export`); both refused for a
+    depth-pose checkpoint."""
     from inference.train.checkpoint import load_checkpoint, load_depth_pose, load_seg
 
     kind = load_checkpoint(path)["kind"]
@@ -106,13 +111,18 @@ def nets_of_checkpoint(
         raise InferenceUsageError(
             f"{path}: a {kind} checkpoint has no {net} net (it holds: {', '.join(kinds)})"
         )
-    if seg_flip_average and kind != "seg":
-        raise InferenceUsageError(f"{path}: --seg-flip-average is for a seg checkpoint, not a "
+    if (seg_flip_average or seg_flip_vertical) and kind != "seg":
+        option = "--seg-flip-average" if seg_flip_average else "--seg-flip-vertical"
+        raise InferenceUsageError(f"{path}: {option} is for a seg checkpoint, not a "
                                   f"{kind} one")  # fmt: skip
+    if seg_flip_vertical and not seg_flip_average:
+        raise InferenceUsageError("--seg-flip-vertical averages the mirror images too: give "
+                                  "--seg-flip-average with it")  # fmt: skip
     if kind == "seg":
         state, seg_net = load_seg(path)
         training = training_metadata(path, state)
-        exports = [seg_export(seg_net, state["profile"], training, flip_average=seg_flip_average)]
+        exports = [seg_export(seg_net, state["profile"], training, flip_average=seg_flip_average,
+                              flip_vertical=seg_flip_vertical)]  # fmt: skip
     else:
         state, depth_net, pose_net = load_depth_pose(path)
         training = training_metadata(path, state)
@@ -165,15 +175,22 @@ def pose_export(
 
 
 def seg_export(
-    net: nn.Module, profile: str, training: Mapping[str, Any], *, flip_average: bool = False
+    net: nn.Module,
+    profile: str,
+    training: Mapping[str, Any],
+    *,
+    flip_average: bool = False,
+    flip_vertical: bool = False,
 ) -> NetExport:
     """The segmentation net `net` (RGB → logits) of `profile`, with the class names and
     colours; `flip_average`: its probabilities averaged over the image and its mirror image
-    (a second pass, in one batch; metadata ``flip_average``)."""
+    (a second pass, in one batch; metadata ``flip_average``), `flip_vertical`: over their
+    upside-down images too (four passes; metadata ``flip_vertical``)."""
     from hw.classes import class_records
 
-    metadata = _metadata(profile, training, classes=class_records(), flip_average=flip_average)
-    return NetExport("seg", SegGraph(net, flip_average=flip_average), metadata)
+    flips = {"flip_average": flip_average, "flip_vertical": flip_vertical}
+    metadata = _metadata(profile, training, classes=class_records(), **flips)
+    return NetExport("seg", SegGraph(net, **flips), metadata)
 
 
 def training_metadata(path: Path, state: Mapping[str, Any]) -> dict[str, Any]:
@@ -236,13 +253,15 @@ def export_checkpoint(
     force: bool = False,
     parity_session: Path | None = None,
     seg_flip_average: bool = False,
+    seg_flip_vertical: bool = False,
 ) -> list[Written]:
     """`export_nets` of the checkpoint's nets (all, or `net`) to `output_paths`; parity on
     `parity_session`'s frames (pairs at the run's stride) when given, else on synthetic ones;
-    `seg_flip_average`: see `nets_of_checkpoint`."""
+    `seg_flip_average`, `seg_flip_vertical`: see `nets_of_checkpoint`."""
     if opset < MIN_OPSET:
         raise InferenceUsageError(f"--opset must be >= {MIN_OPSET}, got {opset}")
-    exports = nets_of_checkpoint(checkpoint, net, seg_flip_average=seg_flip_average)
+    exports = nets_of_checkpoint(checkpoint, net, seg_flip_average=seg_flip_average,
+                                 seg_flip_vertical=seg_flip_vertical)  # fmt: skip
     paths = output_paths(out, [e.kind for e in exports])
     if any(p.resolve() == checkpoint.resolve() for p in paths.values()):
         raise InferenceUsageError(f"--out {out}: would replace the checkpoint {checkpoint}")

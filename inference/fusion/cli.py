@@ -38,6 +38,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     fuse.add_argument("--no-pose-refine", action="store_true",
                       help="--pose network/hybrid: the pose net's motions as they come, without "
                       "the photometric refinement through the depth")  # fmt: skip
+    fuse.add_argument("--no-depth-refine", action="store_true",
+                      help="--depth network: the depth net's depth as it comes, without the "
+                      "stereo refinement around it")  # fmt: skip
     fuse.add_argument("--bridge-frames", type=number(int, least=0), default=25, metavar="N",
                       help="--pose hybrid: the longest tracking gap bridged by the pose net, "
                       "frames; default 25 (1 s)")  # fmt: skip
@@ -87,6 +90,7 @@ def run_fuse(args: argparse.Namespace) -> int:
                             models=None if args.models is None else str(args.models),
                             bridge_frames=args.bridge_frames,
                             refine_pose=not args.no_pose_refine,
+                            refine_depth=not args.no_depth_refine,
                             volume=VolumeConfig(voxel_mm=args.voxel_mm, threads=threads),
                             policy=ChunkPolicy(max_frames=args.chunk), colour=args.colour,
                             evaluate=not args.no_eval, threads=threads)  # fmt: skip

@@ -36,13 +36,14 @@ def model_files(folder: str | Path) -> list[Path]:
 
 
 def load_nets(folder: str | Path, *, threads: int, K: np.ndarray | None = None,
-              baseline_mm: float | None = None, refine_pose: bool = True) -> Any:  # fmt: skip
+              baseline_mm: float | None = None, refine_pose: bool = True,
+              refine_depth: bool = True) -> Any:  # fmt: skip
     """The `FrameNets` of `folder` (`model_files`); with the rig's rectified `K` (3×3, px) and
     `baseline_mm` (both or neither), the depth model is checked against them. `threads`:
-    onnxruntime intra-op threads; `refine_pose`: the pose net's motions refined
-    photometrically (`FrameNets.load`). The runtime's errors (bad model, another camera) pass
-    through: they name the file."""
+    onnxruntime intra-op threads; `refine_pose`, `refine_depth`: the pose net's motions refined
+    photometrically, the depth by stereo (`FrameNets.load`). The runtime's errors (bad model,
+    another camera) pass through: they name the file."""
     from inference.runtime.frame_nets import FrameNets
 
     return FrameNets.load(*model_files(folder), threads=threads, K=K, baseline_mm=baseline_mm,
-                          refine_pose=refine_pose)  # fmt: skip
+                          refine_pose=refine_pose, refine_depth=refine_depth)  # fmt: skip

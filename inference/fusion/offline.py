@@ -87,20 +87,21 @@ Progress = Callable[[int], None]
 class FuseConfig:
     """One run: the `pose` and `depth` sources (names in `POSE_SOURCES`, `DEPTH_SOURCES`), the
     `models` folder of the networks (None: the shipped `models/`) and `bridge_frames` (the
-    longest tracking gap ``hybrid`` bridges), `refine_pose` (the pose net's motions refined
-    photometrically, `inference.runtime.pose_refine`), the volume and the chunking, the PLY and
-    picture `colour` ("class" or "image"), whether to `evaluate` simulated sessions, Open3D,
-    OpenCV and onnxruntime `threads` per session, `view_px` (the size of each rendered view),
-    `stereo_every` (the stereo agreement compares every n-th frame) and `queue_frames` (the
-    frames posed ahead of the fusion). The volume keeps the image colour only for maps shown
-    in it (``colour="image"``; `volume.image_colour` is set so): class-coloured maps are the
-    same without it, and cheaper (`inference.fusion.volume`)."""
+    longest tracking gap ``hybrid`` bridges), `refine_pose` and `refine_depth` (the pose net's
+    motions refined photometrically, the depth by stereo: `inference.runtime`), the volume and
+    the chunking, the PLY and picture `colour` ("class" or "image"), whether to `evaluate`
+    simulated sessions, Open3D, OpenCV and onnxruntime `threads` per session, `view_px` (the
+    size of each rendered view), `stereo_every` (the stereo agreement compares every n-th
+    frame) and `queue_frames` (the frames posed ahead of the fusion). The volume keeps the
+    image colour only for maps shown in it (``colour="image"``; `volume.image_colour` is set
+    so): class-coloured maps are the same without it, and cheaper (`inference.fusion.volume`)."""
 
     pose: str = "tracker"
     depth: str = "network"
     models: str | None = None
     bridge_frames: int = DEFAULT_BRIDGE_FRAMES
     refine_pose: bool = True
+    refine_depth: bool = True
     volume: VolumeConfig = field(default_factory=VolumeConfig)
     policy: ChunkPolicy = field(default_factory=ChunkPolicy)
     colour: str = "class"
@@ -290,7 +291,8 @@ def _nets(config: FuseConfig, rectifier: Any) -> Any:
 
     folder = SHIPPED_MODELS if config.models is None else Path(config.models)
     return load_nets(folder, threads=config.threads, K=rectifier.K,
-                     baseline_mm=rectifier.baseline_mm, refine_pose=config.refine_pose)  # fmt: skip
+                     baseline_mm=rectifier.baseline_mm, refine_pose=config.refine_pose,
+                     refine_depth=config.refine_depth)  # fmt: skip
 
 
 _END = object()

@@ -82,9 +82,9 @@ class TrueDepth:
 
 class NetworkDepth:
     """``--depth network``: the rectified left frame (and the right one, for a stereo depth
-    model) through the depth and segmentation nets (`FrameNets`), with the class probabilities
-    (the chunks then sum log-probabilities). The pose net is not run here: the pose sources
-    chain it."""
+    model or the stereo refinement of a mono one's depth) through the depth and segmentation
+    nets (`FrameNets`), with the class probabilities (the chunks then sum log-probabilities).
+    The pose net is not run here: the pose sources chain it."""
 
     needs_truth, needs_nets = False, True
 
@@ -92,7 +92,7 @@ class NetworkDepth:
         if context.nets is None:
             raise FusionUsageError("--depth network needs the models (Context.nets is None)")
         self.nets = context.nets
-        self.needs_right = context.nets.depth_eyes == 2
+        self.needs_right = context.nets.depth_eyes == 2 or context.nets.depth_refiner is not None
 
     def predict(self, frame: RectifiedFrame) -> Prediction:
         return self.nets(frame.left, frame.right, motion=False)

@@ -49,6 +49,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     live.add_argument("--no-pose-refine", action="store_true",
                       help="--pose network/hybrid: the pose net's motions as they come, without "
                       "the photometric refinement through the depth")  # fmt: skip
+    live.add_argument("--no-depth-refine", action="store_true",
+                      help="--depth network: the depth net's depth as it comes, without the "
+                      "stereo refinement around it")  # fmt: skip
     live.add_argument(
         "--calib",
         type=Path,
@@ -156,6 +159,7 @@ def run_live_command(args: argparse.Namespace) -> int:
                             seconds=None if args.sim else args.seconds,
                             policy=ChunkPolicy(max_frames=args.chunk),
                             refine_pose=not args.no_pose_refine,
+                            refine_depth=not args.no_depth_refine,
                             fusion_queue=REPLAY_FUSION_QUEUE if args.replay else 1)  # fmt: skip
         with live_outputs(args.igtl, args.viewer, force=args.force) as outputs:
             figures = run_live(args.out, config, sim=sim, seconds=args.seconds or 10.0,

@@ -88,9 +88,9 @@ class LiveConfig:
     nothing (5 s: a camera's first frame can come a second or two after its stream starts, a
     busy host's later); `first_sample_timeout_s` for the tracker's first sample;
     `fusion_queue` frames between inference and fusion; Open3D and OpenCV `threads`, and
-    onnxruntime's `onnx_threads`; `refine_pose`: the pose net's motions refined
-    photometrically (`inference.runtime.pose_refine`); `status_every_s` between status lines;
-    `partial_every_s` between partial maps for the outputs that want them."""
+    onnxruntime's `onnx_threads`; `refine_pose`, `refine_depth`: the pose net's motions refined
+    photometrically, the depth by stereo (`inference.runtime`); `status_every_s` between status
+    lines; `partial_every_s` between partial maps for the outputs that want them."""
 
     pose: str = "tracker"
     depth: str = "network"
@@ -103,6 +103,7 @@ class LiveConfig:
     threads: int = 2
     onnx_threads: int = 2
     refine_pose: bool = True
+    refine_depth: bool = True
     status_every_s: float = 1.0
     partial_every_s: float = 10.0
 

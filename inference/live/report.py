@@ -52,8 +52,8 @@ FIGURES_JSON = "figures.json"
 REPORT_MD = "report.md"
 TRAJECTORY_PNG = "trajectory.png"
 REPORT_FILES = (FIGURES_JSON, REPORT_MD, TRAJECTORY_PNG)
-STAGES = ("sync_wait", "slot_wait", "rectify", "depth", "seg", "pose", "fusion", "partial_map",
-          "latency")  # fmt: skip
+STAGES = ("sync_wait", "slot_wait", "rectify", "depth", "depth_refine", "seg", "pose", "fusion",
+          "partial_map", "latency")  # fmt: skip
 
 
 def finish_chunks(result: LiveResult, out: Path, truth: Any, K: np.ndarray, volume: Any,
@@ -227,7 +227,9 @@ def _markdown(figures: dict[str, Any], config: LiveConfig) -> str:
             lines.append(f"| {name} | {t['n']} | {t['mean']:.1f} | {t['p50']:.1f} | "
                          f"{t['p95']:.1f} | {t['max']:.1f} |")  # fmt: skip
     t = figures["timing_ms"]
-    inference_ms = sum(t[name]["mean"] for name in ("rectify", "depth", "seg", "pose"))
+    inference_ms = sum(
+        t[name]["mean"] for name in ("rectify", "depth", "depth_refine", "seg", "pose")
+    )
     fusion_ms = t["fusion"]["mean"]
     if t["fusion"]["n"]:
         bound_fps = 1000 / max(inference_ms, fusion_ms, 1e-3)
@@ -244,7 +246,9 @@ def _markdown(figures: dict[str, Any], config: LiveConfig) -> str:
                   f"{d['error_last_mm']:.2f} | {d['drift_mm']:+.2f} | "
                   f"{d['drift_mm_per_100_frames']:+.2f} |" for d in figures["drift"]]  # fmt: skip
     lines += ["", "`sync_wait`: frame receipt to its pose being ready; `slot_wait`: pose ready "
-              "to the networks taking the frame (the skip point keeps the newest); `latency`: "
+              "to the networks taking the frame (the skip point keeps the newest); `depth_refine`: "
+              "the stereo refinement of the depth; `pose`: the pose net chained at its stride, "
+              "with its photometric refinement; `latency`: "
               "frame receipt to fused. Files: the chunk maps (`chunk_NNN_mesh.ply`, "
               "`_points.ply`, `.png`), `trajectory.png`, `figures.json`.", ""]  # fmt: skip
     return "\n".join(lines)

@@ -68,7 +68,9 @@ def run_live(out: str | Path, config: LiveConfig, *, sim: Any = None, seconds: f
         devices = replay_devices(replay, speed)  # checked before the models load
     yield_to_devices()
     nets = (
-        load_models(models, config.onnx_threads, config.refine_pose) if config.needs_nets else None
+        load_models(models, config.onnx_threads, config.refine_pose, config.refine_depth)
+        if config.needs_nets
+        else None
     )
     cv2.setNumThreads(config.threads)
     out.mkdir(parents=True, exist_ok=True)
@@ -202,16 +204,21 @@ def prepare_output(out: Path, force: bool, inputs: Sequence[tuple[str, Path]] = 
             calibration.rmdir()
 
 
-def load_models(folder: Path, threads: int, refine_pose: bool = True) -> Any:
+def load_models(
+    folder: Path, threads: int, refine_pose: bool = True, refine_depth: bool = True
+) -> Any:
     """The depth, seg and pose models of `folder` (one ``*_depth.onnx``, ``*_seg.onnx`` and
     ``*_pose.onnx`` each: `inference.fusion.network.load_nets`, the one finder of a folder's
     models), checked (`inference.runtime`); the depth model is checked against the rig once
-    its calibration is read. `refine_pose`: refine the pose net's motions (`FrameNets.load`)."""
+    its calibration is read. `refine_pose`, `refine_depth`: refine the pose net's motions, the
+    depth (`FrameNets.load`)."""
     from inference.fusion.errors import FusionUsageError
     from inference.fusion.network import load_nets
 
     try:
-        return load_nets(folder, threads=threads, refine_pose=refine_pose)
+        return load_nets(
+            folder, threads=threads, refine_pose=refine_pose, refine_depth=refine_depth
+        )
     except FusionUsageError as exc:
         raise LiveUsageError(str(exc)) from exc
 

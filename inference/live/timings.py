@@ -1,10 +1,10 @@
 """The per-frame times of a live run (`StageTimes`), behind one lock: written by the fusion
 stage for each frame through it, read by the status line (the latest) and the report (all).
 
-Names: each stage's ms (``sync_wait``, ``slot_wait``, ``rectify``, ``depth``, ``seg``,
-``pose``, ``fusion``, ``partial_map``), ``latency`` (ms from the frame's receipt to the end of
-its fusion) and ``fused_s`` (host s, `time.monotonic_ns` / 1e9, when each *fused* frame's
-fusion ended: frames skipped by fusion are not in it).
+Names: each stage's ms (``sync_wait``, ``slot_wait``, ``rectify``, ``depth``,
+``depth_refine``, ``seg``, ``pose``, ``fusion``, ``partial_map``), ``latency`` (ms from the
+frame's receipt to the end of its fusion) and ``fused_s`` (host s, `time.monotonic_ns` / 1e9,
+when each *fused* frame's fusion ended: frames skipped by fusion are not in it).
 """
 
 from __future__ import annotations

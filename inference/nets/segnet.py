@@ -240,19 +240,31 @@ class SegNet(nn.Module):
 
 
 def class_probabilities(
-    net: nn.Module, rgb: torch.Tensor, *, flip_average: bool = False
+    net: nn.Module, rgb: torch.Tensor, *, flip_average: bool = False, flip_vertical: bool = False
 ) -> torch.Tensor:
     """(B, n_classes, H, W) class probabilities of the seg net `net` (RGB → logits) for `rgb`
     (B, 3, H, W) sRGB in [0, 1]: the softmax of its logits, or with `flip_average` the mean of
     that and the mirrored softmax of the left-right mirror image (one pass of batch 2B; the
-    classes have no side, so the mirror image is an image of the same tissues).
+    classes have no side, so the mirror image is an image of the same tissues); with
+    `flip_vertical` too, also of the upside-down image and of its mirror image (one pass of
+    batch 4B: a scope turns freely about its axis, so the knee is seen either way up).
 
     The softmax is written out (max, exp, sum, divide), as the exported graph needs it
     (`inference.export.graphs.SegGraph`)."""
-    logits = net(torch.cat([rgb, torch.flip(rgb, dims=(3,))]) if flip_average else rgb)
+    if flip_vertical and not flip_average:
+        raise ValueError("flip_vertical averages the mirror images too: it needs flip_average")
+    flips = [()]
+    if flip_average:
+        flips.append((3,))
+    if flip_vertical:
+        flips += [(2,), (2, 3)]
+    logits = net(torch.cat([torch.flip(rgb, dims=d) if d else rgb for d in flips]))
     exp = torch.exp(logits - logits.amax(dim=1, keepdim=True))
     probs = exp / exp.sum(dim=1, keepdim=True)
-    if not flip_average:
+    if len(flips) == 1:
         return probs
-    direct, mirrored = probs.chunk(2)
-    return (direct + torch.flip(mirrored, dims=(3,))) * 0.5
+    parts = probs.chunk(len(flips))
+    total = parts[0]
+    for d, part in zip(flips[1:], parts[1:], strict=True):
+        total = total + torch.flip(part, dims=d)
+    return total * (1.0 / len(flips))

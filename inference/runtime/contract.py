@@ -30,7 +30,8 @@ per kind those of :data:`KIND_KEYS` (``camera`` for depth: ``K``, ``focal_px``,
 absent in the mono models made before stereo ones were); ``classes`` for seg:
 a list of ``{"id", "name", "colour_bgr"}``, and ``flip_average`` (true: ``probs`` is the mean
 over the image and its left-right mirror image, `output_description`; absent in the models
-made before it, which do not); ``motion`` for pose: the convention and the training
+made before it, which do not), and ``flip_vertical`` (true: over the upside-down image and its
+mirror image too; absent: false); ``motion`` for pose: the convention and the training
 ``stride_frames``).
 """
 
@@ -120,6 +121,11 @@ FLIP_AVERAGED_PROBS = (
     "(N, 5, 256, 256) float32 class probabilities: the mean of the softmax for the image and "
     "the mirrored softmax for its left-right mirror image (flip_average), classes as in 'classes'"
 )
+FOUR_FLIP_AVERAGED_PROBS = (
+    "(N, 5, 256, 256) float32 class probabilities: the mean of the softmax for the image and "
+    "the softmax, flipped back, for its left-right mirror image, its upside-down image and the "
+    "mirror image of that (flip_average, flip_vertical), classes as in 'classes'"
+)
 MOTION_CONVENTION = (
     "X_{t->t+1}: the pose of the camera at t+1 in the camera frame at t (maps points of frame "
     "t+1 into frame t), rectified left camera; pose = scipy extrinsic Euler xyz (rad) and "
@@ -149,7 +155,9 @@ def input_description(net: str, values: Mapping[str, Any]) -> str:
 def output_description(net: str, values: Mapping[str, Any]) -> dict[str, str]:
     """What each output of a model of kind `net` with metadata `values` holds, in words."""
     if net == "seg" and values.get("flip_average") is True:
-        return {**OUTPUT_DESCRIPTION[net], "probs": FLIP_AVERAGED_PROBS}
+        both = values.get("flip_vertical") is True
+        return {**OUTPUT_DESCRIPTION[net], "probs": FOUR_FLIP_AVERAGED_PROBS if both
+                else FLIP_AVERAGED_PROBS}  # fmt: skip
     return OUTPUT_DESCRIPTION[net]
 
 

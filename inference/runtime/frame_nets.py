@@ -13,6 +13,11 @@ Photometric refinement. With a `PoseRefiner` (`FrameNets.load` makes one from th
 model's camera unless ``refine_pose=False``), each motion the pose net gives is refined by
 direct alignment of the two frames through the first frame's depth (`inference.runtime.
 pose_refine`), started from the net's motion; ``net_ms["pose_refine"]`` is its time.
+
+Stereo refinement. With a `StereoRefiner` (`FrameNets.load` makes one from the depth model's
+camera unless ``refine_depth=False``), each frame given with its right image has its depth
+refined by a short stereo search around the net's disparity (`inference.runtime.depth_refine`);
+``net_ms["depth_refine"]`` is its time.
 """
 
 from __future__ import annotations
@@ -25,6 +30,7 @@ import numpy as np
 
 from inference.errors import InferenceUsageError
 from inference.fusion.types import Prediction
+from inference.runtime.depth_refine import StereoRefiner
 from inference.runtime.errors import ModelError
 from inference.runtime.inputs import image_batch, pair_batch
 from inference.runtime.models import OnnxNet, check_rig, load_net
@@ -36,20 +42,21 @@ _RANGE_MARGIN = 1e-6
 
 class FrameNets:
     """Depth, segmentation and pose for a stream of rectified left frames (and right ones, for
-    a stereo depth model).
+    a stereo depth model or the stereo refinement of the depth).
 
     The constructor takes checked models and does no I/O; `FrameNets.load` opens the files. Its
     depth feeds fusion, so a depth model without metric scale (``camera.metric`` false) is
     refused (`ModelError`). The depth model is either kind the metadata names (`depth_eyes`):
     mono (the left image in) or stereo (the left and right images in).
     Each call of the object takes the next frame (RGB uint8 (256, 256, 3), rectified left
-    camera; with a stereo depth model also the right camera's image of the same instant) and
+    camera; with a stereo depth model, or for the stereo refinement, also the right camera's
+    image of the same instant) and
     returns its `Prediction`: `depth_mm` float32 (H, W) z-depth in mm, 0 where the
     model cannot tell (at or beyond the ends of its depth range); `labels` uint8 (H, W); `probs`
     float32 (5, H, W); `T_prev_cur` float64 4×4 (mm) from the previous frame given, None for
     the first frame after construction or `reset`; `net_ms` the milliseconds of each net's
-    session run ("depth", "seg", and "pose" from the second frame on; "pose_refine" the
-    milliseconds of the refinement, with a `refiner`).
+    session run ("depth", "seg", and "pose" from the second frame on; "pose_refine" and
+    "depth_refine" the milliseconds of the refinements, where they ran).
 
     Use::
 
@@ -59,7 +66,13 @@ class FrameNets:
     """
 
     def __init__(
-        self, depth: OnnxNet, seg: OnnxNet, pose: OnnxNet, *, refiner: PoseRefiner | None = None
+        self,
+        depth: OnnxNet,
+        seg: OnnxNet,
+        pose: OnnxNet,
+        *,
+        refiner: PoseRefiner | None = None,
+        depth_refiner: StereoRefiner | None = None,
     ) -> None:
         for name, net in (("depth", depth), ("seg", seg), ("pose", pose)):
             if net.kind != name:
@@ -72,6 +85,7 @@ class FrameNets:
                 "baseline or the supervised pose",
             )
         self.depth, self.seg, self.pose, self.refiner = depth, seg, pose, refiner
+        self.depth_refiner = depth_refiner
         near, far = depth.info["camera"]["depth_range_mm"]
         self._valid_mm = (near * (1 + _RANGE_MARGIN), far * (1 - _RANGE_MARGIN))
         # the previous frame: its (1, 3, H, W) input, RGB uint8 image and depth (mm)
@@ -90,12 +104,14 @@ class FrameNets:
         K: np.ndarray | None = None,
         baseline_mm: float | None = None,
         refine_pose: bool = True,
+        refine_depth: bool = True,
     ) -> FrameNets:
         """The three model files, checked (`inference.runtime.models`); with the rig's
         rectified `K` (3×3) and `baseline_mm`, the depth model must agree with them within
         1 % (`check_rig`). `threads`: intra-op threads of each session (they run in turn).
-        `refine_pose`: refine the pose net's motions photometrically (module docstring), with
-        the depth model's camera."""
+        `refine_pose`: refine the pose net's motions photometrically, `refine_depth`: refine
+        the depth of frames given with their right image by stereo (module docstring), with the
+        depth model's camera."""
         if (K is None) != (baseline_mm is None):
             raise InferenceUsageError("give both K and baseline_mm to check the rig, or neither")
         nets = [
@@ -106,7 +122,10 @@ class FrameNets:
             check_rig(nets[0], K, baseline_mm)
         camera = nets[0].info["camera"]
         refiner = PoseRefiner(camera["K"], camera["baseline_mm"]) if refine_pose else None
-        return cls(*nets, refiner=refiner)
+        depth_refiner = (
+            StereoRefiner(camera["K"][0][0], camera["baseline_mm"]) if refine_depth else None
+        )
+        return cls(*nets, refiner=refiner, depth_refiner=depth_refiner)
 
     @property
     def providers(self) -> dict[str, str]:
@@ -137,7 +156,8 @@ class FrameNets:
         self, left: np.ndarray, right: np.ndarray | None = None, *, motion: bool = True
     ) -> Prediction:
         """The `Prediction` of the next frame `left` (RGB uint8 (256, 256, 3)), with its `right`
-        image for a stereo depth model (a mono one ignores it); see class. ``motion=False``:
+        image for a stereo depth model and for the stereo refinement (without it a mono
+        model's depth comes unrefined); see class. ``motion=False``:
         depth and labels only, for a run that poses its frames otherwise (the pose net is not
         run, and the previous frame stays what it was)."""
         image = image_batch(left)
@@ -153,6 +173,11 @@ class FrameNets:
         seg = self._timed(self.seg, image, net_ms)
         near, far = self._valid_mm
         depth = np.where((depth > near) & (depth < far), depth, np.float32(0))
+        if self.depth_refiner is not None and right is not None:
+            start = time.perf_counter_ns()
+            depth = self.depth_refiner.refine(left, right, depth).depth_mm
+            depth = np.where((depth > near) & (depth < far), depth, np.float32(0))
+            net_ms["depth_refine"] = (time.perf_counter_ns() - start) / 1e6
         T_prev_cur = self._motion((image, left, depth), net_ms) if motion else None
         return Prediction(
             depth_mm=depth,

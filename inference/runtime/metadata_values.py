@@ -17,8 +17,8 @@ field and the value, instead of failing later in the middle of a run. Checked pe
   between the images of the training pairs, `FrameNets.pose_stride_frames`); ``input_scale``
   in (0, 1];
 - seg, ``classes``: the project's class table (`hw.classes`) in id order, same ids and names
-  (the classes fusion accumulates), each ``colour_bgr`` three integers 0–255; ``flip_average``,
-  where present, a boolean.
+  (the classes fusion accumulates), each ``colour_bgr`` three integers 0–255; ``flip_average``
+  and ``flip_vertical``, where present, booleans (``flip_vertical`` only with ``flip_average``).
 """
 
 from __future__ import annotations
@@ -128,9 +128,12 @@ def _check_classes(info: ModelInfo) -> None:
 
 def _check_seg(info: ModelInfo) -> None:
     _check_classes(info)
-    flip_average = info.values.get("flip_average", False)
-    if not isinstance(flip_average, bool):
-        _refuse("flip_average", "true or false", flip_average)
+    flips = {k: info.values.get(k, False) for k in ("flip_average", "flip_vertical")}
+    for key, value in flips.items():
+        if not isinstance(value, bool):
+            _refuse(key, "true or false", value)
+    if flips["flip_vertical"] and not flips["flip_average"]:
+        _refuse("flip_vertical", "false where flip_average is false", True)
 
 
 # -- field checks -----------------------------------------------------------------------------

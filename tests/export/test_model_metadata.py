@@ -80,6 +80,8 @@ CASES = {
                r"classes\[4\]\.colour_bgr: expected three integers 0-255"),
     "flip average text": ("seg", "flip_average", lambda v: "yes",
                           r"flip_average: expected true or false, got 'yes'"),
+    "flip vertical alone": ("seg", "flip_vertical", lambda v: True,
+                            r"flip_vertical: expected false where flip_average is false"),
     "run id": ("depth", "training", setting("run_id", ""), r"training\.run_id: .*non-empty"),
     "digest": ("seg", "training", setting("data", [{"name": "c1", "sha256": "abc"}]),
                r"training\.data\[0\]\.sha256: expected 64 lower-case hex digits, got 'abc'"),

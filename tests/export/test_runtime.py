@@ -163,9 +163,10 @@ def test_frame_nets_refuses_misuse(exported) -> None:
 
 @pytest.fixture(scope="module")
 def frame_nets(exported) -> FrameNets:
-    return FrameNets.load(
-        exported.depth, exported.seg, exported.pose, threads=1, K=K, baseline_mm=BASELINE_MM
-    )
+    """The nets as torch runs them: without the runtime's refinements of depth and pose."""
+    return FrameNets.load(exported.depth, exported.seg, exported.pose, threads=1, K=K,
+                          baseline_mm=BASELINE_MM, refine_pose=False,
+                          refine_depth=False)  # fmt: skip
 
 
 def test_one_call_per_frame_gives_depth_labels_and_the_pose_from_the_last(

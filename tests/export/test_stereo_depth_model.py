@@ -50,8 +50,9 @@ def test_the_stereo_model_takes_both_eyes_and_says_so(stereo_models) -> None:
 
 def test_frame_nets_feed_a_stereo_model_both_eyes(exported, stereo_models) -> None:
     ckpt, depth_path, pose_path = stereo_models
+    # the net's depth as torch gives it: without the runtime's stereo refinement around it
     nets = FrameNets.load(depth_path, exported.seg, pose_path, threads=1, K=K,
-                          baseline_mm=BASELINE_MM)  # fmt: skip
+                          baseline_mm=BASELINE_MM, refine_depth=False)  # fmt: skip
     assert nets.depth_eyes == 2
     frames = synthetic_frames(2, seed=7)
     left, right = frames.frames_t[0], frames.right_t[0]
@@ -69,6 +70,10 @@ def test_frame_nets_feed_a_stereo_model_both_eyes(exported, stereo_models) -> No
     other_right = nets(left, frames.right_t[1]).depth_mm  # the right eye is read
     assert np.abs(other_right - got)[valid].max() > 1e-4  # one session: bit-stable otherwise
     assert NetworkDepth(Context(nets=nets)).needs_right
-    mono = FrameNets.load(exported.depth, exported.seg, exported.pose, threads=1)
+    mono = FrameNets.load(exported.depth, exported.seg, exported.pose, threads=1,
+                          refine_depth=False)  # fmt: skip
     assert mono.depth_eyes == 1 and not NetworkDepth(Context(nets=mono)).needs_right
     np.testing.assert_array_equal(mono(left).depth_mm, mono(left, right).depth_mm)
+    # with the stereo refinement (the default), a mono model's run reads the right eye too
+    refined = FrameNets.load(exported.depth, exported.seg, exported.pose, threads=1)
+    assert NetworkDepth(Context(nets=refined)).needs_right

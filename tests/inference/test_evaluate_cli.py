@@ -31,6 +31,8 @@ def test_evaluate_writes_figures_trajectories_and_plots(checkpoints, cadaver_ses
     figures = json.loads((out / "figures.json").read_text())
     (s,) = figures["sessions"]
     assert s["depth"]["pixels"] > 10_000 and 0 < s["depth"]["abs_rel"] < 10
+    # the same pixels, refined by stereo around the net's depth
+    assert s["depth_refined"]["pixels"] == s["depth"]["pixels"]
     assert 0 <= s["seg"]["miou"] <= 1 and len(s["seg"]["confusion"]) == 5
     pose = s["pose"]
     assert pose["stride"] == 3 and pose["poses"] >= 3
@@ -65,7 +67,15 @@ def test_evaluate_writes_figures_trajectories_and_plots(checkpoints, cadaver_ses
 
 
 @pytest.mark.parametrize(
-    "case", ["no-checkpoint", "flip-without-seg", "no-truth", "existing-out", "wrong-kind"]
+    "case",
+    [
+        "no-checkpoint",
+        "flip-without-seg",
+        "vertical-alone",
+        "no-truth",
+        "existing-out",
+        "wrong-kind",
+    ],
 )
 def test_evaluate_refuses_bad_input_with_one_line(case, checkpoints, cadaver_sessions, tmp_path,
                                                   capsys):  # fmt: skip
@@ -76,6 +86,9 @@ def test_evaluate_refuses_bad_input_with_one_line(case, checkpoints, cadaver_ses
         args, match = [], "give --depth-pose"
     elif case == "flip-without-seg":
         args, match = [*args, "--seg-flip-average"], "--seg-flip-average needs --seg"
+    elif case == "vertical-alone":
+        args = ["--seg", str(seg), "--seg-flip-vertical"]
+        match = "--seg-flip-vertical needs --seg-flip-average"
     elif case == "no-truth":
         session = tmp_path / "c0"
         shutil.copytree(cadaver_sessions[0], session)

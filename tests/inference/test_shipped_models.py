@@ -70,7 +70,11 @@ def test_each_model_is_small_and_comes_from_the_run_its_card_names(held_out):
 
 def test_held_out_figures_match_the_cards(held_out):
     nets, pairs = held_out
-    depth, seg = DepthAccumulator(), SegAccumulator(5, exclude=(0,))
+    depth, depth_net_alone, seg = (
+        DepthAccumulator(),
+        DepthAccumulator(),
+        SegAccumulator(5, exclude=(0,)),
+    )
     translation_errors, rotation_errors, net_rotation_errors = [], [], []
     for k in range(len(pairs)):
         sample = pairs[k]
@@ -78,7 +82,10 @@ def test_held_out_figures_match_the_cards(held_out):
         left_t, right_t = (
             np.ascontiguousarray(eye[..., ::-1]) for eye in (sample.left_t, sample.right_t)
         )
-        first = nets(left_t, right_t)  # a mono depth model does not read the right eye
+        # the depth net's depth as it comes (no right image: no stereo refinement, no motion)
+        depth_net_alone.update(nets(left_t, motion=False).depth_mm, sample.depth_mm)
+        first = nets(left_t, right_t)  # refined by stereo around the (mono) net's depth
+        assert "depth_refine" in first.net_ms
         left_t1 = np.ascontiguousarray(sample.left_t1[..., ::-1])
         second = nets(left_t1)
         depth.update(first.depth_mm, sample.depth_mm)
@@ -93,6 +100,10 @@ def test_held_out_figures_match_the_cards(held_out):
     assert len(pairs) >= 8
     assert depth.result()["abs_rel"] <= depth_card["abs_rel"] + ABS_REL_MARGIN
     assert depth.result()["invalid_pred_fraction"] < 0.05
+    # the stereo refinement ran; on the cadaver look it changes the error little (here 0.070
+    # with it, 0.073 without; on the printed look it halves it: the depth card), and a broken
+    # one (a wrong sign, another baseline) costs far more than this margin
+    assert abs(depth.result()["abs_rel"] - depth_net_alone.result()["abs_rel"]) < 0.02
     assert seg.result()["pixel_accuracy"] >= seg_card["pixel_accuracy"] - ACCURACY_MARGIN
     rmse = float(np.sqrt(np.mean(np.square(translation_errors))))
     assert rmse <= pose_card["rpe_rmse_mm"] + TRANSLATION_MARGIN_MM

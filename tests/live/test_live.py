@@ -60,7 +60,9 @@ def test_a_pipeline_slower_than_the_camera_skips_at_one_point_and_counts_it(
     live_cache, tmp_path, monkeypatch
 ):
     slow = SlowNets(load_models(ROOT / "models", threads=1), delay_s=0.12)
-    monkeypatch.setattr("inference.live.run.load_models", lambda folder, threads, refine_pose: slow)
+    monkeypatch.setattr(
+        "inference.live.run.load_models", lambda folder, threads, refine_pose, refine_depth: slow
+    )
     figures = run_live(tmp_path / "run", LiveConfig(), sim=SIM, seconds=2.0,
                        cache_root=live_cache, status=None, progress=None)  # fmt: skip
     assert figures["state"] == "complete", figures["error"]

@@ -244,7 +244,9 @@ def test_network_drift_is_per_100_frames_of_the_chunks_span(live_cache, tmp_path
     camera's rate (most frames busy); the drift per 100 frames divides by the chunk's frame
     span, not by the frames fused."""
     slow = SlowNets(load_models(ROOT / "models", threads=1), delay_s=0.1)
-    monkeypatch.setattr("inference.live.run.load_models", lambda folder, threads, refine_pose: slow)
+    monkeypatch.setattr(
+        "inference.live.run.load_models", lambda folder, threads, refine_pose, refine_depth: slow
+    )
     figures = run_live(tmp_path / "run", LiveConfig(pose="network", depth="gt"), sim=SIM,
                        seconds=2.0, cache_root=live_cache, status=None, progress=None)  # fmt: skip
     assert figures["state"] == "complete", figures["error"]

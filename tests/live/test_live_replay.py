@@ -64,8 +64,10 @@ def test_a_replay_gives_each_frame_the_pose_the_recording_gave_it(recorded_sessi
             refused += 1  # refused alike
         else:
             # a loaded recorder let this frame go before the tracker sample after it had come
-            # through its pipe; the replay takes the arrivals in receipt order and has it
-            assert row.reason == "NO_SAMPLE_AFTER", (sequence, row.reason)
+            # through its pipe (NO_SAMPLE_AFTER), or held no sample before it when it took it
+            # up (NO_SAMPLE_BEFORE, seen once at load 6); the replay takes the arrivals in
+            # receipt order and has them
+            assert row.reason in ("NO_SAMPLE_AFTER", "NO_SAMPLE_BEFORE"), (sequence, row.reason)
             late += 1
     assert compared + refused + late == len(poses.poses) == figures["frames"]["frames_inferred"]
     assert compared >= len(poses.poses) // 2
