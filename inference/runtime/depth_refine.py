@@ -116,19 +116,14 @@ class StereoRefiner:
             covariance = self._box(grey_left * shifted) - mean_left * mean_right
             scores[k] = covariance / np.sqrt(np.maximum(var_left * var_right, 1e-12))
         best = np.argmax(scores, axis=0)
-        inner = (best > 0) & (best < len(self.offsets) - 1)
+        inner = (best > 0) & (best < len(self.offsets) - 1)  # a peak with two neighbours
         at = np.clip(best, 1, len(self.offsets) - 2)[None]
         peak, before, after = (np.take_along_axis(scores, at + k, 0)[0] for k in (0, -1, 1))
-        curvature = before - 2 * peak + after
+        curvature = before - 2 * peak + after  # < 0 at a maximum
         vertex = np.where(
             curvature < 0, 0.5 * (before - after) / np.where(curvature < 0, curvature, -1), 0
-        )
-        disparity = (
-            d0
-            + self.offsets[np.clip(best, 0, len(self.offsets) - 1)]
-            + vertex * self.config.step_px
-        )
-        peak = np.take_along_axis(scores, best[None], 0)[0]
+        )  # the parabola's maximum, in steps from the best candidate
+        disparity = d0 + self.offsets[best] + vertex * self.config.step_px
         matched = (
             known & inner & (peak >= self.config.min_zncc)
             & (var_left > self.config.min_variance) & (disparity > 0.5)
