@@ -9,12 +9,15 @@ weak or wrong. So the net's depth stays the guide and the fallback: its disparit
 ``d`` scores the zero-mean normalised cross-correlation (ZNCC) of the left image and the right
 image shifted by ``d`` (``x_right = x_left − d``) over a ``window_px`` square; the best one,
 refined by a parabola through its neighbours, replaces the net's where the match is confident:
-its ZNCC at least ``min_zncc``, the peak inside the search (not at either end), and the left
-window textured (variance above ``min_variance`` of the grey level in [0, 1]).
+its ZNCC at least ``min_zncc``, the peak inside the search (not at either end), the left
+window textured (variance above ``min_variance`` of the grey level in [0, 1]), and the
+disparity within ``max_relative_change`` of the net's (at a far surface a few pixels are a
+large share of the disparity: a wrong match there scattered points far off, raised the RMSE
+of the cadaver look's depth by ~0.5 mm and filled the fusion's volumes sooner).
 
 On simulated knees that trained no net and score none (printed t169, t174; cadaver k105, k117),
-the chosen settings took the depth net's abs-rel from 0.097–0.102 to 0.050–0.063 on the printed
-look and from 0.104–0.126 to 0.094–0.113 on the cadaver look.
+the chosen settings took the depth net's abs-rel from 0.097–0.102 to 0.051–0.066 on the printed
+look and from 0.104–0.126 to 0.093–0.113 on the cadaver look, its RMSE about as it was.
 
 Units: depth in mm (z along the rectified left camera's axis, 0 = none), disparities and
 windows in pixels of the rectified 256² frames, images RGB uint8.
@@ -39,6 +42,7 @@ class StereoRefinerConfig:
     window_px: int = 11
     min_zncc: float = 0.7
     min_variance: float = 1e-5
+    max_relative_change: float = 0.3
 
     def __post_init__(self) -> None:
         if not 0 < self.step_px <= self.search_px:
@@ -49,6 +53,11 @@ class StereoRefinerConfig:
         if self.window_px < 3 or self.window_px % 2 == 0:
             raise InferenceUsageError(
                 f"StereoRefinerConfig.window_px must be odd and >= 3, got {self.window_px}"
+            )
+        if not 0 < self.max_relative_change < 1:
+            raise InferenceUsageError(
+                "StereoRefinerConfig.max_relative_change must be in (0, 1), got "
+                f"{self.max_relative_change}"
             )
         if not -1 <= self.min_zncc <= 1 or self.min_variance < 0:
             raise InferenceUsageError(
@@ -124,8 +133,9 @@ class StereoRefiner:
             curvature < 0, 0.5 * (before - after) / np.where(curvature < 0, curvature, -1), 0
         )  # the parabola's maximum, in steps from the best candidate
         disparity = d0 + self.offsets[best] + vertex * self.config.step_px
+        near = np.abs(disparity - d0) <= self.config.max_relative_change * d0
         matched = (
-            known & inner & (peak >= self.config.min_zncc)
+            known & inner & near & (peak >= self.config.min_zncc)
             & (var_left > self.config.min_variance) & (disparity > 0.5)
         )  # fmt: skip
         refined = np.where(matched, self.focal_baseline / np.where(matched, disparity, 1), depth_mm)

@@ -31,8 +31,8 @@ def test_a_depth_8_percent_off_is_brought_back_where_it_matches(frame):
     refiner = StereoRefiner(sequence.K[0, 0], sequence.baseline_mm)
     result = refiner.refine(pair.left, pair.right, guess)
     matched = result.matched
-    # measured: 0.92 / 0.77 of the pixels matched (printed / cadaver), abs-rel there 0.010 /
-    # 0.058, over every pixel 0.016 / 0.063 against the guess's 0.080: the cadaver look's smooth
+    # measured: 0.91 / 0.75 of the pixels matched (printed / cadaver), abs-rel there 0.009 /
+    # 0.051, over every pixel 0.015 / 0.059 against the guess's 0.080: the cadaver look's smooth
     # shading matches weakly
     bounds = {"printed": (0.8, 0.02, 0.3), "cadaver": (0.6, 0.07, 0.9)}[look]
     assert matched.mean() > bounds[0]
@@ -54,6 +54,8 @@ def test_bad_input_is_refused():
         StereoRefinerConfig(step_px=0)
     with pytest.raises(InferenceUsageError, match="window_px must be odd"):
         StereoRefinerConfig(window_px=8)
+    with pytest.raises(InferenceUsageError, match="max_relative_change must be in"):
+        StereoRefinerConfig(max_relative_change=1.0)
     with pytest.raises(InferenceUsageError, match="min_zncc in"):
         StereoRefinerConfig(min_zncc=1.5)
     with pytest.raises(InferenceUsageError, match="focal_px and baseline_mm > 0"):
