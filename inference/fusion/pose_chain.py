@@ -25,11 +25,11 @@ pose comes at most ``stride - 1`` frames after the frame, `lag_frames`)::
 until the next key, the held frames and the key itself at a key. A frame's depth (its
 `Prediction.depth_mm`), when pushed, goes to `relative` with the key it belongs to: the pose
 net's motion from a key is refined photometrically through the key's depth
-(`inference.runtime.pose_refine`). A live pipeline that cannot
-wait holds each frame (image, prediction) until `push` returns its index (at 25 fps and stride
-3: up to 80 ms), or fuses with `latest` — the last key's pose — at once. `T_anchor` is read only
-for the first frame pushed (after construction or `reset`). Images are the rectified left
-frames, RGB uint8 (256, 256, 3); poses are the rectified left camera's, 4×4 float64, mm.
+(`inference.runtime.pose_refine`). A live pipeline that cannot wait holds each frame (image,
+prediction) until `push` returns its index (at 25 fps and stride 3: up to 80 ms), or fuses with
+`latest` — the last key's pose — at once. `T_anchor` is read only for the first frame pushed
+(after construction or `reset`). Images are the rectified left frames, RGB uint8 (256, 256, 3);
+poses are the rectified left camera's, 4×4 float64, mm.
 """
 
 from __future__ import annotations

@@ -100,9 +100,10 @@ def test_held_out_figures_match_the_cards(held_out):
     assert len(pairs) >= 8
     assert depth.result()["abs_rel"] <= depth_card["abs_rel"] + ABS_REL_MARGIN
     assert depth.result()["invalid_pred_fraction"] < 0.05
-    # the stereo refinement ran; on the cadaver look it changes the error little (here 0.070
-    # with it, 0.073 without; on the printed look it halves it: the depth card), and a broken
-    # one (a wrong sign, another baseline) costs far more than this margin
+    # the stereo refinement ran; on the cadaver look it changes the error little (one run:
+    # 0.071 with it, 0.072 without; this session is recorded anew each run), on the printed
+    # look it halves it (the depth card), and a broken one (a wrong sign, another baseline)
+    # costs far more than this margin
     assert abs(depth.result()["abs_rel"] - depth_net_alone.result()["abs_rel"]) < 0.02
     assert seg.result()["pixel_accuracy"] >= seg_card["pixel_accuracy"] - ACCURACY_MARGIN
     rmse = float(np.sqrt(np.mean(np.square(translation_errors))))
