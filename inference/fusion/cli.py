@@ -15,6 +15,7 @@ from pathlib import Path
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     from arthromap.cli import number
+    from inference.fusion.network import add_refinement_options
     from inference.fusion.sources import DEPTH_SOURCES, POSE_SOURCES
 
     fuse = subparsers.add_parser(
@@ -35,12 +36,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     fuse.add_argument("--models", type=Path, default=None, metavar="DIR",
                       help="the networks: one *_depth.onnx, *_seg.onnx and *_pose.onnx; "
                       "default the shipped models/")  # fmt: skip
-    fuse.add_argument("--no-pose-refine", action="store_true",
-                      help="--pose network/hybrid: the pose net's motions as they come, without "
-                      "the photometric refinement through the depth")  # fmt: skip
-    fuse.add_argument("--no-depth-refine", action="store_true",
-                      help="--depth network: the depth net's depth as it comes, without the "
-                      "stereo refinement around it")  # fmt: skip
+    add_refinement_options(fuse)
     fuse.add_argument("--bridge-frames", type=number(int, least=0), default=25, metavar="N",
                       help="--pose hybrid: the longest tracking gap bridged by the pose net, "
                       "frames; default 25 (1 s)")  # fmt: skip

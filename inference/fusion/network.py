@@ -18,6 +18,17 @@ SHIPPED_MODELS = Path(__file__).resolve().parents[2] / "models"
 NET_FILES = ("depth", "seg", "pose")  # FrameNets.load's order; one ``*_<kind>.onnx`` each
 
 
+def add_refinement_options(parser: Any) -> None:
+    """The ``--no-pose-refine`` and ``--no-depth-refine`` options of a command that loads the
+    nets with `load_nets` (an `argparse.ArgumentParser`)."""
+    parser.add_argument("--no-pose-refine", action="store_true",
+                        help="--pose network/hybrid: the pose net's motions as they come, "
+                        "without the photometric refinement through the depth")  # fmt: skip
+    parser.add_argument("--no-depth-refine", action="store_true",
+                        help="--depth network: the depth net's depth as it comes, without the "
+                        "stereo refinement around it")  # fmt: skip
+
+
 def model_files(folder: str | Path) -> list[Path]:
     """The depth, seg and pose model files of `folder`, one ``*_<kind>.onnx`` each; a
     `FusionUsageError` naming the folder and what it holds otherwise."""

@@ -92,7 +92,7 @@ class NetworkDepth:
         if context.nets is None:
             raise FusionUsageError("--depth network needs the models (Context.nets is None)")
         self.nets = context.nets
-        self.needs_right = context.nets.depth_eyes == 2 or context.nets.depth_refiner is not None
+        self.needs_right = context.nets.reads_right
 
     def predict(self, frame: RectifiedFrame) -> Prediction:
         return self.nets(frame.left, frame.right, motion=False)

@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 
 from arthromap.cli import number
+from inference.fusion.network import add_refinement_options
 from inference.fusion.sources import DEPTH_SOURCES, POSE_SOURCES
 
 
@@ -46,12 +47,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     live.add_argument("--models", type=Path, default=None, metavar="DIR",
                       help="folder with one *_depth.onnx, *_seg.onnx and *_pose.onnx (default: "
                       "the shipped models/)")  # fmt: skip
-    live.add_argument("--no-pose-refine", action="store_true",
-                      help="--pose network/hybrid: the pose net's motions as they come, without "
-                      "the photometric refinement through the depth")  # fmt: skip
-    live.add_argument("--no-depth-refine", action="store_true",
-                      help="--depth network: the depth net's depth as it comes, without the "
-                      "stereo refinement around it")  # fmt: skip
+    add_refinement_options(live)
     live.add_argument(
         "--calib",
         type=Path,

@@ -144,6 +144,12 @@ class FrameNets:
         return self.depth.eyes
 
     @property
+    def reads_right(self) -> bool:
+        """Whether a call uses the right image: for a stereo depth model, or to refine the
+        depth by stereo."""
+        return self.depth.eyes == 2 or self.depth_refiner is not None
+
+    @property
     def pose_stride_frames(self) -> int:
         """Frames between the two images of the pose net's training pairs."""
         return int(self.pose.info["motion"]["stride_frames"])
@@ -171,12 +177,10 @@ class FrameNets:
         net_ms: dict[str, float] = {}
         depth = self._timed(self.depth, depth_input, net_ms)["depth_mm"][0, 0]
         seg = self._timed(self.seg, image, net_ms)
-        near, far = self._valid_mm
-        depth = np.where((depth > near) & (depth < far), depth, np.float32(0))
+        depth = self._in_range(depth)
         if self.depth_refiner is not None and right is not None:
             start = time.perf_counter_ns()
-            depth = self.depth_refiner.refine(left, right, depth).depth_mm
-            depth = np.where((depth > near) & (depth < far), depth, np.float32(0))
+            depth = self._in_range(self.depth_refiner.refine(left, right, depth).depth_mm)
             net_ms["depth_refine"] = (time.perf_counter_ns() - start) / 1e6
         T_prev_cur = self._motion((image, left, depth), net_ms) if motion else None
         return Prediction(
@@ -186,6 +190,11 @@ class FrameNets:
             T_prev_cur=T_prev_cur,
             net_ms=net_ms,
         )
+
+    def _in_range(self, depth: np.ndarray) -> np.ndarray:
+        """`depth` (mm) with 0 where it is at or beyond the ends of the model's range."""
+        near, far = self._valid_mm
+        return np.where((depth > near) & (depth < far), depth, np.float32(0))
 
     def pair_motion(
         self, left_a: np.ndarray, left_b: np.ndarray, depth_a_mm: np.ndarray | None = None
