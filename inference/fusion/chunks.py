@@ -23,10 +23,11 @@ A skipped frame is reported with the chunk open at the time, or else with the ne
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from inference.fusion.depth_gate import DepthGate
 from inference.fusion.errors import FusionUsageError
 from inference.fusion.types import (
     SKIP_REASONS,
@@ -96,12 +97,15 @@ class ChunkFuser:
     `skipped` the indices of the skipped frames by reason, `fused` the number of frames fused,
     `integrate_ms` the time each fused frame took (blocks, TSDF and evidence), `extract_s` each
     chunk's mesh, `volume_bytes` the largest volume's buffers. Each chunk's volume counts
-    labels, or sums log-probabilities when the chunk's first frame comes with `probs`."""
+    labels, or sums log-probabilities when the chunk's first frame comes with `probs`. With a
+    `gate` (`inference.fusion.depth_gate`: for network depth), each depth map goes through it
+    first, and what it drops is neither fused nor counted as valid depth."""
 
-    def __init__(self, volume: VolumeConfig | None = None,
-                 policy: ChunkPolicy | None = None) -> None:  # fmt: skip
+    def __init__(self, volume: VolumeConfig | None = None, policy: ChunkPolicy | None = None,
+                 gate: DepthGate | None = None) -> None:  # fmt: skip
         self.volume_config = volume or VolumeConfig()
         self.policy = policy or ChunkPolicy()
+        self.gate = gate
         self._chunk: _OpenChunk | None = None
         self._pending_skips: dict[str, list[int]] = {}
         self._last_pose: np.ndarray | None = None
@@ -120,6 +124,8 @@ class ChunkFuser:
         if prediction.depth_mm.shape != frame.left.shape[:2]:
             raise FusionUsageError(f"frame {frame.index}: depth {prediction.depth_mm.shape} "
                                    f"and image {frame.left.shape[:2]} differ in size")  # fmt: skip
+        if self.gate is not None:
+            prediction = replace(prediction, depth_mm=self.gate.apply(prediction.depth_mm, frame.K))
         reason = self._skip_reason(frame, prediction, T_world_cam)
         if reason is not None:
             self._skip(reason, frame.index)

@@ -15,7 +15,7 @@ from pathlib import Path
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     from arthromap.cli import number
-    from inference.fusion.network import add_refinement_options
+    from inference.fusion.network import add_depth_gate_options, add_refinement_options
     from inference.fusion.sources import DEPTH_SOURCES, POSE_SOURCES
 
     fuse = subparsers.add_parser(
@@ -37,6 +37,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                       help="the networks: one *_depth.onnx, *_seg.onnx and *_pose.onnx; "
                       "default the shipped models/")  # fmt: skip
     add_refinement_options(fuse)
+    add_depth_gate_options(fuse)
     fuse.add_argument("--bridge-frames", type=number(int, least=0), default=25, metavar="N",
                       help="--pose hybrid: the longest tracking gap bridged by the pose net, "
                       "frames; default 25 (1 s)")  # fmt: skip
@@ -77,6 +78,7 @@ def run_fuse(args: argparse.Namespace) -> int:
     from capture.errors import CaptureError
     from inference.errors import InferenceError
     from inference.fusion.chunks import ChunkPolicy
+    from inference.fusion.network import depth_gate
     from inference.fusion.offline import FuseConfig, fuse_sessions
     from inference.fusion.volume import VolumeConfig
 
@@ -88,6 +90,7 @@ def run_fuse(args: argparse.Namespace) -> int:
                             refine_pose=not args.no_pose_refine,
                             refine_depth=not args.no_depth_refine,
                             volume=VolumeConfig(voxel_mm=args.voxel_mm, threads=threads),
+                            gate=depth_gate(args),
                             policy=ChunkPolicy(max_frames=args.chunk), colour=args.colour,
                             evaluate=not args.no_eval, threads=threads)  # fmt: skip
         summary = fuse_sessions(args.sessions, args.out, config, jobs=args.jobs,

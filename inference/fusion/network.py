@@ -29,6 +29,31 @@ def add_refinement_options(parser: Any) -> None:
                         "stereo refinement around it")  # fmt: skip
 
 
+def add_depth_gate_options(parser: Any) -> None:
+    """The ``--max-depth-mm`` and ``--no-depth-gate`` options of a command that fuses network
+    depth (an `argparse.ArgumentParser`); `depth_gate` reads them."""
+    from arthromap.cli import number
+    from inference.fusion.depth_gate import DEFAULT_MAX_DEPTH_MM
+
+    parser.add_argument("--max-depth-mm", type=number(float, above=0), metavar="MM",
+                        default=DEFAULT_MAX_DEPTH_MM,
+                        help="--depth network: the farthest depth fused, mm (default "
+                        f"{DEFAULT_MAX_DEPTH_MM:g}: beyond it one pixel of disparity is more "
+                        "than 3.4 mm of depth on the shipped rig); the maps are scored within "
+                        "it")  # fmt: skip
+    parser.add_argument("--no-depth-gate", action="store_true",
+                        help="--depth network: fuse every pixel of the net's depth to the "
+                        "volume's range, depth edges and grazing views included")  # fmt: skip
+
+
+def depth_gate(args: Any) -> Any:
+    """The `inference.fusion.depth_gate.DepthGate` of the options `add_depth_gate_options`
+    added (None with ``--no-depth-gate``)."""
+    from inference.fusion.depth_gate import DepthGate
+
+    return None if args.no_depth_gate else DepthGate(max_depth_mm=args.max_depth_mm)
+
+
 def model_files(folder: str | Path) -> list[Path]:
     """The depth, seg and pose model files of `folder`, one ``*_<kind>.onnx`` each; a
     `FusionUsageError` naming the folder and what it holds otherwise."""

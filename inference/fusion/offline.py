@@ -53,6 +53,7 @@ from typing import Any, TextIO
 import numpy as np
 
 from inference.fusion.chunks import ChunkPolicy
+from inference.fusion.depth_gate import DepthGate, gated_volume, source_gate
 from inference.fusion.errors import FusionOutputExistsError, FusionUsageError
 from inference.fusion.run_record import (
     CHUNK_PATTERNS,
@@ -88,11 +89,12 @@ class FuseConfig:
     """One run: the `pose` and `depth` sources (names in `POSE_SOURCES`, `DEPTH_SOURCES`), the
     `models` folder of the networks (None: the shipped `models/`) and `bridge_frames` (the
     longest tracking gap ``hybrid`` bridges), `refine_pose` and `refine_depth` (the pose net's
-    motions refined photometrically, the depth by stereo: `inference.runtime`), the volume and
-    the chunking, the PLY and picture `colour` ("class" or "image"), whether to `evaluate`
-    simulated sessions, Open3D, OpenCV and onnxruntime `threads` per session, `view_px` (the
-    size of each rendered view), `stereo_every` (the stereo agreement compares every n-th
-    frame) and `queue_frames` (the frames posed ahead of the fusion). The volume keeps the
+    motions refined photometrically, the depth by stereo: `inference.runtime`), the volume, the
+    `gate` of network depth (`inference.fusion.depth_gate`; None: none) and the chunking, the
+    PLY and picture `colour` ("class" or "image"), whether to `evaluate` simulated sessions,
+    Open3D, OpenCV and onnxruntime `threads` per session, `view_px` (the size of each rendered
+    view), `stereo_every` (the stereo agreement compares every n-th frame) and `queue_frames`
+    (the frames posed ahead of the fusion). The volume keeps the
     image colour only for maps shown in it (``colour="image"``; `volume.image_colour` is set
     so): class-coloured maps are the same without it, and cheaper (`inference.fusion.volume`)."""
 
@@ -103,6 +105,7 @@ class FuseConfig:
     refine_pose: bool = True
     refine_depth: bool = True
     volume: VolumeConfig = field(default_factory=VolumeConfig)
+    gate: DepthGate | None = field(default_factory=DepthGate)
     policy: ChunkPolicy = field(default_factory=ChunkPolicy)
     colour: str = "class"
     evaluate: bool = True
@@ -132,6 +135,17 @@ class FuseConfig:
     @property
     def needs_nets(self) -> bool:
         return DEPTH_SOURCES[self.depth].needs_nets or POSE_SOURCES[self.pose].needs_nets
+
+    @property
+    def fusion_gate(self) -> DepthGate | None:
+        """The gate the fusion applies: `gate` for a depth source that is gated, else None."""
+        return source_gate(self.depth, self.gate)
+
+    @property
+    def fusion_volume(self) -> VolumeConfig:
+        """`volume` with the range of `fusion_gate` (`inference.fusion.depth_gate.gated_volume`):
+        what the fusion integrates and the scores count."""
+        return gated_volume(self.volume, self.fusion_gate)
 
     def as_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -226,7 +240,7 @@ def fuse_session(path: str | Path, out_dir: str | Path, config: FuseConfig,
     pose_source = POSE_SOURCES[config.pose](context)
     agreement = StereoAgreement(config.stereo_every)
     out_dir.mkdir(parents=True, exist_ok=True)
-    fuser = ChunkFuser(config.volume, config.policy)
+    fuser = ChunkFuser(config.fusion_volume, config.policy, config.fusion_gate)
     record = RunRecord()
 
     def posed_frames() -> Iterator[Posed]:
@@ -383,8 +397,8 @@ def _evaluate(session: Any, record: RunRecord, rectifier: Any,
     truth = simulated_truth(session)
     if truth is None:
         return {"skipped": "not a simulated session"}
-    return score_chunks(record, truth, rectifier.K, config.volume.depth_max_mm,
-                        config.volume.voxel_mm)  # fmt: skip
+    volume = config.fusion_volume
+    return score_chunks(record, truth, rectifier.K, volume.depth_max_mm, volume.voxel_mm)
 
 
 # -- many sessions ------------------------------------------------------------------------------

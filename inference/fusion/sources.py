@@ -12,7 +12,8 @@ command line offers as its choices; a new source is one more class and one more 
 
 Each class says whether it reads ground truth (`needs_truth`: a simulated session's gt/) and
 whether it runs the networks (`needs_nets`: then its `Context` holds a loaded
-`inference.runtime.frame_nets.FrameNets`, see `inference.fusion.network`).
+`inference.runtime.frame_nets.FrameNets`, see `inference.fusion.network`); a prediction
+source, whether the fusion gates its depth (`gated`: `inference.fusion.depth_gate`).
 
 Numpy only at import: the command line reads the registries to build its parser.
 """
@@ -44,6 +45,7 @@ class Context:
 class PredictionSource(Protocol):
     needs_truth: bool
     needs_nets: bool
+    gated: bool
     needs_right: bool
     """Whether `predict` reads the right image (a reader then gives it with every frame)."""
 
@@ -68,7 +70,7 @@ class PoseSource(Protocol):
 class TrueDepth:
     """``--depth gt``: the simulator's depth and labels, rectified."""
 
-    needs_truth, needs_nets, needs_right = True, False, False
+    needs_truth, needs_nets, needs_right, gated = True, False, False, False
 
     def __init__(self, context: Context | None = None) -> None:
         pass
@@ -86,7 +88,7 @@ class NetworkDepth:
     nets (`FrameNets`), with the class probabilities (the chunks then sum log-probabilities).
     The pose net is not run here: the pose sources chain it."""
 
-    needs_truth, needs_nets = False, True
+    needs_truth, needs_nets, gated = False, True, True
 
     def __init__(self, context: Context) -> None:
         if context.nets is None:

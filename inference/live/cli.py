@@ -12,7 +12,7 @@ import sys
 from pathlib import Path
 
 from arthromap.cli import number
-from inference.fusion.network import add_refinement_options
+from inference.fusion.network import add_depth_gate_options, add_refinement_options
 from inference.fusion.sources import DEPTH_SOURCES, POSE_SOURCES
 
 
@@ -48,6 +48,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                       help="folder with one *_depth.onnx, *_seg.onnx and *_pose.onnx (default: "
                       "the shipped models/)")  # fmt: skip
     add_refinement_options(live)
+    add_depth_gate_options(live)
     live.add_argument(
         "--calib",
         type=Path,
@@ -126,7 +127,7 @@ def run_live_command(args: argparse.Namespace) -> int:
     from hw.sim.errors import SimError
     from inference.errors import InferenceError
     from inference.fusion.chunks import ChunkPolicy
-    from inference.fusion.network import SHIPPED_MODELS
+    from inference.fusion.network import SHIPPED_MODELS, depth_gate
     from inference.live.pipeline import LiveConfig
     from inference.live.replay import REPLAY_FUSION_QUEUE
     from inference.live.run import live_outputs, run_live
@@ -155,7 +156,7 @@ def run_live_command(args: argparse.Namespace) -> int:
                             seconds=None if args.sim else args.seconds,
                             policy=ChunkPolicy(max_frames=args.chunk),
                             refine_pose=not args.no_pose_refine,
-                            refine_depth=not args.no_depth_refine,
+                            refine_depth=not args.no_depth_refine, gate=depth_gate(args),
                             fusion_queue=REPLAY_FUSION_QUEUE if args.replay else 1)  # fmt: skip
         with live_outputs(args.igtl, args.viewer, force=args.force) as outputs:
             figures = run_live(args.out, config, sim=sim, seconds=args.seconds or 10.0,

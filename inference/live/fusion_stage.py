@@ -18,6 +18,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from inference.fusion.chunks import ChunkFuser, ChunkPolicy
+from inference.fusion.depth_gate import DepthGate
 from inference.fusion.run_record import RunRecord
 from inference.fusion.types import ChunkMap
 from inference.fusion.volume import VolumeConfig
@@ -30,12 +31,12 @@ from inference.live.timings import StageTimes
 class FusionStage:
     """See the module docstring. `threads`: Open3D's."""
 
-    def __init__(self, volume: VolumeConfig, policy: ChunkPolicy, *,
+    def __init__(self, volume: VolumeConfig, policy: ChunkPolicy, gate: DepthGate | None, *,
                  to_fusion: Handoff[Inferred], to_output: Handoff[ChunkMap],
                  counters: LiveCounters, times: StageTimes, control: RunControl,
                  outputs: Sequence[Any] = (), partial_every_s: float = 10.0,
                  threads: int = 2) -> None:  # fmt: skip
-        self.fuser = ChunkFuser(volume, policy)
+        self.fuser = ChunkFuser(volume, policy, gate)
         self.record = RunRecord()
         self.to_fusion, self.to_output = to_fusion, to_output
         self.counters, self.times, self.control = counters, times, control

@@ -56,6 +56,7 @@ from hw.endoscope.source import StereoSource
 from hw.ndi.errors import NdiTimeoutError
 from hw.ndi.sample import ToolSample
 from inference.fusion.chunks import ChunkFuser, ChunkPolicy
+from inference.fusion.depth_gate import DepthGate, gated_volume, source_gate
 from inference.fusion.run_record import RunRecord, WrittenChunk
 from inference.fusion.sources import DEPTH_SOURCES, POSE_SOURCES
 from inference.fusion.types import ChunkMap, LabelledGeometry, Prediction, RectifiedFrame
@@ -84,7 +85,8 @@ class LiveConfig:
     from the first frame received (host time; None: until the stream ends or `stop`); the
     fusion `volume` (without the image colour: every map a live run writes or streams is in
     class colours, and Open3D's depth-only integrate costs ~30 % less,
-    `inference.fusion.volume`) and chunk `policy`; `stall_s`, how long the camera may deliver
+    `inference.fusion.volume`), the `gate` of network depth (`inference.fusion.depth_gate`;
+    None: none) and chunk `policy`; `stall_s`, how long the camera may deliver
     nothing (5 s: a camera's first frame can come a second or two after its stream starts, a
     busy host's later); `first_sample_timeout_s` for the tracker's first sample;
     `fusion_queue` frames between inference and fusion; Open3D and OpenCV `threads`, and
@@ -96,6 +98,7 @@ class LiveConfig:
     depth: str = "network"
     seconds: float | None = None
     volume: VolumeConfig = field(default_factory=lambda: VolumeConfig(image_colour=False))
+    gate: DepthGate | None = field(default_factory=DepthGate)
     policy: ChunkPolicy = field(default_factory=ChunkPolicy)
     stall_s: float = 5.0
     first_sample_timeout_s: float = 10.0
@@ -120,6 +123,17 @@ class LiveConfig:
         for name in ("fusion_queue", "threads", "onnx_threads"):
             if getattr(self, name) < 1:
                 raise LiveUsageError(f"LiveConfig.{name} must be >= 1, got {getattr(self, name)}")
+
+    @property
+    def fusion_gate(self) -> DepthGate | None:
+        """The gate the fusion applies: `gate` for a depth source that is gated, else None."""
+        return source_gate(self.depth, self.gate)
+
+    @property
+    def fusion_volume(self) -> VolumeConfig:
+        """`volume` with the range of `fusion_gate`: what the fusion integrates and the scores
+        count."""
+        return gated_volume(self.volume, self.fusion_gate)
 
     @property
     def needs_nets(self) -> bool:
@@ -218,7 +232,8 @@ class LivePipeline:
             counters=self.counters, control=self.control,
         )  # fmt: skip
         self.fusion = FusionStage(
-            config.volume, config.policy, to_fusion=to_fusion, to_output=to_output,
+            config.fusion_volume, config.policy, config.fusion_gate, to_fusion=to_fusion,
+            to_output=to_output,
             counters=self.counters, times=self.times, control=self.control,
             outputs=self.outputs, partial_every_s=config.partial_every_s, threads=config.threads,
         )  # fmt: skip
@@ -316,7 +331,7 @@ class LivePipeline:
         raw_h, raw_w = (int(v) for v in self.devices.calibration.image_size[::-1])
         blank = np.zeros((raw_h, raw_w, 3), np.uint8)
         left, right = self.rectifier.apply(blank, blank)
-        depth = np.full((h, w), np.float32(self.config.volume.depth_max_mm / 2))
+        depth = np.full((h, w), np.float32(self.config.fusion_volume.depth_max_mm / 2))
         probs = None
         if self.nets is not None:
             for _ in range(2):  # the second call runs the pose net too
@@ -326,7 +341,7 @@ class LivePipeline:
         frame = RectifiedFrame(t_ns=0, index=0, left=left, right=right, K=self.inference.K,
                                baseline_mm=self.inference.baseline_mm)  # fmt: skip
         labels = np.ones((h, w), np.uint8)
-        fuser = ChunkFuser(self.config.volume, self.config.policy)
+        fuser = ChunkFuser(self.config.fusion_volume, self.config.policy, self.config.fusion_gate)
         fuser.add(frame, Prediction(depth_mm=depth, labels=labels, probs=probs), np.eye(4))
         fuser.finish()
 

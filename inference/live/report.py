@@ -192,6 +192,16 @@ def _drift(result: LiveResult) -> list[dict[str, Any]]:
     return drift
 
 
+def _gated(config: LiveConfig) -> str:
+    """What the depth gate did to the run's depth, for the report's first line."""
+    gate = config.fusion_gate
+    if gate is None:
+        return ""
+    return (f" (fused to {config.fusion_volume.depth_max_mm:g} mm, without depth edges and "
+            "grazing views: `inference.fusion.depth_gate`; the scores count the surface within "
+            "that range)")  # fmt: skip
+
+
 def _markdown(figures: dict[str, Any], config: LiveConfig) -> str:
     s = figures["summary"]
     lines = [
@@ -199,7 +209,8 @@ def _markdown(figures: dict[str, Any], config: LiveConfig) -> str:
         "",
         f"State: **{figures['state']}**" + (f" — {figures['error']}" if figures["error"] else ""),
         "",
-        f"Poses: {config.pose}; depth and labels: {config.depth}; {figures['seconds']:.1f} s.",
+        f"Poses: {config.pose}; depth and labels: {config.depth}{_gated(config)}; "
+        f"{figures['seconds']:.1f} s.",
         "",
         *_replayed(figures["about"].get("devices", {})),
         "| figure | value |",

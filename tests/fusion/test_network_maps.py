@@ -163,3 +163,25 @@ def test_network_poses_are_chained_at_the_models_stride(gap_session, tmp_path, c
     kept, refinements = figures["models"]["pose_refined"]  # one refinement per key after the first
     assert refinements == chain.keys - 1 and kept >= 0.75 * refinements
     assert error["ate_mm"] < 0.6 * error["no_motion_ate_mm"]
+
+
+def test_the_depth_gate_keeps_the_surface_the_rig_resolves(gap_session, tmp_path, capsys):
+    """Network depth through the gate (the default) against the same run without it: the map's
+    vertices lie closer to the knee (the far surfaces and depth-edge skirts are gone), it is
+    scored within the gate's range, and bad gate options are usage errors."""
+    runs = {}
+    for name, options in (("gated", ()), ("ungated", ("--no-depth-gate",))):
+        code, _, err, figures = fuse(gap_session, tmp_path / name, "--depth", "network",
+                                       "--pose", "gt", *options, capsys=capsys)  # fmt: skip
+        assert code == 0, err
+        runs[name] = figures
+    gated, ungated = (runs[n]["evaluation"]["overall"] for n in ("gated", "ungated"))
+    assert runs["gated"]["config"]["gate"]["max_depth_mm"] == 25.0
+    assert runs["ungated"]["config"]["gate"] is None
+    assert gated["accuracy_mm"] < 0.5 * ungated["accuracy_mm"], (gated, ungated)
+    assert gated["chamfer_mm"] < ungated["chamfer_mm"] and gated["chamfer_mm"] < 1.5
+    assert gated["truth_samples"] < ungated["truth_samples"]  # the truth within 25 mm only
+    for bad in ("0", "-3", "nan"):
+        with pytest.raises(SystemExit):
+            main(["fuse", str(gap_session), "--out", str(tmp_path / "bad"), "--max-depth-mm", bad])
+        assert "--max-depth-mm" in capsys.readouterr().err

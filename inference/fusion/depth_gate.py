@@ -1,0 +1,123 @@
+"""Which pixels of a network's depth map the fusion takes: the depth gate.
+
+A depth net (and the stereo refinement around it) is wrong in three kinds of places, and a
+TSDF turns each into surface that is not there:
+
+- **Far surfaces.** Depth from a rectified pair is ``z = f·B / d``: with the shipped rig's
+  f·B of 186 px·mm (f 122 px at 256², baseline 1.52 mm), a surface at 25 mm has a disparity of
+  7.4 px and one at 50 mm of 3.7 px, so an error of one pixel is 3.4 mm at 25 mm and 13 mm at
+  50 mm. Measured on held-out cadaver-look knees, the refined depth's mean error is 0.4 mm
+  below 10 mm, 1.5 mm at 15–20 mm, 3.4 mm at 20–30 mm and 7–13 mm beyond 30 mm, and it stays
+  the same from frame to frame (a median over 11 frames warped into one leaves it), so more
+  frames do not average it away. Far surfaces also fill the map: a pixel at 50 mm covers 25
+  times the area of one at 10 mm. `max_depth_mm` (25 mm) keeps the range the rig resolves.
+- **Depth edges.** Where a near surface hides a far one, the net's depth passes smoothly
+  between the two, and those pixels float in the gap as a skirt of false surface whose labels
+  are right for the pixel and wrong for the place. A pixel is dropped where the largest depth
+  within `edge_window_px` (5×5) is more than `edge_ratio` (1.1) times the smallest.
+- **Grazing views.** Where the surface is seen edge-on, a small error along the ray is a large
+  one across the surface. A pixel is dropped where the cosine between its viewing ray and the
+  normal of the depth map (from its back-projected points, smoothed with a Gaussian of
+  `normal_sigma_px`) is below `min_cos` (0.3, 73°).
+
+True depth (simulated sessions) needs none of it; `fuse` and `live` gate network depth only
+(`--max-depth-mm` sets the range; the map scores count the true surface within the same range,
+`inference.fusion.evaluate`).
+
+Numpy only at import (OpenCV when applied): the command line's options take their defaults
+from here.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from inference.fusion.errors import FusionUsageError
+
+if TYPE_CHECKING:
+    from inference.fusion.volume import VolumeConfig
+
+DEFAULT_MAX_DEPTH_MM = 25.0
+
+
+@dataclass(frozen=True)
+class DepthGate:
+    """See the module docstring: the range (mm), the edge test (window in px, ratio of the
+    largest to the smallest depth) and the grazing test (smallest cosine, normal smoothing px)."""
+
+    max_depth_mm: float = DEFAULT_MAX_DEPTH_MM
+    edge_window_px: int = 5
+    edge_ratio: float = 1.1
+    min_cos: float = 0.3
+    normal_sigma_px: float = 1.5
+
+    def __post_init__(self) -> None:
+        def check(name: str, ok: bool, wanted: str) -> None:
+            if not ok:
+                raise FusionUsageError(f"DepthGate.{name} must be {wanted}, "
+                                       f"got {getattr(self, name)!r}")  # fmt: skip
+
+        check("max_depth_mm", self.max_depth_mm > 0, "> 0")
+        check("edge_window_px", self.edge_window_px >= 3 and self.edge_window_px % 2 == 1,
+              "an odd number >= 3")  # fmt: skip
+        check("edge_ratio", self.edge_ratio > 1, "> 1")
+        check("min_cos", 0 <= self.min_cos < 1, "in [0, 1)")
+        check("normal_sigma_px", self.normal_sigma_px >= 0, ">= 0")
+
+    def apply(self, depth_mm: np.ndarray, K: np.ndarray) -> np.ndarray:
+        """`depth_mm` (H, W) float32 of the pinhole camera `K` (3×3, pixel centres at integers)
+        with 0 wherever the gate drops the pixel (and where it was 0 already)."""
+        if depth_mm.ndim != 2:
+            raise FusionUsageError(f"DepthGate.apply: depth must be (H, W), got {depth_mm.shape}")
+        depth = np.asarray(depth_mm, np.float32)
+        valid = (depth > 0) & (depth <= self.max_depth_mm)
+        keep = valid & ~self._edges(depth, valid) & (self._view_cosine(depth, K) >= self.min_cos)
+        return np.where(keep, depth, np.float32(0))
+
+    def _edges(self, depth: np.ndarray, valid: np.ndarray) -> np.ndarray:
+        """Pixels whose window spans more than `edge_ratio` in depth (invalid pixels ignored)."""
+        import cv2
+
+        window = np.ones((self.edge_window_px, self.edge_window_px), np.uint8)
+        largest = cv2.dilate(np.where(valid, depth, np.float32(0)), window)
+        smallest = cv2.erode(np.where(valid, depth, np.float32(np.inf)), window)
+        return largest / self.edge_ratio > smallest
+
+    def _view_cosine(self, depth: np.ndarray, K: np.ndarray) -> np.ndarray:
+        """|cos| of the angle between each pixel's viewing ray and the depth map's normal there
+        (0 where it has none). Next to invalid pixels the smoothing mixes in their zeros and
+        tilts the normal: those pixels tend to be dropped too."""
+        import cv2
+
+        h, w = depth.shape
+        v, u = np.mgrid[0:h, 0:w].astype(np.float32)
+        x_over_z = (u - np.float32(K[0, 2])) / np.float32(K[0, 0])
+        y_over_z = (v - np.float32(K[1, 2])) / np.float32(K[1, 1])
+        points = [x_over_z * depth, y_over_z * depth, depth]
+        if self.normal_sigma_px > 0:
+            points = [cv2.GaussianBlur(p, (0, 0), self.normal_sigma_px) for p in points]
+        p = np.stack(points, axis=-1)
+        normal = np.cross(np.gradient(p, axis=1), np.gradient(p, axis=0))
+        ray = np.stack([x_over_z, y_over_z, np.ones_like(depth)], axis=-1)
+        dot = np.abs(np.einsum("hwc,hwc->hw", normal, ray))
+        norms = np.linalg.norm(normal, axis=-1) * np.linalg.norm(ray, axis=-1)
+        return np.where(norms > 0, dot / np.maximum(norms, 1e-12), 0).astype(np.float32)
+
+
+def gated_volume(volume: VolumeConfig, gate: DepthGate | None) -> VolumeConfig:
+    """`volume` with its range cut to the `gate`'s (None: as it is): the depth the fusion
+    integrates, and the extent of the true surface its maps are scored against."""
+    if gate is None or gate.max_depth_mm >= volume.depth_max_mm:
+        return volume
+    return replace(volume, depth_max_mm=gate.max_depth_mm)
+
+
+def source_gate(depth_source: str, gate: DepthGate | None) -> DepthGate | None:
+    """`gate` for a depth source (a name in `inference.fusion.sources.DEPTH_SOURCES`) whose
+    depth the fusion gates, else None."""
+    from inference.fusion.sources import DEPTH_SOURCES
+
+    return gate if DEPTH_SOURCES[depth_source].gated else None
