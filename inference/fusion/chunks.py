@@ -99,7 +99,8 @@ class ChunkFuser:
     chunk's mesh, `volume_bytes` the largest volume's buffers. Each chunk's volume counts
     labels, or sums log-probabilities when the chunk's first frame comes with `probs`. With a
     `gate` (`inference.fusion.depth_gate`: for network depth), each depth map goes through it
-    first, and what it drops is neither fused nor counted as valid depth."""
+    first, and what it drops is neither fused nor counted as valid depth; the maps then keep
+    what at least the gate's `min_observations` frames saw."""
 
     def __init__(self, volume: VolumeConfig | None = None, policy: ChunkPolicy | None = None,
                  gate: DepthGate | None = None) -> None:  # fmt: skip
@@ -156,6 +157,13 @@ class ChunkFuser:
             closed.append(self._close("count"))
         return closed
 
+    @property
+    def min_observations(self) -> int:
+        """How many frames must have seen a voxel for the maps to keep it: the policy's, or the
+        gate's where that is more."""
+        gated = 1 if self.gate is None else self.gate.min_observations
+        return max(self.policy.min_observations, gated)
+
     def open_state(self) -> tuple[int, int, int, int]:
         """(index of the open chunk, or of the next one; frames fused into it; its volume's
         blocks in use; their capacity), for a status line. Call it from the fusing thread."""
@@ -170,7 +178,7 @@ class ChunkFuser:
         open; as costly as closing one (marching cubes over the volume)."""
         if self._chunk is None or not self._chunk.frames:
             return None
-        return self._chunk.volume.extract_mesh(self.policy.min_observations)
+        return self._chunk.volume.extract_mesh(self.min_observations)
 
     def finish(self) -> ChunkMap | None:
         """Close the open chunk (``end``); None when no frame is waiting."""
@@ -224,7 +232,7 @@ class ChunkFuser:
         assert chunk is not None and chunk.frames
         self._chunk = None
         start = time.perf_counter()
-        mesh = chunk.volume.extract_mesh(self.policy.min_observations)
+        mesh = chunk.volume.extract_mesh(self.min_observations)
         self.extract_s.append(time.perf_counter() - start)
         chunk_map = ChunkMap(
             index=self._next_index, mesh=mesh, frames=tuple(chunk.frames),

@@ -14,11 +14,21 @@ TSDF turns each into surface that is not there:
 - **Depth edges.** Where a near surface hides a far one, the net's depth passes smoothly
   between the two, and those pixels float in the gap as a skirt of false surface whose labels
   are right for the pixel and wrong for the place. A pixel is dropped where the largest depth
-  within `edge_window_px` (5×5) is more than `edge_ratio` (1.1) times the smallest.
+  within `edge_window_px` (5×5) is more than `edge_ratio` (1.15) times the smallest. (At 1.1
+  the test also fired on the seams between the stereo refinement's matched patches, differently
+  in each frame, and the maps lost surface that the frames then saw too seldom, below.)
 - **Grazing views.** Where the surface is seen edge-on, a small error along the ray is a large
   one across the surface. A pixel is dropped where the cosine between its viewing ray and the
   normal of the depth map (from its back-projected points, smoothed with a Gaussian of
   `normal_sigma_px`) is below `min_cos` (0.3, 73°).
+
+A surface only one or two frames saw is **unconfirmed**. With true depth, 95 % of a map's
+vertices were seen by three frames or more (the demo's knee); with the gated network depth,
+about 60 %, and the others are the wrong ones: on a held-out cadaver knee, dropping them took
+the vertices' mean error from 0.69 to 0.42 mm and the label accuracy from 0.89 to 0.93, while
+the true surface they alone covered raised the completeness from 0.48 to 0.79 mm. The maps
+keep what at least `min_observations` (3) frames saw, as multi-view stereo fusion keeps a
+point that several views agree on.
 
 True depth (simulated sessions) needs none of it; `fuse` and `live` gate network depth only
 (`--max-depth-mm` sets the range; the map scores count the true surface within the same range,
@@ -46,13 +56,15 @@ DEFAULT_MAX_DEPTH_MM = 25.0
 @dataclass(frozen=True)
 class DepthGate:
     """See the module docstring: the range (mm), the edge test (window in px, ratio of the
-    largest to the smallest depth) and the grazing test (smallest cosine, normal smoothing px)."""
+    largest to the smallest depth), the grazing test (smallest cosine, normal smoothing px) and
+    how many frames must have seen a voxel for the map to keep it."""
 
     max_depth_mm: float = DEFAULT_MAX_DEPTH_MM
     edge_window_px: int = 5
-    edge_ratio: float = 1.1
+    edge_ratio: float = 1.15
     min_cos: float = 0.3
     normal_sigma_px: float = 1.5
+    min_observations: int = 3
 
     def __post_init__(self) -> None:
         def check(name: str, ok: bool, wanted: str) -> None:
@@ -66,6 +78,7 @@ class DepthGate:
         check("edge_ratio", self.edge_ratio > 1, "> 1")
         check("min_cos", 0 <= self.min_cos < 1, "in [0, 1)")
         check("normal_sigma_px", self.normal_sigma_px >= 0, ">= 0")
+        check("min_observations", self.min_observations >= 1, ">= 1")
 
     def apply(self, depth_mm: np.ndarray, K: np.ndarray) -> np.ndarray:
         """`depth_mm` (H, W) float32 of the pinhole camera `K` (3×3, pixel centres at integers)

@@ -341,6 +341,13 @@ class SemanticVolume:
                           for k in range(c.n_classes)], axis=1)  # fmt: skip
         return np.argmax(score, axis=1).astype(np.uint8)
 
+    def _seen_by_more_than(self, weight: float) -> bool:
+        """Whether a voxel of the active blocks has a weight (frames) above `weight`."""
+        if not self.active_blocks:
+            return False
+        active = self._grid.hashmap().active_buf_indices().numpy()
+        return bool((self._grid.attribute("weight").numpy()[active] > weight).any())
+
     def extract_mesh(self, min_observations: int = 1) -> LabelledGeometry:
         """The mesh of the zero crossing among voxels seen by at least `min_observations`
         frames (marching cubes: its vertices lie on voxel edges), with labels (`labels_at`),
@@ -348,7 +355,9 @@ class SemanticVolume:
         if min_observations < 1:
             raise FusionUsageError(f"min_observations must be >= 1, got {min_observations}")
         threshold = min_observations - 0.5  # Open3D keeps weights strictly above it
-        mesh = self._grid.extract_triangle_mesh(threshold, -1) if self.active_blocks else None
+        mesh = None
+        if self._seen_by_more_than(threshold):  # else Open3D fails on its empty colour tensor
+            mesh = self._grid.extract_triangle_mesh(threshold, -1)
         if mesh is None or "positions" not in mesh.vertex:  # nothing to extract
             empty = np.zeros((0, 3), np.float32)
             return LabelledGeometry(empty, np.zeros(0, np.uint8), np.zeros((0, 3), np.uint8),

@@ -1,6 +1,7 @@
 """The depth gate on depth maps whose answer is known: the range, a depth step's skirt and
 the viewing angle, each dropped where its bound says and kept elsewhere; its use by the chunk
-fuser (a frame gated to too little depth is skipped as such); its settings checked."""
+fuser (a frame gated to too little depth is skipped as such, and the maps keep only what enough
+frames saw); its settings checked."""
 
 from __future__ import annotations
 
@@ -87,6 +88,24 @@ def test_the_fuser_skips_a_frame_the_gate_leaves_without_depth():
     assert ungated.fused == 1 and ungated.finish() is not None
 
 
+@pytest.mark.parametrize(("frames", "kept"), [(2, False), (3, True)])
+def test_the_maps_of_gated_depth_keep_what_enough_frames_saw(frames, kept):
+    near = np.full((SIZE, SIZE), 10.0, np.float32)
+    prediction = Prediction(depth_mm=near, labels=np.ones((SIZE, SIZE), np.uint8))
+    gate = DepthGate(min_observations=3)
+    fuser = ChunkFuser(VolumeConfig(voxel_mm=0.5, image_colour=False), ChunkPolicy(), gate)
+    assert fuser.min_observations == 3
+    for i in range(frames):
+        frame = RectifiedFrame(t_ns=i * 40_000_000, index=i,
+                               left=np.zeros((SIZE, SIZE, 3), np.uint8), right=None, K=K,
+                               baseline_mm=1.5)  # fmt: skip
+        fuser.add(frame, prediction, np.eye(4))
+    chunk = fuser.finish()
+    assert chunk is not None and (len(chunk.mesh) > 300) == kept and fuser.fused == frames
+    # the policy's count wins where it is the larger
+    assert ChunkFuser(policy=ChunkPolicy(min_observations=5), gate=gate).min_observations == 5
+
+
 def test_only_network_depth_is_gated_and_a_wider_volume_range_is_cut():
     gate = DepthGate(max_depth_mm=20.0)
     assert source_gate("network", gate) is gate and source_gate("gt", gate) is None
@@ -98,7 +117,7 @@ def test_only_network_depth_is_gated_and_a_wider_volume_range_is_cut():
 @pytest.mark.parametrize(
     ("field", "value"),
     [("max_depth_mm", 0.0), ("edge_window_px", 4), ("edge_ratio", 1.0), ("min_cos", 1.0),
-     ("normal_sigma_px", -1.0)],
+     ("normal_sigma_px", -1.0), ("min_observations", 0)],
 )  # fmt: skip
 def test_bad_settings_name_the_field(field, value):
     with pytest.raises(FusionUsageError, match=rf"DepthGate\.{field} must be"):

@@ -229,3 +229,18 @@ def test_a_frame_without_depth_fuses_nothing():
     mesh = volume.extract_mesh()
     assert len(blocks) == 0 and volume.frames == 1 and len(mesh) == 0
     assert mesh.triangles is not None and mesh.triangles.shape == (0, 3)
+
+
+def test_a_map_no_voxel_of_which_was_seen_often_enough_is_empty():
+    """Open3D's meshing fails on a depth-only volume (no image colour, as live runs fuse)
+    none of whose voxels passes the weight threshold; the map is then empty, as for a volume
+    with nothing in it."""
+    volume = SemanticVolume(VolumeConfig(voxel_mm=0.5, image_colour=False))
+    K = np.array([[60.0, 0, 31.5], [0, 60.0, 31.5], [0, 0, 1]])
+    depth = np.full((64, 64), 10.0, np.float32)
+    blocks = volume.blocks_for(depth, K, np.eye(4))
+    volume.integrate(blocks, depth, np.zeros((64, 64, 3), np.uint8), K, np.eye(4),
+                     labels=np.ones((64, 64), np.uint8))  # fmt: skip
+    assert len(volume.extract_mesh(1)) > 300  # a 10 mm square at 0.5 mm
+    empty = volume.extract_mesh(2)  # one frame saw it
+    assert len(empty) == 0 and empty.triangles.shape == (0, 3)
