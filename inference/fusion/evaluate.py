@@ -13,10 +13,11 @@ Definitions (world mm):
 
 Only the part of the surface the camera saw counts on the truth side (`seen_surface`): the
 truth samples are the ground-truth depth maps of the fused frames, every `stride`-th pixel
-with depth in (0, `depth_max_mm`], back-projected from the frames' true poses and moved onto
-the nearest point of the true surface (which removes what the remap to the rectified grid
-costs the depth maps), then thinned to one sample per cell of `spacing_mm`, so that surface
-seen by many frames does not weigh more. The map side is every vertex of the map, against the
+with depth in (0, `depth_max_mm`] (the range the map was fused to: for network depth, the
+depth gate's, `inference.fusion.depth_gate`), back-projected from the frames' true poses and
+moved onto the nearest point of the true surface (which removes what the remap to the
+rectified grid costs the depth maps), then thinned to one sample per cell of `spacing_mm`, so
+that surface seen by many frames does not weigh more. The map side is every vertex of the map, against the
 whole true surface.
 
 **Overall** scores of a run (`overall_scores`, offline and live alike) pool the chunk maps'
