@@ -95,7 +95,11 @@ def test_a_session_without_truth_replays_to_maps_without_scores(recorded_session
     assert figures["summary"]["input_fps"] == pytest.approx(50.0, rel=0.02)
     assert figures["evaluation"] is None and "chamfer_mm" not in figures["summary"]
     assert figures["chunks"] and (out / figures["chunks"][0]["files"][0]).is_file()
-    assert "a session without truth) at 2×" in (out / "report.md").read_text(encoding="utf-8")
+    report = (out / "report.md").read_text(encoding="utf-8")
+    assert "a session without truth) at 2×" in report
+    # network depth goes through the depth gate, and the report says so
+    assert "depth and labels: network (fused to 25 mm, without depth edges" in report
+    assert figures["config"]["gate"]["max_depth_mm"] == 25.0
     with pytest.raises(LiveUsageError, match=r"need the simulated rig .* or a replayed session "
                        "with truth"):  # fmt: skip
         run_live(tmp_path / "gt", LiveConfig(pose="gt", depth="gt"), replay=session,
