@@ -17,8 +17,8 @@ with depth in (0, `depth_max_mm`] (the range the map was fused to: for network d
 depth gate's, `inference.fusion.depth_gate`), back-projected from the frames' true poses and
 moved onto the nearest point of the true surface (which removes what the remap to the
 rectified grid costs the depth maps), then thinned to one sample per cell of `spacing_mm`, so
-that surface seen by many frames does not weigh more. The map side is every vertex of the map, against the
-whole true surface.
+that surface seen by many frames does not weigh more. The map side is every vertex of the map,
+against the whole true surface.
 
 **Overall** scores of a run (`overall_scores`, offline and live alike) pool the chunk maps'
 scores: accuracy, precision and label accuracy over all the chunks' vertices, completeness and
