@@ -8,11 +8,14 @@ offline fusion loads its nets with `load_nets`, and a caller with no rig to chec
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from inference.fusion.errors import FusionUsageError
+
+if TYPE_CHECKING:
+    from inference.fusion.depth_gate import DepthGate
 
 SHIPPED_MODELS = Path(__file__).resolve().parents[2] / "models"
 NET_FILES = ("depth", "seg", "pose")  # FrameNets.load's order; one ``*_<kind>.onnx`` each
@@ -46,7 +49,7 @@ def add_depth_gate_options(parser: Any) -> None:
                         "volume's range, depth edges and grazing views included")  # fmt: skip
 
 
-def depth_gate(args: Any) -> Any:
+def depth_gate(args: Any) -> DepthGate | None:
     """The `inference.fusion.depth_gate.DepthGate` of the options `add_depth_gate_options`
     added (None with ``--no-depth-gate``)."""
     from inference.fusion.depth_gate import DepthGate

@@ -94,9 +94,9 @@ class FuseConfig:
     PLY and picture `colour` ("class" or "image"), whether to `evaluate` simulated sessions,
     Open3D, OpenCV and onnxruntime `threads` per session, `view_px` (the size of each rendered
     view), `stereo_every` (the stereo agreement compares every n-th frame) and `queue_frames`
-    (the frames posed ahead of the fusion). The volume keeps the
-    image colour only for maps shown in it (``colour="image"``; `volume.image_colour` is set
-    so): class-coloured maps are the same without it, and cheaper (`inference.fusion.volume`)."""
+    (the frames posed ahead of the fusion). The volume keeps the image colour only for maps
+    shown in it (``colour="image"``; `volume.image_colour` is set so): class-coloured maps are
+    the same without it, and cheaper (`inference.fusion.volume`)."""
 
     pose: str = "tracker"
     depth: str = "network"
