@@ -124,3 +124,15 @@ def test_bad_settings_name_the_field(field, value):
         DepthGate(**{field: value})
     with pytest.raises(FusionUsageError, match=r"depth must be \(H, W\)"):
         DepthGate().apply(np.zeros((2, 4, 4), np.float32), K)
+
+
+def test_fuse_says_when_the_gate_left_frames_without_depth():
+    from inference.fusion.cli import _figure_lines
+
+    figures = {"config": {"depth": "network", "gate": {"max_depth_mm": 2.0}},
+               "skipped": {"little_depth": 40, "no_pose": 0}}  # fmt: skip
+    assert _figure_lines(figures) == [
+        "40 frames had too little depth within the depth gate's 2 mm (--max-depth-mm)"
+    ]
+    figures["config"]["gate"] = None  # --no-depth-gate: the frames had too little depth anyway
+    assert _figure_lines(figures) == []
