@@ -32,8 +32,8 @@ def test_the_range_keeps_depth_up_to_max_depth_only():
     depth = np.full((SIZE, SIZE), 10.0, np.float32)
     depth[:, SIZE // 2 :] = 30.0
     gated = DepthGate(max_depth_mm=25.0, min_cos=0.0).apply(depth, K)
-    # the far half is gone; the near half stays but for the edge test's two columns at the step
-    # (their window sees no valid depth beyond it: the dropped far half is not compared)
+    # the far half is gone; the near half stays whole: the edge test compares valid depth only,
+    # and the far half is out of range
     assert np.all(gated[:, SIZE // 2 :] == 0)
     assert np.all(gated[:, : SIZE // 2] == 10.0)
 
