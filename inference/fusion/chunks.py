@@ -126,7 +126,8 @@ class ChunkFuser:
             raise FusionUsageError(f"frame {frame.index}: depth {prediction.depth_mm.shape} "
                                    f"and image {frame.left.shape[:2]} differ in size")  # fmt: skip
         if self.gate is not None:
-            prediction = replace(prediction, depth_mm=self.gate.apply(prediction.depth_mm, frame.K))
+            depth = self.gate.apply(prediction.depth_mm, frame.K, frame.baseline_mm)
+            prediction = replace(prediction, depth_mm=depth)
         reason = self._skip_reason(frame, prediction, T_world_cam)
         if reason is not None:
             self._skip(reason, frame.index)

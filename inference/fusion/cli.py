@@ -121,7 +121,7 @@ def _figure_lines(figures: dict) -> list[str]:
     too_little = (figures.get("skipped") or {}).get("little_depth", 0)
     if too_little and config.get("depth") == "network" and config.get("gate"):
         lines.append(f"{too_little} frames had too little depth within the depth gate's "
-                     f"{config['gate']['max_depth_mm']:g} mm (--max-depth-mm)")  # fmt: skip
+                     f"{config['gate']['max_depth_mm']:.1f} mm (--max-depth-mm)")  # fmt: skip
     if figures.get("bridged"):
         lines.append(f"bridged by the pose net: {figures['bridged']} frames")
     agreement = figures.get("stereo_agreement") or {}

@@ -9,8 +9,11 @@ TSDF turns each into surface that is not there:
   50 mm. Measured on held-out cadaver-look knees, the refined depth's mean error is 0.4 mm
   below 10 mm, 1.5 mm at 15–20 mm, 3.4 mm at 20–30 mm and 7–13 mm beyond 30 mm, and it stays
   the same from frame to frame (a median over 11 frames warped into one leaves it), so more
-  frames do not average it away. Far surfaces also fill the map: a pixel at 50 mm covers 25
-  times the area of one at 10 mm. `max_depth_mm` (25 mm) keeps the range the rig resolves.
+  frames do not average it away: it is about one pixel of disparity at every depth. Far
+  surfaces also fill the map: a pixel at 50 mm covers 25 times the area of one at 10 mm. The
+  gate keeps the range the rig resolves: where the disparity is at least `min_disparity_px`
+  (7.5 px, so that one pixel is at most 13 % of the depth), ``f·B / 7.5`` — 24.7 mm on the
+  shipped rig —, or to `max_depth_mm` where that is given (`--max-depth-mm`).
 - **Depth edges.** Where a near surface hides a far one, the net's depth passes smoothly
   between the two, and those pixels float in the gap as a skirt of false surface whose labels
   are right for the pixel and wrong for the place. A pixel is dropped where the largest depth
@@ -31,7 +34,7 @@ keep what at least `min_observations` (3) frames saw, as multi-view stereo fusio
 point that several views agree on.
 
 True depth (simulated sessions) needs none of it; `fuse` and `live` gate network depth only
-(`--max-depth-mm` sets the range; the map scores count the true surface within the same range,
+(`--max-depth-mm` sets the range instead; the map scores count the true surface within the same range,
 `inference.fusion.evaluate`).
 
 It costs ~5–7 ms a 256² frame here (in the fusion's thread, which then integrates fewer
@@ -43,7 +46,7 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass, replace
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Protocol, TypeVar
 
 import numpy as np
 
@@ -52,16 +55,25 @@ from inference.fusion.errors import FusionUsageError
 if TYPE_CHECKING:
     from inference.fusion.volume import VolumeConfig
 
-DEFAULT_MAX_DEPTH_MM = 25.0
+
+class _HasGate(Protocol):
+    gate: DepthGate | None
+
+
+Config = TypeVar("Config", bound=_HasGate)
+
+DEFAULT_MIN_DISPARITY_PX = 7.5
 
 
 @dataclass(frozen=True)
 class DepthGate:
-    """See the module docstring: the range (mm), the edge test (window in px, ratio of the
-    largest to the smallest depth), the grazing test (smallest cosine, normal smoothing px) and
-    how many frames must have seen a voxel for the map to keep it."""
+    """See the module docstring: the range (`max_depth_mm`, or None: from the camera and
+    `min_disparity_px`), the edge test (window in px, ratio of the largest to the smallest
+    depth), the grazing test (smallest cosine, normal smoothing px) and how many frames must
+    have seen a voxel for the map to keep it."""
 
-    max_depth_mm: float = DEFAULT_MAX_DEPTH_MM
+    max_depth_mm: float | None = None
+    min_disparity_px: float = DEFAULT_MIN_DISPARITY_PX
     edge_window_px: int = 5
     edge_ratio: float = 1.15
     min_cos: float = 0.3
@@ -74,7 +86,8 @@ class DepthGate:
                 raise FusionUsageError(f"DepthGate.{name} must be {wanted}, "
                                        f"got {getattr(self, name)!r}")  # fmt: skip
 
-        check("max_depth_mm", self.max_depth_mm > 0, "> 0")
+        check("max_depth_mm", self.max_depth_mm is None or self.max_depth_mm > 0, "> 0 or None")
+        check("min_disparity_px", self.min_disparity_px > 0, "> 0")
         check("edge_window_px", self.edge_window_px >= 3 and self.edge_window_px % 2 == 1,
               "an odd number >= 3")  # fmt: skip
         check("edge_ratio", self.edge_ratio > 1, "> 1")
@@ -82,13 +95,26 @@ class DepthGate:
         check("normal_sigma_px", self.normal_sigma_px >= 0, ">= 0")
         check("min_observations", self.min_observations >= 1, ">= 1")
 
-    def apply(self, depth_mm: np.ndarray, K: np.ndarray) -> np.ndarray:
-        """`depth_mm` (H, W) float32 of the pinhole camera `K` (3×3, pixel centres at integers)
-        with 0 wherever the gate drops the pixel (and where it was 0 already)."""
+    def for_camera(self, focal_px: float, baseline_mm: float) -> DepthGate:
+        """This gate with its range in mm: `max_depth_mm` where given, else the depth at which
+        the rectified camera's disparity (focal length `focal_px`, baseline `baseline_mm`) falls
+        to `min_disparity_px`."""
+        if self.max_depth_mm is not None:
+            return self
+        if not focal_px > 0 or not baseline_mm > 0:
+            raise FusionUsageError(f"DepthGate.for_camera needs focal_px and baseline_mm > 0, "
+                                   f"got {focal_px} and {baseline_mm}")  # fmt: skip
+        return replace(self, max_depth_mm=focal_px * baseline_mm / self.min_disparity_px)
+
+    def apply(self, depth_mm: np.ndarray, K: np.ndarray, baseline_mm: float) -> np.ndarray:
+        """`depth_mm` (H, W) float32 of the rectified pinhole camera `K` (3×3, pixel centres at
+        integers) and `baseline_mm`, with 0 wherever the gate drops the pixel (and where it was
+        0 already)."""
         if depth_mm.ndim != 2:
             raise FusionUsageError(f"DepthGate.apply: depth must be (H, W), got {depth_mm.shape}")
+        max_depth_mm = self.for_camera(float(K[0, 0]), baseline_mm).max_depth_mm
         depth = np.asarray(depth_mm, np.float32)
-        valid = (depth > 0) & (depth <= self.max_depth_mm)
+        valid = (depth > 0) & (depth <= max_depth_mm)
         keep = valid & ~self._edges(depth, valid) & (self._view_cosine(depth, K) >= self.min_cos)
         return np.where(keep, depth, np.float32(0))
 
@@ -139,9 +165,15 @@ def _rays_of(shape: tuple[int, int],
 
 
 def gated_volume(volume: VolumeConfig, gate: DepthGate | None) -> VolumeConfig:
-    """`volume` with its range cut to the `gate`'s (None: as it is): the depth the fusion
-    integrates, and the extent of the true surface its maps are scored against."""
-    if gate is None or gate.max_depth_mm >= volume.depth_max_mm:
+    """`volume` with its range cut to the `gate`'s (None: as it is; the gate's range known:
+    `DepthGate.for_camera`): the depth the fusion integrates, and the extent of the true
+    surface its maps are scored against."""
+    if gate is None:
+        return volume
+    if gate.max_depth_mm is None:
+        raise FusionUsageError("gated_volume: the gate's range is not known yet (bind it to the "
+                               "camera with DepthGate.for_camera)")  # fmt: skip
+    if gate.max_depth_mm >= volume.depth_max_mm:
         return volume
     return replace(volume, depth_max_mm=gate.max_depth_mm)
 
@@ -152,3 +184,13 @@ def source_gate(depth_source: str, gate: DepthGate | None) -> DepthGate | None:
     from inference.fusion.sources import DEPTH_SOURCES
 
     return gate if DEPTH_SOURCES[depth_source].gated else None
+
+
+def gate_for_camera(config: Config, focal_px: float, baseline_mm: float) -> Config:
+    """`config` (a frozen dataclass with a ``gate`` field: `inference.fusion.offline.FuseConfig`,
+    `inference.live.pipeline.LiveConfig`) with its gate's range known for the rectified camera
+    (`DepthGate.for_camera`)."""
+    gate = config.gate
+    if gate is None:
+        return config
+    return replace(config, gate=gate.for_camera(focal_px, baseline_mm))

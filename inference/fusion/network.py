@@ -36,14 +36,13 @@ def add_depth_gate_options(parser: Any) -> None:
     """The ``--max-depth-mm`` and ``--no-depth-gate`` options of a command that fuses network
     depth (an `argparse.ArgumentParser`); `depth_gate` reads them."""
     from arthromap.cli import number
-    from inference.fusion.depth_gate import DEFAULT_MAX_DEPTH_MM
+    from inference.fusion.depth_gate import DEFAULT_MIN_DISPARITY_PX
 
     parser.add_argument("--max-depth-mm", type=number(float, above=0), metavar="MM",
-                        default=DEFAULT_MAX_DEPTH_MM,
-                        help="--depth network: the farthest depth fused, mm (default "
-                        f"{DEFAULT_MAX_DEPTH_MM:g}: beyond it one pixel of disparity is more "
-                        "than 3.4 mm of depth on the shipped rig); the maps are scored within "
-                        "it")  # fmt: skip
+                        help="--depth network: the farthest depth fused, mm (default: where the "
+                        f"disparity falls to {DEFAULT_MIN_DISPARITY_PX:g} px, f·B / "
+                        f"{DEFAULT_MIN_DISPARITY_PX:g}: 24.7 mm on the shipped rig); the maps "
+                        "are scored within it")  # fmt: skip
     parser.add_argument("--no-depth-gate", action="store_true",
                         help="--depth network: fuse every pixel of the net's depth to the "
                         "volume's range, depth edges and grazing views included")  # fmt: skip

@@ -53,7 +53,7 @@ from typing import Any, TextIO
 import numpy as np
 
 from inference.fusion.chunks import ChunkPolicy
-from inference.fusion.depth_gate import DepthGate, gated_volume, source_gate
+from inference.fusion.depth_gate import DepthGate, gate_for_camera, gated_volume, source_gate
 from inference.fusion.errors import FusionOutputExistsError, FusionUsageError
 from inference.fusion.run_record import (
     CHUNK_PATTERNS,
@@ -235,6 +235,7 @@ def fuse_session(path: str | Path, out_dir: str | Path, config: FuseConfig,
     path, out_dir = Path(path), Path(out_dir)
     session = open_session(path, config)
     rectifier = RemapRectifier(session.calibration())
+    config = gate_for_camera(config, float(rectifier.K[0, 0]), float(rectifier.baseline_mm))
     context = Context(_nets(config, rectifier), config.bridge_frames)
     depth_source = DEPTH_SOURCES[config.depth](context)
     pose_source = POSE_SOURCES[config.pose](context)

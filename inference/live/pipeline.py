@@ -56,7 +56,7 @@ from hw.endoscope.source import StereoSource
 from hw.ndi.errors import NdiTimeoutError
 from hw.ndi.sample import ToolSample
 from inference.fusion.chunks import ChunkFuser, ChunkPolicy
-from inference.fusion.depth_gate import DepthGate, gated_volume, source_gate
+from inference.fusion.depth_gate import DepthGate, gate_for_camera, gated_volume, source_gate
 from inference.fusion.run_record import RunRecord, WrittenChunk
 from inference.fusion.sources import DEPTH_SOURCES, POSE_SOURCES
 from inference.fusion.types import ChunkMap, LabelledGeometry, Prediction, RectifiedFrame
@@ -215,6 +215,8 @@ class LivePipeline:
         T_sensor_cam = devices.calibration.T_sensor_cam
         if T_sensor_cam is None:
             raise LiveUsageError("the calibration has no hand-eye (T_sensor_cam)")
+        # the depth gate's range, from the rectified camera (`inference.fusion.depth_gate`)
+        config = gate_for_camera(config, float(rectifier.K[0, 0]), float(rectifier.baseline_mm))
         self.devices, self.config, self.nets = devices, config, nets
         self.rectifier = rectifier
         self.outputs = tuple(outputs)

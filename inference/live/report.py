@@ -197,7 +197,7 @@ def _gated(config: LiveConfig) -> str:
     gate = config.fusion_gate
     if gate is None:
         return ""
-    return (f" (fused to {config.fusion_volume.depth_max_mm:g} mm, without depth edges and "
+    return (f" (fused to {config.fusion_volume.depth_max_mm:.1f} mm, without depth edges and "
             "grazing views: `inference.fusion.depth_gate`; the scores count the surface within "
             "that range)")  # fmt: skip
 

@@ -101,6 +101,7 @@ def run_live(out: str | Path, config: LiveConfig, *, sim: Any = None, seconds: f
         with _stop_on_interrupt(pipeline):
             result = pipeline.run()
         truth = devices.truth_surface() if devices.truth_surface is not None else None
+        config = pipeline.config  # with the depth gate's range for this camera
         evaluation = finish_chunks(result, out, truth, rectifier.K, config.fusion_volume, view_px)
         if truth_dir is not None:
             with contextlib.suppress(OSError):  # its files are removed once scored

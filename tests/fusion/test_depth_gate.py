@@ -16,6 +16,7 @@ from inference.fusion.volume import VolumeConfig
 
 SIZE = 64
 K = np.array([[60.0, 0, 31.5], [0, 60.0, 31.5], [0, 0, 1]])
+B = 2.0  # mm: f·B = 120 px·mm, so the gate's own range is 16 mm (7.5 px of disparity)
 
 
 def tilted_plane(angle_deg: float, z0: float = 10.0) -> np.ndarray:
@@ -31,24 +32,37 @@ def tilted_plane(angle_deg: float, z0: float = 10.0) -> np.ndarray:
 def test_the_range_keeps_depth_up_to_max_depth_only():
     depth = np.full((SIZE, SIZE), 10.0, np.float32)
     depth[:, SIZE // 2 :] = 30.0
-    gated = DepthGate(max_depth_mm=25.0, min_cos=0.0).apply(depth, K)
+    gated = DepthGate(max_depth_mm=25.0, min_cos=0.0).apply(depth, K, B)
     # the far half is gone; the near half stays whole: the edge test compares valid depth only,
     # and the far half is out of range
     assert np.all(gated[:, SIZE // 2 :] == 0)
     assert np.all(gated[:, : SIZE // 2] == 10.0)
 
 
+def test_the_range_follows_the_cameras_disparity_unless_given():
+    gate = DepthGate(min_cos=0.0)
+    assert gate.for_camera(60.0, 2.0).max_depth_mm == pytest.approx(16.0)  # 120 / 7.5 px
+    assert gate.for_camera(60.0, 4.0).max_depth_mm == pytest.approx(32.0)  # twice the baseline
+    assert DepthGate(max_depth_mm=25.0).for_camera(60.0, 4.0).max_depth_mm == 25.0
+    depth = np.full((SIZE, SIZE), 20.0, np.float32)
+    assert not gate.apply(depth, K, 2.0).any() and gate.apply(depth, K, 4.0).all()
+    with pytest.raises(FusionUsageError, match="range is not known yet"):
+        gated_volume(VolumeConfig(), gate)
+    with pytest.raises(FusionUsageError, match="focal_px and baseline_mm > 0"):
+        gate.for_camera(60.0, 0.0)
+
+
 def test_a_depth_step_loses_its_skirt_and_nothing_else():
     depth = np.full((SIZE, SIZE), 10.0, np.float32)
     depth[:, 32:] = 12.0  # a 20 % step between columns 31 and 32
-    gated = DepthGate(min_cos=0.0).apply(depth, K)
+    gated = DepthGate(min_cos=0.0).apply(depth, K, B)
     dropped = np.flatnonzero(gated[10] == 0)
     # a 5×5 window reaches 2 px: columns 30-33 see both sides of the step
     assert dropped.tolist() == [30, 31, 32, 33]
     assert np.all(gated[:, :30] == 10.0) and np.all(gated[:, 34:] == 12.0)
     # a step within the ratio (5 %) is surface, and stays
     depth[:, 32:] = 10.5
-    assert np.all(DepthGate(min_cos=0.0).apply(depth, K) > 0)
+    assert np.all(DepthGate(min_cos=0.0).apply(depth, K, B) > 0)
 
 
 @pytest.mark.parametrize("angle_deg", [0, 45, 60])  # steeper: the plane crosses z = 0 in view
@@ -56,7 +70,7 @@ def test_grazing_views_are_dropped_where_the_ray_meets_the_surface_beyond_the_an
     depth = tilted_plane(angle_deg)
     assert np.all(depth > 0)
     gate = DepthGate(max_depth_mm=1e3, edge_ratio=10.0, min_cos=0.3, normal_sigma_px=0)
-    kept = gate.apply(depth, K) > 0
+    kept = gate.apply(depth, K, B) > 0
     # the true cosine between each pixel's ray (x/z, y/z, 1) and the plane's normal
     a = np.radians(angle_deg)
     y_over_z, x_over_z = np.mgrid[0:SIZE, 0:SIZE] - K[:2, 2, None, None]
@@ -69,14 +83,14 @@ def test_grazing_views_are_dropped_where_the_ray_meets_the_surface_beyond_the_an
 def test_smoothing_keeps_a_noisy_frontal_surface():
     rng = np.random.default_rng(0)
     depth = (10.0 + rng.normal(0, 0.05, (SIZE, SIZE))).astype(np.float32)
-    gated = DepthGate().apply(depth, K)
+    gated = DepthGate().apply(depth, K, B)
     assert np.count_nonzero(gated) / gated.size > 0.9
 
 
 def test_the_fuser_skips_a_frame_the_gate_leaves_without_depth():
     far = np.full((SIZE, SIZE), 40.0, np.float32)
     frame = RectifiedFrame(t_ns=0, index=0, left=np.zeros((SIZE, SIZE, 3), np.uint8), right=None,
-                           K=K, baseline_mm=1.5)  # fmt: skip
+                           K=K, baseline_mm=B)  # fmt: skip
     prediction = Prediction(depth_mm=far, labels=np.ones((SIZE, SIZE), np.uint8))
     gate = DepthGate(max_depth_mm=25.0)
     volume = gated_volume(VolumeConfig(voxel_mm=0.5), gate)
@@ -98,7 +112,7 @@ def test_the_maps_of_gated_depth_keep_what_enough_frames_saw(frames, kept):
     for i in range(frames):
         frame = RectifiedFrame(t_ns=i * 40_000_000, index=i,
                                left=np.zeros((SIZE, SIZE, 3), np.uint8), right=None, K=K,
-                               baseline_mm=1.5)  # fmt: skip
+                               baseline_mm=B)  # fmt: skip
         fuser.add(frame, prediction, np.eye(4))
     chunk = fuser.finish()
     assert chunk is not None and (len(chunk.mesh) > 300) == kept and fuser.fused == frames
@@ -116,14 +130,14 @@ def test_only_network_depth_is_gated_and_a_wider_volume_range_is_cut():
 
 @pytest.mark.parametrize(
     ("field", "value"),
-    [("max_depth_mm", 0.0), ("edge_window_px", 4), ("edge_ratio", 1.0), ("min_cos", 1.0),
-     ("normal_sigma_px", -1.0), ("min_observations", 0)],
+    [("max_depth_mm", 0.0), ("min_disparity_px", 0.0), ("edge_window_px", 4),
+     ("edge_ratio", 1.0), ("min_cos", 1.0), ("normal_sigma_px", -1.0), ("min_observations", 0)],
 )  # fmt: skip
 def test_bad_settings_name_the_field(field, value):
     with pytest.raises(FusionUsageError, match=rf"DepthGate\.{field} must be"):
         DepthGate(**{field: value})
     with pytest.raises(FusionUsageError, match=r"depth must be \(H, W\)"):
-        DepthGate().apply(np.zeros((2, 4, 4), np.float32), K)
+        DepthGate().apply(np.zeros((2, 4, 4), np.float32), K, B)
 
 
 def test_fuse_says_when_the_gate_left_frames_without_depth():
@@ -132,7 +146,7 @@ def test_fuse_says_when_the_gate_left_frames_without_depth():
     figures = {"config": {"depth": "network", "gate": {"max_depth_mm": 2.0}},
                "skipped": {"little_depth": 40, "no_pose": 0}}  # fmt: skip
     assert _figure_lines(figures) == [
-        "40 frames had too little depth within the depth gate's 2 mm (--max-depth-mm)"
+        "40 frames had too little depth within the depth gate's 2.0 mm (--max-depth-mm)"
     ]
     figures["config"]["gate"] = None  # --no-depth-gate: the frames had too little depth anyway
     assert _figure_lines(figures) == []

@@ -176,7 +176,8 @@ def test_the_depth_gate_keeps_the_surface_the_rig_resolves(gap_session, tmp_path
         assert code == 0, err
         runs[name] = figures
     gated, ungated = (runs[n]["evaluation"]["overall"] for n in ("gated", "ungated"))
-    assert runs["gated"]["config"]["gate"]["max_depth_mm"] == 25.0
+    # the range from the rig: 7.5 px of disparity at f 122.1 px and 1.52 mm of baseline
+    assert runs["gated"]["config"]["gate"]["max_depth_mm"] == pytest.approx(24.75, abs=0.01)
     assert runs["ungated"]["config"]["gate"] is None
     assert gated["accuracy_mm"] < 0.5 * ungated["accuracy_mm"], (gated, ungated)
     assert gated["chamfer_mm"] < ungated["chamfer_mm"] and gated["chamfer_mm"] < 1.5

@@ -98,8 +98,8 @@ def test_a_session_without_truth_replays_to_maps_without_scores(recorded_session
     report = (out / "report.md").read_text(encoding="utf-8")
     assert "a session without truth) at 2×" in report
     # network depth goes through the depth gate, and the report says so
-    assert "depth and labels: network (fused to 25 mm, without depth edges" in report
-    assert figures["config"]["gate"]["max_depth_mm"] == 25.0
+    assert "depth and labels: network (fused to 24.8 mm, without depth edges" in report
+    assert figures["config"]["gate"]["max_depth_mm"] == pytest.approx(24.75, abs=0.01)
     with pytest.raises(LiveUsageError, match=r"need the simulated rig .* or a replayed session "
                        "with truth"):  # fmt: skip
         run_live(tmp_path / "gt", LiveConfig(pose="gt", depth="gt"), replay=session,
