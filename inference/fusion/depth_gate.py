@@ -34,8 +34,8 @@ keep what at least `min_observations` (3) frames saw, as multi-view stereo fusio
 point that several views agree on.
 
 True depth (simulated sessions) needs none of it; `fuse` and `live` gate network depth only
-(`--max-depth-mm` sets the range instead; the map scores count the true surface within the same range,
-`inference.fusion.evaluate`).
+(`--max-depth-mm` sets the range instead; the map scores count the true surface within the
+same range, `inference.fusion.evaluate`).
 
 It costs ~5–7 ms a 256² frame here (in the fusion's thread, which then integrates fewer
 voxels). Numpy only at import (OpenCV when applied): the command line's options take their
