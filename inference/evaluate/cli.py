@@ -74,9 +74,12 @@ def _evaluate(args: argparse.Namespace) -> int:
             summary["abs_rel"] = round(s["depth"]["abs_rel"], 4)
             summary["rmse_mm"] = round(s["depth"]["rmse_mm"], 3)
             summary["abs_rel_refined"] = round(s["depth_refined"]["abs_rel"], 4)
+        if "pose" in s:
             summary["ate_mm"] = round(s["pose"]["ate"]["rmse_mm"], 3)
             summary["ate_chunk_mm"] = round(s["pose"]["ate_per_chunk"]["mean_rmse_mm"], 3)
             for name, key in (("net", "pose"), ("refined", "pose_refined")):
+                if key not in s:
+                    continue
                 rpe, still = s[key]["rpe"], s[key]["rpe_no_motion"]
                 mm, deg = rpe["rmse_mm"], rpe["rmse_deg"]
                 summary[f"rpe_{name}"] = (

@@ -12,11 +12,12 @@ motions refined photometrically through the depth net's depth of each pair's fir
 (`inference.runtime.pose_refine`, as the runtime refines them), scored alike (``pose_refined``,
 with how many refinements were kept); the tracker's own poses scored the same way for scale; the
 self-supervised losses on the test pairs (photometric, translation, angle, as during training).
-With a segmentation checkpoint: per-class IoU, mIoU and the confusion matrix over every frame
-with true labels (of the probabilities averaged over each image and its mirror image with
-`seg_flip_average`, and their upside-down images with `seg_flip_vertical`). Writes
-``figures.json``, TUM files of the estimated, tracked and true trajectories (evo reads them) and
-PNGs. A session that a checkpoint was trained or validated on (same checksum,
+A checkpoint whose depth net was never trained (a pose stage from scratch) gets its pose net's
+figures alone. With a segmentation checkpoint: per-class IoU, mIoU and the confusion matrix
+over every frame with true labels (of the probabilities averaged over each image and its
+mirror image with `seg_flip_average`, and their upside-down images with `seg_flip_vertical`).
+Writes ``figures.json``, TUM files of the estimated, tracked and true trajectories (evo reads
+them) and PNGs. A session that a checkpoint was trained or validated on (same checksum,
 `inference.evaluate.held_out`) is scored all the same, under a loud warning, and marked so in
 the figures.
 """
@@ -74,13 +75,17 @@ def evaluate_session(
     from inference.evaluate.metrics import DepthAccumulator, SegAccumulator
     from inference.nets.segnet import class_probabilities
     from inference.runtime.depth_refine import StereoRefiner
+    from inference.train.checkpoint import depth_net_trained
     from inference.train.data import to_tensor
 
     folder = out / session.name
     folder.mkdir(parents=True, exist_ok=False)
     figures: dict[str, Any] = {"session": str(session.path), "frames": len(session)}
     examples: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
-    if depth_pose is not None:
+    if depth_pose is not None and not depth_net_trained(depth_pose[0]):
+        _, _, pose_net = depth_pose  # a pose stage from scratch: its depth net is not for use
+        figures["pose"], _ = _pose_figures(session, None, pose_net, depth_pose[0], folder, chunk)
+    elif depth_pose is not None:
         state, depth_net, pose_net = depth_pose
         rect = state["rectified"]
         stereo = StereoRefiner(float(rect["K"][0][0]), float(rect["baseline_mm"]))
@@ -129,13 +134,14 @@ def evaluate_session(
 
 def _pose_figures(
     session: Any,
-    depth_net: torch.nn.Module,
+    depth_net: torch.nn.Module | None,
     pose_net: torch.nn.Module,
     state: dict[str, Any],
     folder: Path,
     chunk: int,
-) -> tuple[dict[str, Any], dict[str, Any]]:
-    """(the pose net's figures, those of its motions refined), see module."""
+) -> tuple[dict[str, Any], dict[str, Any] | None]:
+    """(the pose net's figures, those of its motions refined through `depth_net`'s depth, or
+    None without a depth net), see module."""
     from capture.dataset import StereoPairDataset
     from inference.evaluate import plots, trajectory
     from inference.runtime.pose_refine import PoseRefiner
@@ -166,6 +172,9 @@ def _pose_figures(
             a = torch.stack([to_tensor(x) for x in left_a])
             b = torch.stack([to_tensor(x) for x in left_b])
             motions = pose_net(a, b)[1].double().numpy()
+            X.append(motions)
+            if depth_net is None:
+                continue
             if depth_net.eyes == 2:
                 a = torch.cat(
                     [a, torch.stack([to_tensor(s.right_t[..., ::-1]) for s in samples])], 1
@@ -175,24 +184,26 @@ def _pose_figures(
                 refinement = refiner.refine(left_a[k], left_b[k], depths[k], T)
                 X_refined.append(refinement.T_a_b)
                 kept += refinement.accepted
-            X.append(motions)
     T_gt = session.T_world_cam_gt[keep] @ T_cam_rect
     T_est = trajectory.chain_relative(np.concatenate(X), T_gt[0])
-    T_refined = trajectory.chain_relative(np.stack(X_refined), T_gt[0])
     T_tracker = session.T_world_cam[keep] @ T_cam_rect  # NaN rows stay NaN
     t_ns = session.t_ns[keep]
+    t_s = (t_ns - t_ns[0]) / 1e9
     trajectory.write_tum(folder / "estimated.tum", t_ns, T_est)
-    trajectory.write_tum(folder / "refined.tum", t_ns, T_refined)
     trajectory.write_tum(folder / "truth.tum", t_ns, T_gt)
+    plots.plot_trajectory_axes(t_s, T_est, T_gt, folder / "trajectory.png")
     figures = _chain_figures(T_est, T_gt, stride, chunk)
-    refined = {**_chain_figures(T_refined, T_gt, stride, chunk), "kept": kept, "pairs": len(pairs)}
+    refined = None
+    if X_refined:
+        T_refined = trajectory.chain_relative(np.stack(X_refined), T_gt[0])
+        trajectory.write_tum(folder / "refined.tum", t_ns, T_refined)
+        plots.plot_trajectory_axes(t_s, T_refined, T_gt, folder / "trajectory_refined.png")
+        refined = {**_chain_figures(T_refined, T_gt, stride, chunk), "kept": kept,
+                   "pairs": len(pairs)}  # fmt: skip
     tracked = ~np.isnan(T_tracker[:, 0, 0])
     if tracked.sum() >= 3:
         trajectory.write_tum(folder / "tracker.tum", t_ns[tracked], T_tracker[tracked])
         figures["tracker_ate"] = trajectory.ate(T_tracker[tracked], T_gt[tracked])
-    t_s = (t_ns - t_ns[0]) / 1e9
-    plots.plot_trajectory_axes(t_s, T_est, T_gt, folder / "trajectory.png")
-    plots.plot_trajectory_axes(t_s, T_refined, T_gt, folder / "trajectory_refined.png")
     return figures, refined
 
 

@@ -99,7 +99,12 @@ def nets_of_checkpoint(
     `seg_flip_average`: a seg net's graph averages over the image and its mirror image,
     `seg_flip_vertical` over their upside-down images too (`seg_export`); both refused for a
     depth-pose checkpoint."""
-    from inference.train.checkpoint import load_checkpoint, load_depth_pose, load_seg
+    from inference.train.checkpoint import (
+        depth_net_trained,
+        load_checkpoint,
+        load_depth_pose,
+        load_seg,
+    )
 
     kind = load_checkpoint(path)["kind"]
     kinds = CHECKPOINT_NETS.get(kind)
@@ -110,6 +115,11 @@ def nets_of_checkpoint(
     if net is not None and net not in kinds:
         raise InferenceUsageError(
             f"{path}: a {kind} checkpoint has no {net} net (it holds: {', '.join(kinds)})"
+        )
+    if kind == "depth-pose" and net != "pose" and not depth_net_trained(load_checkpoint(path)):
+        raise InferenceUsageError(
+            f"{path}: its depth net was never trained (a pose stage without --init): give "
+            "--net pose"
         )
     if (seg_flip_average or seg_flip_vertical) and kind != "seg":
         option = "--seg-flip-average" if seg_flip_average else "--seg-flip-vertical"

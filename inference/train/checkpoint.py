@@ -123,6 +123,14 @@ def load_depth_pose(path: str | Path) -> tuple[dict[str, Any], torch.nn.Module, 
     return state, depth_net.eval(), pose_net.eval()
 
 
+def depth_net_trained(state: dict[str, Any]) -> bool:
+    """Whether a depth-pose checkpoint's depth net was trained: a pose stage without --init
+    (`DepthPoseConfig.pose_only`) leaves it at its initialisation, and only its pose net is for
+    use."""
+    config = state["config"]
+    return not (config.get("pose_only", False) and config.get("init") is None)
+
+
 def load_seg(path: str | Path) -> tuple[dict[str, Any], torch.nn.Module]:
     """The state and the segmentation net (eval mode) of a seg checkpoint (see
     `load_depth_pose`)."""

@@ -109,7 +109,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         action="store_true",
         default=None,
         help="the pose stage: train the pose net alone on the supervised pose loss, keeping "
-        "the depth net of --init (a step costs ~1/20 of a joint one)",
+        "the depth net of --init, or from scratch without --init (its depth net then stays "
+        "untrained: export --net pose); a step costs ~1/20 of a joint one",
     )
     dp.add_argument(
         "--reversed-pairs",

@@ -15,8 +15,9 @@ The pose stage (`pose_only`, beyond the paper). A depth+pose step costs ~1 s on 
 nearly all of it the depth net and the warping; the pose net alone costs ~1/20 of that
 (`bench/train.py`: 11.3 against 0.51 steps/s at batch 8 on one loaded thread). Its
 supervised loss needs neither, so after a joint run a pose stage trains the pose net alone on
-``L_pose`` from the joint run's checkpoint (`init`, whose depth net it keeps unchanged),
-optionally with each pair also taken backwards (`reversed_pairs`, see
+``L_pose`` from the joint run's checkpoint (`init`, whose depth net it keeps unchanged) or
+from scratch (no `init`: the checkpoint's depth net is then untrained, and only its pose net is
+exported or scored), optionally with each pair also taken backwards (`reversed_pairs`, see
 `inference.train.data.DepthPoseData`): thousands of pose steps in the time of a few joint ones,
 where the joint run's few pose steps left the pose net little better than predicting no motion.
 
@@ -67,7 +68,9 @@ class DepthPoseConfig(DictConfig):
     target domain's video without poses or truth); `init`: a depth-pose checkpoint whose nets
     start the run (fine-tuning, with a new optimiser and schedule); `pose_only`: train the pose
     net alone on the supervised pose loss, keeping `init`'s depth net (the pose stage, see
-    module), and `reversed_pairs` (pose stage only) adds every pair backwards;
+    module; without `init`, the pose net starts from scratch and the depth net is never
+    trained: `inference.train.checkpoint.depth_net_trained`), and `reversed_pairs` (pose stage
+    only) adds every pair backwards;
     `stereo_input`: the depth net sees both rectified eyes (`inference.nets.stereo_encoder`)
     instead of the left one alone; `pose_input_scale`: the factor the pose net resizes its
     pair by before its encoder (None: the profile's, `DepthPoseProfile.pose_input_scale`).
@@ -155,10 +158,6 @@ class DepthPoseConfig(DictConfig):
             if given:
                 raise InferenceUsageError(
                     f"{stage}: drop {', '.join(given)} (they train the depth net)"
-                )
-            if self.init is None:
-                raise InferenceUsageError(
-                    f"{stage} and keeps the depth net of --init: give --init CHECKPOINT"
                 )
 
     @property
@@ -313,9 +312,14 @@ def _initialise(
     another profile or one made for another rectified camera. A stereo run from a mono
     checkpoint starts its depth net from the mono one (not in the pose stage, which keeps the
     init's depth net as it is)."""
-    from inference.train.checkpoint import load_checkpoint, load_weights
+    from inference.train.checkpoint import depth_net_trained, load_checkpoint, load_weights
 
     state = load_checkpoint(path, kind=KIND, profile=profile)
+    if not depth_net_trained(state):
+        raise InferenceUsageError(
+            f"--init {path}: its depth net was never trained (a pose stage without --init); "
+            "start from a checkpoint with a trained depth net, or --resume that run"
+        )
     focal = float(state["rectified"]["K"][0][0])
     if abs(focal - float(depth_net.focal_px)) > 0.01 * float(depth_net.focal_px):
         raise InferenceUsageError(

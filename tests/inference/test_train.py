@@ -299,10 +299,40 @@ def test_the_pose_stage_trains_the_pose_net_alone_from_the_init_run(
     assert load_depth_pose(out / "checkpoint.pt")[2].input_scale == 1.0
 
 
+def test_a_pose_stage_from_scratch_gives_its_pose_net_alone(
+    printed_sessions, trained_runs, tmp_path, capsys
+):
+    """`--pose-only` without --init: the pose net learns from scratch and its depth net stays
+    untrained, so export gives the pose net only, evaluate scores the pose net alone (no
+    depth, no motions refined through that depth) and --init refuses the checkpoint."""
+    from inference.evaluate.run import evaluate
+    from inference.export.onnx_export import nets_of_checkpoint
+    from inference.train.checkpoint import depth_net_trained
+
+    out = tmp_path / "scratch"
+    assert train(printed_sessions, out, "--pose-only", "--lr", "1e-3") == 0
+    checkpoint = out / "checkpoint.pt"
+    state = load_checkpoint(checkpoint, kind="depth-pose")
+    assert not depth_net_trained(state)
+    assert depth_net_trained(load_checkpoint(trained_runs[0] / "checkpoint.pt"))
+    val = state["history"][-1]["val"]
+    assert val["trans_no_motion_mm"] > 0.1 and val["trans_err_true_mm"] > 0
+    with pytest.raises(InferenceUsageError, match=r"depth net was never trained.*--net pose"):
+        nets_of_checkpoint(checkpoint)
+    assert [e.kind for e in nets_of_checkpoint(checkpoint, "pose")] == ["pose"]
+    figures = evaluate(printed_sessions[1:], tmp_path / "scored", depth_pose_ckpt=checkpoint,
+                       seg_ckpt=None, chunk=4)["sessions"][0]  # fmt: skip
+    assert "depth" not in figures and "pose_refined" not in figures
+    rpe, still = figures["pose"]["rpe"], figures["pose"]["rpe_no_motion"]
+    assert rpe["rmse_mm"] > 0 and still["rmse_mm"] > 0.1
+    capsys.readouterr()
+    assert train(printed_sessions, tmp_path / "on", "--pose-only", "--init", str(checkpoint)) == 2
+    assert "its depth net was never trained" in no_training(capsys)
+
+
 @pytest.mark.parametrize(
     ("extra", "match"),
     [
-        (["--pose-only"], "give --init CHECKPOINT"),
         (["--pose-only", "--init", "{init}", "--hints", "--depth-truth", "1"],
          "drop --hints, --depth-truth"),
         (["--pose-only", "--init", "{init}", "--self-supervised-only"],
