@@ -30,7 +30,7 @@ MAX_MB = 5.0
 # 0.841, 1.66 / 1.41), below what a broken model or input costs (an untrained depth net,
 # σ ≈ 0.5, gives f·B / 40.5 px ≈ 4.6 mm everywhere: abs-rel ≈ 0.8 at 20 mm). The pose bound is
 # loose by nature: assuming no motion errs by the true motion, 15 mm/s × 0.12 s = 1.8 mm a
-# pair here, and the shipped pose net is 0.19-0.21× that error on held-out knees.
+# pair here, and the shipped pose net is 0.19-0.22× that error on held-out knees.
 ABS_REL_MARGIN, ACCURACY_MARGIN, TRANSLATION_MARGIN_MM = 0.12, 0.12, 0.5
 
 
