@@ -82,11 +82,11 @@ def evaluate_session(
     folder.mkdir(parents=True, exist_ok=False)
     figures: dict[str, Any] = {"session": str(session.path), "frames": len(session)}
     examples: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
-    if depth_pose is not None and not depth_net_trained(depth_pose[0]):
-        _, _, pose_net = depth_pose  # a pose stage from scratch: its depth net is not for use
-        figures["pose"], _ = _pose_figures(session, None, pose_net, depth_pose[0], folder, chunk)
-    elif depth_pose is not None:
-        state, depth_net, pose_net = depth_pose
+    state, depth_net, pose_net = (None, None, None) if depth_pose is None else depth_pose
+    if state is not None and not depth_net_trained(state):
+        # a pose stage from scratch: its depth net is not for use
+        figures["pose"], _ = _pose_figures(session, None, pose_net, state, folder, chunk)
+    elif state is not None:
         rect = state["rectified"]
         stereo = StereoRefiner(float(rect["K"][0][0]), float(rect["baseline_mm"]))
         acc, acc_refined = DepthAccumulator(), DepthAccumulator()

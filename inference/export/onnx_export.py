@@ -106,7 +106,8 @@ def nets_of_checkpoint(
         load_seg,
     )
 
-    kind = load_checkpoint(path)["kind"]
+    checkpoint = load_checkpoint(path)
+    kind = checkpoint["kind"]
     kinds = CHECKPOINT_NETS.get(kind)
     if kinds is None:
         raise InferenceUsageError(
@@ -116,7 +117,7 @@ def nets_of_checkpoint(
         raise InferenceUsageError(
             f"{path}: a {kind} checkpoint has no {net} net (it holds: {', '.join(kinds)})"
         )
-    if kind == "depth-pose" and net != "pose" and not depth_net_trained(load_checkpoint(path)):
+    if kind == "depth-pose" and net != "pose" and not depth_net_trained(checkpoint):
         raise InferenceUsageError(
             f"{path}: its depth net was never trained (a pose stage without --init): give "
             "--net pose"
