@@ -35,15 +35,6 @@ from inference.runtime.frame_nets import FrameNets  # noqa: E402
 CHUNK_FRAMES = 100
 
 
-def rotation_deg(T: np.ndarray, T_true: np.ndarray) -> float:
-    R = T_true[:3, :3].T @ T[:3, :3]
-    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
-
-
-def rms(values: list[float]) -> float:
-    return float(np.sqrt(np.mean(np.square(values))))
-
-
 def score_session(path: Path, models: Path, threads: int) -> dict:
     """The figures of one session (see module)."""
     session = Session(path)
@@ -51,12 +42,7 @@ def score_session(path: Path, models: Path, threads: int) -> dict:
     files = (models / f"realtime_{n}.onnx" for n in ("depth", "seg", "pose"))
     nets = FrameNets.load(*files, threads=threads, K=rectifier.K, baseline_mm=rectifier.baseline_mm)
     stride = nets.pose_stride_frames
-    keys = [r for r in range(0, len(session), stride) if session.has_pose_gt[r]]
-    chained = [keys[0]]
-    for r in keys[1:]:  # the chain stops at the first gap in the truth
-        if r != chained[-1] + stride:
-            break
-        chained.append(r)
+    chained = trajectory.chained_keys(session.has_pose_gt, stride)
     pairs = StereoPairDataset([session], stride=stride, with_gt=True,
                               pairs=[(0, a, a + stride) for a in chained[:-1]])  # fmt: skip
     moves: dict[str, list[np.ndarray]] = {"net": [], "refined": [], "truth": []}
@@ -71,28 +57,21 @@ def score_session(path: Path, models: Path, threads: int) -> dict:
         moves["net"].append(nets.pair_motion(left_a, left_b)[0])
         moves["refined"].append(nets.pair_motion(left_a, left_b, depth_a)[0])
         moves["truth"].append(sample.T_t_t1_gt)
-    truth = moves["truth"]
-    T_gt = trajectory.chain_relative(np.stack(truth), np.eye(4))
+    T_gt = trajectory.chain_relative(np.stack(moves["truth"]), np.eye(4))
     per_chunk = max(2, CHUNK_FRAMES // stride)
-    figures: dict = {"session": path.name, "pairs": len(truth), "stride_frames": stride}
-    still_mm = rms([float(np.linalg.norm(T[:3, 3])) for T in truth])
-    still_deg = rms([rotation_deg(np.eye(4), T) for T in truth])
-    figures["no_motion"] = {"rmse_mm": round(still_mm, 3), "rmse_deg": round(still_deg, 3)}
+    still = trajectory.rpe(np.repeat(T_gt[:1], len(T_gt), axis=0), T_gt)
+    figures: dict = {"session": path.name, "pairs": len(T_gt) - 1, "stride_frames": stride,
+                     "no_motion": {"rmse_mm": round(still["rmse_mm"], 3),
+                                   "rmse_deg": round(still["rmse_deg"], 3)}}  # fmt: skip
     for name in ("net", "refined"):
-        mm = rms(
-            [
-                float(np.linalg.norm(T[:3, 3] - G[:3, 3]))
-                for T, G in zip(moves[name], truth, strict=True)
-            ]
-        )
-        deg = rms([rotation_deg(T, G) for T, G in zip(moves[name], truth, strict=True)])
         T_est = trajectory.chain_relative(np.stack(moves[name]), np.eye(4))
+        error = trajectory.rpe(T_est, T_gt)  # each key pair's motion against the true one
         chunks = trajectory.chunked_ate(T_est, T_gt, per_chunk, min_chunk=min(10, per_chunk))
         figures[name] = {
-            "rmse_mm": round(mm, 3),
-            "ratio_mm": round(mm / still_mm, 3),
-            "rmse_deg": round(deg, 3),
-            "ratio_deg": round(deg / still_deg, 3),
+            "rmse_mm": round(error["rmse_mm"], 3),
+            "ratio_mm": round(error["rmse_mm"] / still["rmse_mm"], 3),
+            "rmse_deg": round(error["rmse_deg"], 3),
+            "ratio_deg": round(error["rmse_deg"] / still["rmse_deg"], 3),
             "ate_per_chunk_mean_rmse_mm": round(float(chunks["mean_rmse_mm"]), 3),
         }
     figures["kept"] = f"{nets.refined}/{nets.refinements}"

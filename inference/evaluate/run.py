@@ -148,13 +148,7 @@ def _pose_figures(
     from inference.train.data import to_tensor
 
     stride = int(state["config"]["stride"])
-    ok = session.has_pose_gt
-    rows = [r for r in range(0, len(session), stride) if ok[r]]
-    keep = [rows[0]]
-    for r in rows[1:]:  # a chain stops at the first gap in the truth
-        if r != keep[-1] + stride:
-            break
-        keep.append(r)
+    keep = trajectory.chained_keys(session.has_pose_gt, stride)
     if len(keep) < 3:
         raise InferenceDataError(f"{session.path}: too few frames with true poses to chain")
     pairs = StereoPairDataset(

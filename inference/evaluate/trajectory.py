@@ -12,7 +12,7 @@ associated row by row (the same frames in the same order); times are int64 ns.
   --delta_unit f` (translation part, and rotation angle).
 - `chunked_ate`: ATE and drift per consecutive chunk of frames.
 - `chain_relative` / `relative_motions`: between absolute poses and the pose net's relative
-  motions X_{t→t+1}.
+  motions X_{t→t+1}; `chained_keys`: the key frames a chain at a stride scores.
 - `write_tum` / `read_tum`: TUM files (t_s tx ty tz qx qy qz qw, mm) as arrays, through
   `capture.layout.tum_line` and `capture.layout.read_tum`, the format's owner.
 """
@@ -228,6 +228,19 @@ def chain_relative(T_rel: np.ndarray, T_start: np.ndarray) -> np.ndarray:
     for t, X in enumerate(rel):
         out[t + 1] = out[t] @ X
     return out
+
+
+def chained_keys(has_pose: np.ndarray, stride: int) -> list[int]:
+    """The rows 0, `stride`, 2·`stride`, ... of the first that has a pose (`has_pose`, (N,)
+    bool), up to the first gap: the key frames a chain of relative motions at that stride is
+    scored on (empty when no row has a pose)."""
+    rows = [r for r in range(0, len(has_pose), stride) if has_pose[r]]
+    keep = rows[:1]
+    for r in rows[1:]:  # a chain stops at the first gap in the truth
+        if r != keep[-1] + stride:
+            break
+        keep.append(r)
+    return keep
 
 
 def chunked_ate(

@@ -46,7 +46,7 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass, replace
-from typing import TYPE_CHECKING, Protocol, TypeVar
+from typing import TYPE_CHECKING, Self
 
 import numpy as np
 
@@ -55,12 +55,6 @@ from inference.fusion.errors import FusionUsageError
 if TYPE_CHECKING:
     from inference.fusion.volume import VolumeConfig
 
-
-class _HasGate(Protocol):
-    gate: DepthGate | None
-
-
-Config = TypeVar("Config", bound=_HasGate)
 
 DEFAULT_MIN_DISPARITY_PX = 7.5
 
@@ -186,11 +180,30 @@ def source_gate(depth_source: str, gate: DepthGate | None) -> DepthGate | None:
     return gate if DEPTH_SOURCES[depth_source].gated else None
 
 
-def gate_for_camera(config: Config, focal_px: float, baseline_mm: float) -> Config:
-    """`config` (a frozen dataclass with a ``gate`` field: `inference.fusion.offline.FuseConfig`,
-    `inference.live.pipeline.LiveConfig`) with its gate's range known for the rectified camera
-    (`DepthGate.for_camera`)."""
-    gate = config.gate
-    if gate is None:
-        return config
-    return replace(config, gate=gate.for_camera(focal_px, baseline_mm))
+class GatedFusion:
+    """What a run's config (a frozen dataclass with the fields ``depth``, a name in
+    `inference.fusion.sources.DEPTH_SOURCES`, ``volume`` and ``gate``:
+    `inference.fusion.offline.FuseConfig`, `inference.live.pipeline.LiveConfig`) gives the
+    fusion."""
+
+    depth: str
+    volume: VolumeConfig
+    gate: DepthGate | None
+
+    @property
+    def fusion_gate(self) -> DepthGate | None:
+        """The gate the fusion applies: `gate` for a depth source that is gated, else None."""
+        return source_gate(self.depth, self.gate)
+
+    @property
+    def fusion_volume(self) -> VolumeConfig:
+        """`volume` with the range of `fusion_gate` (`gated_volume`): what the fusion integrates
+        and the scores count."""
+        return gated_volume(self.volume, self.fusion_gate)
+
+    def gate_for_camera(self, focal_px: float, baseline_mm: float) -> Self:
+        """This config with its gate's range known for the rectified camera
+        (`DepthGate.for_camera`)."""
+        if self.gate is None:
+            return self
+        return replace(self, gate=self.gate.for_camera(focal_px, baseline_mm))

@@ -53,7 +53,7 @@ from typing import Any, TextIO
 import numpy as np
 
 from inference.fusion.chunks import ChunkPolicy
-from inference.fusion.depth_gate import DepthGate, gate_for_camera, gated_volume, source_gate
+from inference.fusion.depth_gate import DepthGate, GatedFusion
 from inference.fusion.errors import FusionOutputExistsError, FusionUsageError
 from inference.fusion.run_record import (
     CHUNK_PATTERNS,
@@ -85,7 +85,7 @@ Progress = Callable[[int], None]
 
 
 @dataclass(frozen=True)
-class FuseConfig:
+class FuseConfig(GatedFusion):
     """One run: the `pose` and `depth` sources (names in `POSE_SOURCES`, `DEPTH_SOURCES`), the
     `models` folder of the networks (None: the shipped `models/`) and `bridge_frames` (the
     longest tracking gap ``hybrid`` bridges), `refine_pose` and `refine_depth` (the pose net's
@@ -135,17 +135,6 @@ class FuseConfig:
     @property
     def needs_nets(self) -> bool:
         return DEPTH_SOURCES[self.depth].needs_nets or POSE_SOURCES[self.pose].needs_nets
-
-    @property
-    def fusion_gate(self) -> DepthGate | None:
-        """The gate the fusion applies: `gate` for a depth source that is gated, else None."""
-        return source_gate(self.depth, self.gate)
-
-    @property
-    def fusion_volume(self) -> VolumeConfig:
-        """`volume` with the range of `fusion_gate` (`inference.fusion.depth_gate.gated_volume`):
-        what the fusion integrates and the scores count."""
-        return gated_volume(self.volume, self.fusion_gate)
 
     def as_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -235,7 +224,7 @@ def fuse_session(path: str | Path, out_dir: str | Path, config: FuseConfig,
     path, out_dir = Path(path), Path(out_dir)
     session = open_session(path, config)
     rectifier = RemapRectifier(session.calibration())
-    config = gate_for_camera(config, float(rectifier.K[0, 0]), float(rectifier.baseline_mm))
+    config = config.gate_for_camera(float(rectifier.K[0, 0]), float(rectifier.baseline_mm))
     context = Context(_nets(config, rectifier), config.bridge_frames)
     depth_source = DEPTH_SOURCES[config.depth](context)
     pose_source = POSE_SOURCES[config.pose](context)

@@ -56,7 +56,7 @@ from hw.endoscope.source import StereoSource
 from hw.ndi.errors import NdiTimeoutError
 from hw.ndi.sample import ToolSample
 from inference.fusion.chunks import ChunkFuser, ChunkPolicy
-from inference.fusion.depth_gate import DepthGate, gate_for_camera, gated_volume, source_gate
+from inference.fusion.depth_gate import DepthGate, GatedFusion
 from inference.fusion.run_record import RunRecord, WrittenChunk
 from inference.fusion.sources import DEPTH_SOURCES, POSE_SOURCES
 from inference.fusion.types import ChunkMap, LabelledGeometry, Prediction, RectifiedFrame
@@ -80,7 +80,7 @@ DEPTHS = tuple(DEPTH_SOURCES)
 
 
 @dataclass(frozen=True)
-class LiveConfig:
+class LiveConfig(GatedFusion):
     """One run: the `pose` and `depth` sources (`inference.live.inference_stage`); `seconds`
     from the first frame received (host time; None: until the stream ends or `stop`); the
     fusion `volume` (without the image colour: every map a live run writes or streams is in
@@ -123,17 +123,6 @@ class LiveConfig:
         for name in ("fusion_queue", "threads", "onnx_threads"):
             if getattr(self, name) < 1:
                 raise LiveUsageError(f"LiveConfig.{name} must be >= 1, got {getattr(self, name)}")
-
-    @property
-    def fusion_gate(self) -> DepthGate | None:
-        """The gate the fusion applies: `gate` for a depth source that is gated, else None."""
-        return source_gate(self.depth, self.gate)
-
-    @property
-    def fusion_volume(self) -> VolumeConfig:
-        """`volume` with the range of `fusion_gate`: what the fusion integrates and the scores
-        count."""
-        return gated_volume(self.volume, self.fusion_gate)
 
     @property
     def needs_nets(self) -> bool:
@@ -216,7 +205,7 @@ class LivePipeline:
         if T_sensor_cam is None:
             raise LiveUsageError("the calibration has no hand-eye (T_sensor_cam)")
         # the depth gate's range, from the rectified camera (`inference.fusion.depth_gate`)
-        config = gate_for_camera(config, float(rectifier.K[0, 0]), float(rectifier.baseline_mm))
+        config = config.gate_for_camera(float(rectifier.K[0, 0]), float(rectifier.baseline_mm))
         self.devices, self.config, self.nets = devices, config, nets
         self.rectifier = rectifier
         self.outputs = tuple(outputs)
