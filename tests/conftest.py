@@ -19,11 +19,6 @@ import pytest
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 TESTS = Path(__file__).resolve().parent
-# Packages whose conftest builds costly session fixtures (rendered calibration views, recorded
-# sessions, trained runs, the live render cache), by xdist group: a group's tests run on one
-# worker, so its fixtures are built once (tests/outputs uses the live tests' render cache).
-SHARED_FIXTURE_GROUPS = {"calibration": "calibration", "export": "export", "fusion": "fusion",
-                         "inference": "inference", "live": "live", "outputs": "live"}  # fmt: skip
 # Fixtures that record, render or train (seconds to a minute each): a test using one is `slow`,
 # so `make test-fast` runs none of them. Keyed by package: fixture names are local to it.
 SLOW_FIXTURES = {
@@ -32,6 +27,19 @@ SLOW_FIXTURES = {
     "live": frozenset({"live_cache", "recorded_sessions"}),  # 100 rendered frames; 2 recordings
     "fusion": frozenset({"no_truth_session", "gap_session"}),  # 40 and 60 rendered knee frames
     "sim": frozenset({"run", "knee_frames"}),  # the rig through the real drivers; knee renders
+}
+# Costly fixtures built once per xdist worker (recorded sessions, trained runs, exported
+# models, the live render cache), by package, and the xdist group of the tests that use them:
+# a group's tests run on one worker, so each fixture is built once (tests/outputs uses the
+# live tests' render cache). A test that uses none of them runs in its file's own group, on
+# whichever worker is free.
+SHARED_FIXTURES = {
+    "calibration": ("calibration", SLOW_FIXTURES["calibration"]),
+    "export": ("export", frozenset({"checkpoints", "exported"})),
+    "fusion": ("fusion", SLOW_FIXTURES["fusion"]),
+    "inference": ("inference", SLOW_FIXTURES["inference"]),
+    "live": ("live", SLOW_FIXTURES["live"]),
+    "outputs": ("live", frozenset({"live_cache"})),
 }
 
 
@@ -52,16 +60,18 @@ def pytest_addoption(parser: pytest.Parser) -> None:
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    """`slow` on the tests that use a `SLOW_FIXTURES` fixture; one xdist group per test file,
-    or per package group for `SHARED_FIXTURE_GROUPS`."""
+    """`slow` on the tests that use a `SLOW_FIXTURES` fixture; the xdist group of their
+    `SHARED_FIXTURES` on those that use one, else one group per test file."""
     xdist = config.pluginmanager.hasplugin("xdist")
     for item in items:
         path = Path(str(item.fspath)).resolve().relative_to(TESTS)
         package = path.parts[0]
-        if SLOW_FIXTURES.get(package, frozenset()) & set(getattr(item, "fixturenames", ())):
+        fixtures = set(getattr(item, "fixturenames", ()))  # with the fixtures they use
+        if SLOW_FIXTURES.get(package, frozenset()) & fixtures:
             item.add_marker(pytest.mark.slow)
         if xdist:
-            group = SHARED_FIXTURE_GROUPS.get(package, path.as_posix())
+            group, shared = SHARED_FIXTURES.get(package, ("", frozenset()))
+            group = group if shared & fixtures else path.as_posix()
             item.add_marker(pytest.mark.xdist_group(group))
 
 
